@@ -1,0 +1,185 @@
+/* Voxel scatter-average (DESIGN.md, kernel family 2).
+ *
+ * points -> integer voxel indices (round(x / voxel_size)) -> one ulong key per point, packed
+ * mixed-radix from (batch, i, j, k) relative to their minima so that key order is (b, i, j, k)
+ * order -> stable radix sort (scan_sort.cl) -> segment heads -> per-voxel means gathered in
+ * sorted order. Every sum runs in a fixed order with Kahan compensation: deterministic, no
+ * float atomics. real_t is the feature type, point_t the point type (either may be double).
+ */
+#include "common.h"
+
+#ifdef POINT_IS_DOUBLE
+typedef double point_t;
+#else
+typedef float point_t;
+#endif
+
+/* Indices beyond +-2^30 would overflow the int32 coordinates once offsets are applied. */
+#define INDEX_LIMIT 1073741824.0
+
+/* Error bits reported to the host. */
+#define ERR_POINT_NONFINITE 1
+#define ERR_POINT_RANGE 2
+#define ERR_FEAT_NONFINITE 4
+#define ERR_BATCH_RANGE 8
+
+/* Quantise each point and reduce index minima/maxima per chunk (host finishes the reduction). */
+__kernel void voxel_quantize(__global const point_t *points, __global const int *batch,
+                             const int has_batch, const uint n, const uint chunk,
+                             const uint items, const point_t voxel_size, __global int *ijk,
+                             __global int *chunk_minmax, __global int *err) {
+    const uint gid = get_global_id(0);
+    if (gid >= items) return;
+    const uint begin = min(n, gid * chunk), end = min(n, begin + chunk);
+    int lo[4] = {INT_MAX, INT_MAX, INT_MAX, INT_MAX};
+    int hi[4] = {INT_MIN, INT_MIN, INT_MIN, INT_MIN};
+    int flags = 0;
+    for (uint p = begin; p < end; ++p) {
+        int q[4];
+        q[0] = has_batch ? batch[p] : 0;
+        if (q[0] < 0) flags |= ERR_BATCH_RANGE;
+        for (int a = 0; a < 3; ++a) {
+            const point_t x = points[3 * p + a];
+            const point_t s = x / voxel_size;
+            if (!isfinite(x)) { flags |= ERR_POINT_NONFINITE; q[a + 1] = 0; continue; }
+            if (!(fabs(s) < (point_t)INDEX_LIMIT)) { flags |= ERR_POINT_RANGE; q[a + 1] = 0; continue; }
+            q[a + 1] = (int)rint(s); /* round half to even, as torch.round */
+        }
+        for (int a = 0; a < 4; ++a) {
+            lo[a] = min(lo[a], q[a]);
+            hi[a] = max(hi[a], q[a]);
+        }
+        ijk[3 * p + 0] = q[1];
+        ijk[3 * p + 1] = q[2];
+        ijk[3 * p + 2] = q[3];
+    }
+    for (int a = 0; a < 4; ++a) {
+        chunk_minmax[8 * gid + a] = lo[a];
+        chunk_minmax[8 * gid + 4 + a] = hi[a];
+    }
+    if (flags) err[0] |= flags; /* benign race: the host only tests for non-zero bits */
+}
+
+/* key = ((b * span_i + i - min_i) * span_j + j - min_j) * span_k + k - min_k; the host has
+ * checked that B * span_i * span_j * span_k fits in 63 bits. */
+__kernel void voxel_pack_keys(__global const int *ijk, __global const int *batch,
+                              const int has_batch, const uint n, const int min_i,
+                              const int min_j, const int min_k, const ulong span_i,
+                              const ulong span_j, const ulong span_k, __global ulong *keys) {
+    const uint p = get_global_id(0);
+    if (p >= n) return;
+    const ulong b = has_batch ? (ulong)batch[p] : 0ul;
+    const ulong i = (ulong)(ijk[3 * p + 0] - min_i);
+    const ulong j = (ulong)(ijk[3 * p + 1] - min_j);
+    const ulong k = (ulong)(ijk[3 * p + 2] - min_k);
+    keys[p] = ((b * span_i + i) * span_j + j) * span_k + k;
+}
+
+/* heads[t] = 1 where sorted position t starts a new voxel. */
+__kernel void voxel_segment_heads(__global const ulong *sorted_keys, const uint n,
+                                  __global uint *heads) {
+    const uint t = get_global_id(0);
+    if (t >= n) return;
+    heads[t] = (t == 0 || sorted_keys[t] != sorted_keys[t - 1]) ? 1u : 0u;
+}
+
+/* From heads and their exclusive scan: starts[v] = first sorted position of voxel v,
+ * starts[m] = n. `heads` is read before the scan overwrote it, so the scan goes to `voxel_of`. */
+__kernel void voxel_segment_starts(__global const uint *heads, __global const uint *head_scan,
+                                   const uint n, const uint m, __global uint *starts) {
+    const uint t = get_global_id(0);
+    if (t == 0) starts[m] = n;
+    if (t >= n) return;
+    if (heads[t]) starts[head_scan[t]] = t;
+}
+
+/* CHANNEL_VEC consecutive channels per work-item (16 on CPU drivers, which then stream whole
+ * rows, 1 on GPUs, whose neighbouring work-items then read neighbouring floats). */
+#ifndef CHANNEL_VEC
+#define CHANNEL_VEC 1
+#endif
+
+/* out[v, c] = mean of feats[perm[t], c] over t in [starts[v], starts[v+1]) for the channels
+ * c0 .. c0 + CHANNEL_VEC - 1 of this work-item; dim 0 = channel block, dim 1 = voxel. */
+__kernel void voxel_reduce_feats(__global const real_t *feats, __global const uint *perm,
+                                 __global const uint *starts, const uint m, const uint c_total,
+                                 __global real_t *out, __global int *err) {
+    const uint c0 = get_global_id(0) * CHANNEL_VEC;
+    const uint v = get_global_id(1);
+    if (c0 >= c_total || v >= m) return;
+    const uint nc = min((uint)CHANNEL_VEC, c_total - c0);
+    const uint begin = starts[v], end = starts[v + 1];
+    kahan_t acc[CHANNEL_VEC];
+    for (int q = 0; q < CHANNEL_VEC; ++q) acc[q].sum = acc[q].comp = REAL_C(0.0);
+    int finite = 1;
+    for (uint t = begin; t < end; ++t) {
+        __global const real_t *row = feats + (size_t)perm[t] * c_total + c0;
+        if (nc == CHANNEL_VEC) { /* full block: a fixed trip count the compiler vectorises */
+            for (int q = 0; q < CHANNEL_VEC; ++q) {
+                finite &= isfinite(row[q]);
+                kahan_add(&acc[q], row[q]);
+            }
+        } else {
+            for (uint q = 0; q < nc; ++q) {
+                finite &= isfinite(row[q]);
+                kahan_add(&acc[q], row[q]);
+            }
+        }
+    }
+    /* The input check rides along the one read of every feature. */
+    if (!finite) err[0] |= ERR_FEAT_NONFINITE;
+    const real_t count = (real_t)(end - begin);
+    __global real_t *dst = out + (size_t)v * c_total + c0;
+    for (uint q = 0; q < nc; ++q) dst[q] = acc[q].sum / count;
+}
+
+/* Per voxel: (b, i, j, k), point count, mean point; and point_to_voxel for its points. */
+__kernel void voxel_finalize(__global const point_t *points, __global const int *batch,
+                             const int has_batch, __global const int *ijk,
+                             __global const uint *perm, __global const uint *starts,
+                             const uint m, __global int *coords, __global int *counts,
+                             __global point_t *mean_points, __global int *point_to_voxel) {
+    const uint v = get_global_id(0);
+    if (v >= m) return;
+    const uint begin = starts[v], end = starts[v + 1];
+    const uint first = perm[begin];
+    coords[4 * v + 0] = has_batch ? batch[first] : 0;
+    coords[4 * v + 1] = ijk[3 * first + 0];
+    coords[4 * v + 2] = ijk[3 * first + 1];
+    coords[4 * v + 3] = ijk[3 * first + 2];
+    counts[v] = (int)(end - begin);
+    point_t sum[3] = {0, 0, 0}, comp[3] = {0, 0, 0};
+    for (uint t = begin; t < end; ++t) {
+        const uint p = perm[t];
+        point_to_voxel[p] = (int)v;
+        for (int a = 0; a < 3; ++a) {
+            const point_t y = points[3 * p + a] - comp[a];
+            const point_t s = sum[a] + y;
+            comp[a] = (s - sum[a]) - y;
+            sum[a] = s;
+        }
+    }
+    const point_t inv = (point_t)1 / (point_t)(end - begin);
+    for (int a = 0; a < 3; ++a) mean_points[3 * v + a] = sum[a] * inv;
+}
+
+/* grad_feats[p, c] = grad_out[point_to_voxel[p], c] / counts[point_to_voxel[p]]: a gather, so
+ * the backward needs no reduction at all. dim 0 = channel block, dim 1 = point. */
+__kernel void voxel_scatter_mean_backward(__global const real_t *grad_out,
+                                          __global const int *point_to_voxel,
+                                          __global const int *counts, const uint n,
+                                          const uint c_total, __global real_t *grad_feats) {
+    const uint c0 = get_global_id(0) * CHANNEL_VEC;
+    const uint p = get_global_id(1);
+    if (c0 >= c_total || p >= n) return;
+    const uint nc = min((uint)CHANNEL_VEC, c_total - c0);
+    const int v = point_to_voxel[p];
+    const real_t inv = REAL_C(1.0) / (real_t)counts[v];
+    __global const real_t *src = grad_out + (size_t)v * c_total + c0;
+    __global real_t *dst = grad_feats + (size_t)p * c_total + c0;
+    if (nc == CHANNEL_VEC) {
+        for (int q = 0; q < CHANNEL_VEC; ++q) dst[q] = src[q] * inv;
+    } else {
+        for (uint q = 0; q < nc; ++q) dst[q] = src[q] * inv;
+    }
+}

@@ -1,0 +1,111 @@
+"""Device-wide scan and sort (cl/scan_sort.cl), shared by the kernel families.
+
+Both work on :class:`~volsplat_cl.runtime.DeviceArray` buffers so that callers can chain them
+with their own kernels without a round trip through the host. ``*_reference`` functions are the
+torch oracles the tests compare against.
+"""
+from __future__ import annotations
+
+from typing import Tuple
+
+import numpy as np
+import torch
+
+from ..runtime import DeviceArray, Runtime
+
+RADIX_BITS = 8
+_PROGRAM = "scan_sort"
+
+
+def _chunking(rt: Runtime, n: int) -> Tuple[int, int, int]:
+    """(items, chunk, local size) for a chunk-per-work-item pass over n elements.
+
+    CPU drivers run each work-group on one thread, so one work-item per group and a few groups
+    per core; GPUs want many work-items, bounded so the digit-major histogram stays small.
+    """
+    if rt.limits.is_cpu:
+        local = 1
+        cap = 8 * max(1, rt.limits.compute_units)
+        min_chunk = 4096
+    else:
+        local = max(1, min(64, rt.limits.max_work_group_size))
+        cap = 4096
+        min_chunk = 256
+    items = int(min(cap, max(1, -(-n // min_chunk))))
+    items = -(-items // local) * local
+    chunk = max(1, -(-n // items))
+    return items, chunk, local
+
+
+def exclusive_scan(rt: Runtime, values: DeviceArray, n: int, out: DeviceArray = None) -> int:
+    """Exclusive prefix sum of ``values[:n]`` (uint32) into ``out`` (default: in place).
+
+    Returns the total. The total must fit in uint32 (callers scan counts of at most 2^32 - 1).
+    """
+    out = values if out is None else out
+    if n == 0:
+        return 0
+    items, chunk, local = _chunking(rt, n)
+    sums = rt.scratch((items + 1,), torch.int32)
+    u = np.uint32
+    rt.launch(rt.kernel(_PROGRAM, "scan_chunk_sums"), (items,), (local,),
+              values.buf, u(n), u(chunk), u(items), sums.buf)
+    rt.launch(rt.kernel(_PROGRAM, "scan_chunk_offsets"), (1,), (1,), sums.buf, u(items))
+    rt.launch(rt.kernel(_PROGRAM, "scan_chunk_write"), (items,), (local,),
+              values.buf, u(n), u(chunk), u(items), sums.buf, out.buf)
+    total = np.empty(1, np.uint32)
+    rt.cl.enqueue_copy(rt.queue, total, sums.buf, src_offset=4 * items, is_blocking=True)
+    return int(total[0])
+
+
+def radix_sort_pairs(rt: Runtime, keys: DeviceArray, n: int, key_bits: int,
+                     values: DeviceArray = None) -> Tuple[DeviceArray, DeviceArray]:
+    """Stable sort of ``keys[:n]`` (uint64, only the low ``key_bits`` bits may be set).
+
+    ``values`` (uint32) travel with the keys; by default the identity permutation, so the second
+    result is the argsort. Returns (sorted keys, permuted values) as new scratch buffers; the
+    inputs are left unchanged.
+    """
+    if not 0 <= key_bits <= 64:
+        raise ValueError(f"key_bits must be in [0, 64], got {key_bits}")
+    items, chunk, local = _chunking(rt, max(n, 1))
+    u = np.uint32
+    keys_a = rt.scratch((max(n, 1),), torch.int64)
+    vals_a = rt.scratch((max(n, 1),), torch.int32)
+    keys_b = rt.scratch((max(n, 1),), torch.int64)
+    vals_b = rt.scratch((max(n, 1),), torch.int32)
+    if n == 0:
+        return keys_a, vals_a
+    rt.cl.enqueue_copy(rt.queue, keys_a.buf, keys.buf, byte_count=8 * n)
+    if values is None:
+        rt.launch(rt.kernel(_PROGRAM, "iota_uint"), (n,), None, vals_a.buf, u(n))
+    else:
+        rt.cl.enqueue_copy(rt.queue, vals_a.buf, values.buf, byte_count=4 * n)
+    passes = -(-key_bits // RADIX_BITS)
+    hist = rt.scratch(((1 << RADIX_BITS) * items,), torch.int32)
+    hist_k = rt.kernel(_PROGRAM, "radix_histogram")
+    scatter_k = rt.kernel(_PROGRAM, "radix_scatter")
+    nh = (1 << RADIX_BITS) * items
+    for p in range(passes):
+        shift = u(p * RADIX_BITS)
+        rt.launch(hist_k, (items,), (local,), keys_a.buf, u(n), u(chunk), u(items), shift, hist.buf)
+        exclusive_scan(rt, hist, nh)
+        rt.launch(scatter_k, (items,), (local,), keys_a.buf, vals_a.buf, u(n), u(chunk), u(items),
+                  shift, hist.buf, keys_b.buf, vals_b.buf)
+        keys_a, keys_b = keys_b, keys_a
+        vals_a, vals_b = vals_b, vals_a
+    return keys_a, vals_a
+
+
+def bits_needed(max_value: int) -> int:
+    """Bits that hold every integer in [0, max_value]."""
+    return max(1, int(max_value).bit_length())
+
+
+def exclusive_scan_reference(values: torch.Tensor) -> torch.Tensor:
+    return torch.cumsum(values.to(torch.int64), 0) - values.to(torch.int64)
+
+
+def radix_sort_pairs_reference(keys: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    sorted_keys, order = torch.sort(keys, stable=True)
+    return sorted_keys, order

@@ -1,0 +1,281 @@
+"""Voxel scatter-average: average point features into a sparse voxel grid (DESIGN.md, family 2).
+
+``voxel_scatter_mean`` runs cl/voxel.cl (key packing, radix sort, segmented means) or the torch
+reference ``voxel_scatter_mean_reference`` (torch.unique + index_add), which is also the CPU
+fallback and the tests' oracle. Both give the same voxels in the same (b, i, j, k) order.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional, Tuple
+
+import numpy as np
+import torch
+
+from ..runtime import get_runtime, resolve_backend, round_up
+from .checks import FLOAT_DTYPES, check_positive, check_tensor
+from .primitives import bits_needed, exclusive_scan, radix_sort_pairs, _chunking
+
+_PROGRAM = "voxel"
+_ERR_POINT_NONFINITE, _ERR_POINT_RANGE, _ERR_FEAT_NONFINITE, _ERR_BATCH_RANGE = 1, 2, 4, 8
+# |x / voxel_size| must stay below this so that (i, j, k) and their differences fit in int32.
+INDEX_LIMIT = 2 ** 30
+_KEY_LIMIT = 2 ** 63
+
+
+@dataclasses.dataclass
+class VoxelGrid:
+    """Occupied voxels, sorted by (b, i, j, k).
+
+    coords [M,4] int32 (b, i, j, k); feats [M,C] mean point feature; counts [M] int32 points per
+    voxel; mean_points [M,3] mean point position; point_to_voxel [P] int64 voxel row of every
+    point. The centre of voxel (i, j, k) is (i, j, k) * voxel_size.
+    """
+
+    coords: torch.Tensor
+    feats: torch.Tensor
+    counts: torch.Tensor
+    mean_points: torch.Tensor
+    point_to_voxel: torch.Tensor
+    voxel_size: float
+    batch_size: int
+
+    @property
+    def num_voxels(self) -> int:
+        return int(self.coords.shape[0])
+
+    def centers(self) -> torch.Tensor:
+        return self.coords[:, 1:].to(self.mean_points.dtype) * self.voxel_size
+
+
+def _check_inputs(points, feats, voxel_size, batch_index, check_finite: bool):
+    sizes = {}
+    check_tensor("points", points, ("P", 3), FLOAT_DTYPES, sizes, finite=check_finite)
+    check_tensor("feats", feats, ("P", None), FLOAT_DTYPES, sizes, finite=check_finite)
+    voxel_size = check_positive("voxel_size", voxel_size)
+    if batch_index is not None:
+        check_tensor("batch_index", batch_index, ("P",), (torch.int32, torch.int64), sizes)
+        if check_finite and batch_index.numel() and int(batch_index.min()) < 0:
+            raise ValueError(f"batch_index must be >= 0, got min {int(batch_index.min())}")
+    return voxel_size
+
+
+def _key_layout(lo: np.ndarray, hi: np.ndarray, batch_size: int) -> Tuple[np.ndarray, int]:
+    """Mixed-radix spans of (b, i, j, k) and the bits of the largest key; refuses overflow."""
+    spans = [int(h) - int(l) + 1 for l, h in zip(lo, hi)]
+    total = batch_size
+    for s in spans:
+        total *= s
+    if total > _KEY_LIMIT:
+        raise ValueError(f"points span {spans} voxels per axis over {batch_size} batch(es): "
+                         f"{total} keys do not fit in 63 bits; use a larger voxel_size or "
+                         "split the batch")
+    return np.array(spans, dtype=np.int64), bits_needed(total - 1)
+
+
+def _empty_grid(points, feats, voxel_size) -> VoxelGrid:
+    return VoxelGrid(coords=torch.zeros(0, 4, dtype=torch.int32),
+                     feats=feats.new_zeros(0, feats.shape[1]) + feats.sum() * 0,
+                     counts=torch.zeros(0, dtype=torch.int32),
+                     mean_points=points.new_zeros(0, 3),
+                     point_to_voxel=torch.zeros(0, dtype=torch.int64),
+                     voxel_size=voxel_size, batch_size=0)
+
+
+# --------------------------------------------------------------------------------------------
+# torch reference
+
+
+def voxel_scatter_mean_reference(points: torch.Tensor, feats: torch.Tensor, voxel_size: float,
+                                 batch_index: Optional[torch.Tensor] = None) -> VoxelGrid:
+    """The same function in plain torch ops (differentiable through index_add)."""
+    voxel_size = _check_inputs(points, feats, voxel_size, batch_index, check_finite=True)
+    if points.shape[0] == 0:
+        return _empty_grid(points, feats, voxel_size)
+    scaled = points.detach() / voxel_size
+    if not bool((scaled.abs() < INDEX_LIMIT).all()):
+        raise ValueError(f"points / voxel_size must lie within +-2^30 voxels, got max "
+                         f"{float(scaled.abs().max()):.3g}")
+    ijk = torch.round(scaled).to(torch.int64)
+    b = (torch.zeros(points.shape[0], dtype=torch.int64) if batch_index is None
+         else batch_index.to(torch.int64))
+    full = torch.cat([b[:, None], ijk], 1)
+    lo, hi = full.min(0).values, full.max(0).values
+    lo[0] = 0
+    spans, _ = _key_layout(lo[1:].numpy(), hi[1:].numpy(), int(hi[0]) + 1)
+    rel = full - lo
+    s = torch.from_numpy(spans)
+    keys = ((rel[:, 0] * s[0] + rel[:, 1]) * s[1] + rel[:, 2]) * s[2] + rel[:, 3]
+    uniq, inverse, counts = torch.unique(keys, sorted=True, return_inverse=True,
+                                         return_counts=True)
+    m = uniq.shape[0]
+    sums = torch.zeros(m, feats.shape[1], dtype=feats.dtype).index_add(0, inverse, feats)
+    mean_feats = sums / counts[:, None].to(feats.dtype)
+    point_sums = torch.zeros(m, 3, dtype=points.dtype).index_add(0, inverse, points.detach())
+    mean_points = point_sums / counts[:, None].to(points.dtype)
+    k = uniq % s[2]
+    rest = uniq // s[2]
+    j = rest % s[1]
+    rest = rest // s[1]
+    i = rest % s[0]
+    bb = rest // s[0]
+    coords = torch.stack([bb, i + lo[1], j + lo[2], k + lo[3]], 1).to(torch.int32)
+    return VoxelGrid(coords=coords, feats=mean_feats, counts=counts.to(torch.int32),
+                     mean_points=mean_points, point_to_voxel=inverse, voxel_size=voxel_size,
+                     batch_size=int(hi[0]) + 1)
+
+
+# --------------------------------------------------------------------------------------------
+# OpenCL
+
+
+def _channel_vec(rt) -> int:
+    """Channels per work-item: whole row segments on CPU drivers, one channel on GPUs."""
+    return 16 if rt.limits.is_cpu else 1
+
+
+def _row_launch(rt, kernel, channels: int, rows: int):
+    """Global and local shape of a (channel block, row) kernel: a few hundred work-items per
+    group, channel blocks along dim 0."""
+    blocks = -(-channels // _channel_vec(rt))
+    cap = rt.work_group_size(kernel, 256)
+    l0 = 1
+    while l0 * 2 <= min(blocks, cap):
+        l0 *= 2
+    return (blocks, rows), (l0, max(1, cap // l0))
+
+
+def _raise_errors(err: int, where: str) -> None:
+    if err & _ERR_POINT_NONFINITE:
+        raise ValueError("points must be finite, got NaN/inf value(s)")
+    if err & _ERR_POINT_RANGE:
+        raise ValueError("points / voxel_size must lie within +-2^30 voxels")
+    if err & _ERR_BATCH_RANGE:
+        raise ValueError("batch_index must be >= 0")
+    if err & _ERR_FEAT_NONFINITE:
+        raise ValueError("feats must be finite, got NaN/inf value(s)")
+
+
+def _voxelize_opencl(points: torch.Tensor, feats: torch.Tensor, voxel_size: float,
+                     batch_index: Optional[torch.Tensor]):
+    rt = get_runtime()
+    u = np.uint32
+    n, c = points.shape[0], feats.shape[1]
+    point_real = torch.float64 if points.dtype == torch.float64 else torch.float32
+    defines = dict(rt.real_defines(feats.dtype), CHANNEL_VEC=_channel_vec(rt))
+    if point_real == torch.float64:
+        rt.check_dtype(torch.float64)
+        defines["POINT_IS_DOUBLE"] = "1"
+    point_np = np.float64 if point_real == torch.float64 else np.float32
+    kern = lambda name: rt.kernel(_PROGRAM, name, defines)  # noqa: E731
+
+    has_batch = np.int32(batch_index is not None)
+    pts = rt.upload(points)
+    batch = rt.upload(batch_index.to(torch.int32)) if batch_index is not None else pts
+    items, chunk, local = _chunking(rt, n)
+    ijk = rt.scratch((n, 3), torch.int32)
+    minmax = rt.empty((items, 8), torch.int32)
+    err = rt.zeros((1,), torch.int32)
+    rt.launch(kern("voxel_quantize"), (items,), (local,), pts.buf, batch.buf, has_batch, u(n),
+              u(chunk), u(items), point_np(voxel_size), ijk.buf, minmax.buf, err.buf)
+    code = int(err.torch()[0])
+    if code:
+        _raise_errors(code, "quantize")
+    mm = minmax.torch()
+    lo = mm[:, :4].min(0).values.numpy().astype(np.int64)
+    hi = mm[:, 4:].max(0).values.numpy().astype(np.int64)
+    batch_size = int(hi[0]) + 1
+    spans, key_bits = _key_layout(lo[1:], hi[1:], batch_size)
+
+    keys = rt.scratch((n,), torch.int64)
+    rt.launch(kern("voxel_pack_keys"), (n,), None, ijk.buf, batch.buf, has_batch, u(n),
+              np.int32(lo[1]), np.int32(lo[2]), np.int32(lo[3]), np.uint64(spans[0]),
+              np.uint64(spans[1]), np.uint64(spans[2]), keys.buf)
+    sorted_keys, perm = radix_sort_pairs(rt, keys, n, key_bits)
+
+    heads = rt.scratch((n,), torch.int32)
+    rt.launch(kern("voxel_segment_heads"), (n,), None, sorted_keys.buf, u(n), heads.buf)
+    head_scan = rt.scratch((n,), torch.int32)
+    m = exclusive_scan(rt, heads, n, out=head_scan)
+    starts = rt.scratch((m + 1,), torch.int32)
+    rt.launch(kern("voxel_segment_starts"), (n,), None, heads.buf, head_scan.buf, u(n), u(m),
+              starts.buf)
+
+    out = rt.empty((m, c), feats.dtype)
+    if c:
+        fts = rt.upload(feats)
+        reduce_k = kern("voxel_reduce_feats")
+        rt.launch(reduce_k, *_row_launch(rt, reduce_k, c, m), fts.buf, perm.buf, starts.buf, u(m), u(c),
+                  out.buf, err.buf)
+    coords = rt.empty((m, 4), torch.int32)
+    counts = rt.empty((m,), torch.int32)
+    mean_points = rt.empty((m, 3), point_real)
+    p2v = rt.empty((n,), torch.int32)
+    rt.launch(kern("voxel_finalize"), (m,), None, pts.buf, batch.buf, has_batch, ijk.buf,
+              perm.buf, starts.buf, u(m), coords.buf, counts.buf, mean_points.buf, p2v.buf)
+    code = int(err.torch()[0])
+    if code:
+        _raise_errors(code, "reduce")
+    return (out.torch(), coords.torch(), counts.torch(), mean_points.torch().to(points.dtype),
+            p2v.torch(), batch_size)
+
+
+def _voxel_backward_opencl(grad_out: torch.Tensor, point_to_voxel32: torch.Tensor,
+                           counts: torch.Tensor) -> torch.Tensor:
+    rt = get_runtime()
+    n, c = point_to_voxel32.shape[0], grad_out.shape[1]
+    grad = rt.empty((n, c), grad_out.dtype)
+    if n and c:
+        k = rt.kernel(_PROGRAM, "voxel_scatter_mean_backward",
+                      dict(rt.real_defines(grad_out.dtype), CHANNEL_VEC=_channel_vec(rt)))
+        rt.launch(k, *_row_launch(rt, k, c, n), rt.upload(grad_out.contiguous()).buf,
+                  rt.upload(point_to_voxel32).buf, rt.upload(counts).buf, np.uint32(n),
+                  np.uint32(c), grad.buf)
+    return grad.torch()
+
+
+class _VoxelScatterMeanOpenCL(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, feats, points, voxel_size, batch_index):
+        out, coords, counts, mean_points, p2v, batch_size = _voxelize_opencl(
+            points, feats, voxel_size, batch_index)
+        ctx.save_for_backward(p2v, counts)
+        ctx.batch_size = batch_size
+        ctx.mark_non_differentiable(coords, counts, mean_points, p2v)
+        return out, coords, counts, mean_points, p2v
+
+    @staticmethod
+    def backward(ctx, grad_out, *_):
+        p2v, counts = ctx.saved_tensors
+        grad = None
+        if ctx.needs_input_grad[0]:
+            grad = _voxel_backward_opencl(grad_out, p2v, counts)
+        return grad, None, None, None
+
+
+def voxel_scatter_mean(points: torch.Tensor, feats: torch.Tensor, voxel_size: float,
+                       batch_index: Optional[torch.Tensor] = None,
+                       backend: Optional[str] = None) -> VoxelGrid:
+    """Average ``feats`` of the points falling in each voxel (i, j, k) = round(points / voxel_size).
+
+    points [P,3] and feats [P,C] float32/float64 (feats carries the gradient); batch_index [P]
+    int (>= 0) keeps scenes of a batch apart. Returns a :class:`VoxelGrid` sorted by (b, i, j, k).
+    """
+    tensors = [t for t in (points, feats, batch_index) if isinstance(t, torch.Tensor)]
+    dtype = feats.dtype if isinstance(feats, torch.Tensor) else None
+    if isinstance(points, torch.Tensor) and points.dtype == torch.float64:
+        dtype = torch.float64
+    which = resolve_backend(backend, dtype=dtype, tensors=tensors)
+    if which == "torch":
+        return voxel_scatter_mean_reference(points, feats, voxel_size, batch_index)
+    voxel_size = _check_inputs(points, feats, voxel_size, batch_index, check_finite=False)
+    if points.shape[0] == 0:
+        return _empty_grid(points, feats, voxel_size)
+    if points.shape[0] >= 2 ** 31:
+        raise ValueError(f"points must have fewer than 2^31 rows, got {points.shape[0]}")
+    out, coords, counts, mean_points, p2v = _VoxelScatterMeanOpenCL.apply(
+        feats, points, voxel_size, batch_index)
+    batch_size = int(coords[-1, 0]) + 1
+    return VoxelGrid(coords=coords, feats=out, counts=counts, mean_points=mean_points,
+                     point_to_voxel=p2v.to(torch.int64), voxel_size=voxel_size,
+                     batch_size=batch_size)

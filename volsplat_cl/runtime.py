@@ -1,0 +1,524 @@
+"""OpenCL runtime: device choice, context and queue, program build + cache, torch <-> buffer
+exchange, and the backend switch ("auto" | "opencl" | "torch").
+
+Every op calls :func:`resolve_backend` first. "auto" uses OpenCL when a device is found and
+falls back to the torch reference with one warning when none is; "opencl" raises
+:class:`OpenCLUnavailable` instead. Environment:
+
+* ``VOLSPLAT_BACKEND``   default backend for ops called with ``backend=None``.
+* ``VOLSPLAT_CL_DEVICE`` device index (as ``volsplat-cl devices`` numbers them) or a name substring.
+* ``VOLSPLAT_CL_LIMITS`` pretend the device is smaller than it is, e.g.
+  ``max_work_group_size=64,local_mem_size=16384,fp64=0,int64_atomics=0``; kernels choose launch
+  shapes from :attr:`Runtime.limits`, so this exercises the paths of small mobile GPUs.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import pathlib
+import threading
+import warnings
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+BACKENDS = ("auto", "opencl", "torch")
+
+_TORCH_TO_NUMPY = {
+    torch.float32: np.float32,
+    torch.float64: np.float64,
+    torch.int32: np.int32,
+    torch.int64: np.int64,
+    torch.uint8: np.uint8,
+    torch.int8: np.int8,
+    torch.int16: np.int16,
+}
+
+
+class OpenCLUnavailable(RuntimeError):
+    """No usable OpenCL platform/device (or pyopencl is not installed)."""
+
+
+class DeviceFeatureError(RuntimeError):
+    """The chosen OpenCL device lacks a feature the call needs (for example fp64)."""
+
+
+class KernelBuildError(RuntimeError):
+    """An OpenCL program failed to build; the message carries the build log."""
+
+
+# --------------------------------------------------------------------------------------------
+# Backend switch
+
+
+_backend_override = threading.local()
+_warned: set = set()
+
+
+def _warn_once(key: str, message: str) -> None:
+    if key not in _warned:
+        _warned.add(key)
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+
+def default_backend() -> str:
+    override = getattr(_backend_override, "value", None)
+    if override is not None:
+        return override
+    value = os.environ.get("VOLSPLAT_BACKEND", "auto").strip().lower() or "auto"
+    if value not in BACKENDS:
+        raise ValueError(f"VOLSPLAT_BACKEND must be one of {BACKENDS}, got {value!r}")
+    return value
+
+
+@contextlib.contextmanager
+def use_backend(backend: str) -> Iterator[None]:
+    """Make ``backend`` the default of every op called with ``backend=None`` in this thread."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    previous = getattr(_backend_override, "value", None)
+    _backend_override.value = backend
+    try:
+        yield
+    finally:
+        _backend_override.value = previous
+
+
+def resolve_backend(backend: Optional[str] = None, dtype: Optional[torch.dtype] = None,
+                    tensors: Sequence[torch.Tensor] = ()) -> str:
+    """Return "opencl" or "torch" for an op call.
+
+    ``dtype`` is the floating type the kernels would run in; ``tensors`` are the op's inputs
+    (OpenCL kernels read host tensors, so tensors on an accelerator go to the torch path).
+    """
+    requested = default_backend() if backend is None else backend
+    if requested not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {requested!r}")
+    if requested == "torch":
+        return "torch"
+    on_host = all(t.device.type == "cpu" for t in tensors)
+    if requested == "opencl":
+        if not on_host:
+            raise ValueError("backend='opencl' takes CPU tensors; got tensors on "
+                             f"{sorted({str(t.device) for t in tensors})}")
+        rt = get_runtime()  # raises OpenCLUnavailable with the reason
+        if dtype is not None:
+            rt.check_dtype(dtype)
+        return "opencl"
+    # auto
+    if not on_host:
+        return "torch"
+    try:
+        rt = get_runtime()
+    except OpenCLUnavailable as exc:
+        _warn_once("no-opencl", f"volsplat-cl: no OpenCL device ({exc}); using the torch backend")
+        return "torch"
+    if dtype is not None and not rt.supports_dtype(dtype):
+        _warn_once(f"dtype-{dtype}", f"volsplat-cl: OpenCL device {rt.device_name!r} has no "
+                                     f"{dtype} support; using the torch backend for it")
+        return "torch"
+    return "opencl"
+
+
+# --------------------------------------------------------------------------------------------
+# Devices
+
+
+@dataclasses.dataclass(frozen=True)
+class DeviceLimits:
+    """What kernels may rely on; possibly narrowed by VOLSPLAT_CL_LIMITS."""
+
+    max_work_group_size: int
+    local_mem_size: int
+    compute_units: int
+    fp64: bool
+    fp16: bool
+    int64_atomics: bool
+    host_unified_memory: bool
+    is_cpu: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class DeviceInfo:
+    index: int
+    platform: str
+    name: str
+    version: str
+    type: str
+    limits: DeviceLimits
+
+    @property
+    def label(self) -> str:
+        return f"{self.platform}: {self.name}"
+
+
+def _import_cl():
+    try:
+        import pyopencl as cl  # noqa: WPS433 (import on demand: torch-only installs work)
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise OpenCLUnavailable(f"pyopencl is not importable: {exc}") from exc
+    return cl
+
+
+def _device_limits(dev) -> DeviceLimits:
+    cl = _import_cl()
+    ext = dev.extensions.split()
+    fp64 = "cl_khr_fp64" in ext or getattr(dev, "double_fp_config", 0) != 0
+    return DeviceLimits(
+        max_work_group_size=int(dev.max_work_group_size),
+        local_mem_size=int(dev.local_mem_size),
+        compute_units=int(dev.max_compute_units),
+        fp64=bool(fp64),
+        fp16="cl_khr_fp16" in ext,
+        int64_atomics="cl_khr_int64_base_atomics" in ext,
+        host_unified_memory=bool(dev.host_unified_memory),
+        is_cpu=bool(dev.type & cl.device_type.CPU),
+    )
+
+
+_LIMIT_FIELDS = {"max_work_group_size": int, "local_mem_size": int, "compute_units": int,
+                 "fp64": bool, "fp16": bool, "int64_atomics": bool}
+
+
+def _apply_limit_overrides(limits: DeviceLimits, spec: str) -> DeviceLimits:
+    """Narrow ``limits`` by a ``key=value,...`` spec; a spec may only make the device smaller."""
+    changes = {}
+    for item in filter(None, (s.strip() for s in spec.split(","))):
+        key, _, value = item.partition("=")
+        key = key.strip()
+        if key not in _LIMIT_FIELDS or not value:
+            raise ValueError(f"VOLSPLAT_CL_LIMITS: expected key=value with key in "
+                             f"{sorted(_LIMIT_FIELDS)}, got {item!r}")
+        if _LIMIT_FIELDS[key] is bool:
+            flag = value.strip().lower() in ("1", "true", "yes", "on")
+            changes[key] = flag and getattr(limits, key)
+        else:
+            changes[key] = min(int(value), getattr(limits, key))
+    return dataclasses.replace(limits, **changes)
+
+
+def _type_name(cl, t: int) -> str:
+    names = [n for n, v in (("GPU", cl.device_type.GPU), ("CPU", cl.device_type.CPU),
+                            ("ACCELERATOR", cl.device_type.ACCELERATOR)) if t & v]
+    return "|".join(names) or "OTHER"
+
+
+def _enumerate() -> List[Tuple[DeviceInfo, object]]:
+    cl = _import_cl()
+    try:
+        platforms = cl.get_platforms()
+    except Exception as exc:  # pyopencl raises LogicError/RuntimeError when no ICD is found
+        raise OpenCLUnavailable(f"no OpenCL platform found ({exc})") from exc
+    found = []
+    for plat in platforms:
+        try:
+            devices = plat.get_devices()
+        except Exception:  # a platform with no devices of any type
+            continue
+        for dev in devices:
+            info = DeviceInfo(index=len(found), platform=plat.name.strip(), name=dev.name.strip(),
+                              version=dev.version.strip(), type=_type_name(cl, dev.type),
+                              limits=_device_limits(dev))
+            found.append((info, dev))
+    return found
+
+
+def list_devices() -> List[DeviceInfo]:
+    """Every OpenCL device found, numbered as VOLSPLAT_CL_DEVICE takes them ([] when none)."""
+    try:
+        return [info for info, _ in _enumerate()]
+    except OpenCLUnavailable:
+        return []
+
+
+def _is_simulator(info: DeviceInfo) -> bool:
+    return "oclgrind" in info.platform.lower() or "oclgrind" in info.name.lower()
+
+
+def _choose(found, spec: Optional[str]):
+    if not found:
+        raise OpenCLUnavailable("no OpenCL device found")
+    if spec:
+        spec = spec.strip()
+        if spec.isdigit():
+            idx = int(spec)
+            if idx >= len(found):
+                raise OpenCLUnavailable(f"VOLSPLAT_CL_DEVICE={spec}: only {len(found)} device(s)")
+            return found[idx]
+        matches = [f for f in found if spec.lower() in f[0].label.lower()]
+        if not matches:
+            raise OpenCLUnavailable(f"VOLSPLAT_CL_DEVICE={spec!r} matches none of "
+                                    f"{[f[0].label for f in found]}")
+        return matches[0]
+    # A simulator (Oclgrind) is only chosen by name: it is orders of magnitude slower.
+    real = [f for f in found if not _is_simulator(f[0])] or found
+    gpus = [f for f in real if "GPU" in f[0].type]
+    cpus = [f for f in real if "CPU" in f[0].type]
+    return (gpus or cpus or real)[0]
+
+
+# --------------------------------------------------------------------------------------------
+# Buffers
+
+
+class DeviceArray:
+    """A device buffer holding a tensor's worth of data.
+
+    On host-unified devices (CPU OpenCL drivers) the buffer is the torch tensor's own memory
+    (CL_MEM_USE_HOST_PTR): no copy in either direction; :meth:`torch` maps the buffer so the
+    host view is coherent once the queued kernels finish. On discrete devices the buffer comes
+    from the runtime's memory pool and :meth:`torch` copies back.
+    """
+
+    def __init__(self, runtime: "Runtime", buf, shape: Tuple[int, ...], dtype: torch.dtype,
+                 host: Optional[torch.Tensor]):
+        self.runtime = runtime
+        self.buf = buf
+        self.shape = tuple(int(s) for s in shape)
+        self.dtype = dtype
+        self.host = host
+
+    @property
+    def numel(self) -> int:
+        return int(np.prod(self.shape, dtype=np.int64)) if self.shape else 1
+
+    @property
+    def nbytes(self) -> int:
+        return self.numel * torch.empty((), dtype=self.dtype).element_size()
+
+    def torch(self) -> torch.Tensor:
+        """The contents as a torch tensor (waits for the queue)."""
+        cl = self.runtime.cl
+        if self.numel == 0:
+            return torch.empty(self.shape, dtype=self.dtype)
+        if self.host is not None:
+            mapped, _ = cl.enqueue_map_buffer(self.runtime.queue, self.buf, cl.map_flags.READ, 0,
+                                              (self.nbytes,), np.uint8, is_blocking=True)
+            mapped.base.release(self.runtime.queue)
+            return self.host
+        out = torch.empty(self.shape, dtype=self.dtype)
+        cl.enqueue_copy(self.runtime.queue, _np_view(out), self.buf, is_blocking=True)
+        return out
+
+
+def _np_view(t: torch.Tensor) -> np.ndarray:
+    if t.dtype not in _TORCH_TO_NUMPY:
+        raise TypeError(f"no OpenCL buffer mapping for dtype {t.dtype}")
+    return t.detach().numpy()
+
+
+# --------------------------------------------------------------------------------------------
+# The runtime
+
+
+def find_cl_dir() -> pathlib.Path:
+    """Where the .cl sources are: the package copy (wheel) or the checkout's top-level cl/."""
+    here = pathlib.Path(__file__).resolve().parent
+    for cand in (here / "cl", here.parent / "cl"):
+        if (cand / "common.h").is_file():
+            return cand
+    raise FileNotFoundError(f"OpenCL sources not found next to {here} (looked in cl/ and ../cl/)")
+
+
+class Runtime:
+    """One OpenCL context + in-order queue on the chosen device, and its program cache."""
+
+    def __init__(self, info: DeviceInfo, device):
+        cl = _import_cl()
+        import pyopencl.tools as cl_tools
+
+        self.cl = cl
+        self.info = info
+        self.device = device
+        self.context = cl.Context([device])
+        self.queue = cl.CommandQueue(self.context)
+        self.limits = _apply_limit_overrides(info.limits, os.environ.get("VOLSPLAT_CL_LIMITS", ""))
+        self._pool = cl_tools.MemoryPool(cl_tools.ImmediateAllocator(self.queue))
+        self._programs: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], object] = {}
+        self._kernels: Dict[Tuple[int, str], object] = {}
+        self._lock = threading.Lock()
+        self.cl_dir = find_cl_dir()
+
+    @property
+    def device_name(self) -> str:
+        return self.info.label
+
+    # ---- dtypes ------------------------------------------------------------------------------
+    def supports_dtype(self, dtype: torch.dtype) -> bool:
+        return dtype != torch.float64 or self.limits.fp64
+
+    def check_dtype(self, dtype: torch.dtype) -> None:
+        if not self.supports_dtype(dtype):
+            raise DeviceFeatureError(f"OpenCL device {self.device_name!r} has no fp64 "
+                                     "(cl_khr_fp64); use float32 or backend='torch'")
+
+    def real_defines(self, dtype: torch.dtype) -> Dict[str, str]:
+        """-D flags selecting real_t for a floating dtype (see cl/common.h)."""
+        if dtype == torch.float64:
+            self.check_dtype(dtype)
+            return {"REAL_IS_DOUBLE": "1"}
+        if dtype == torch.float32:
+            return {}
+        raise TypeError(f"kernels run in float32 or float64, got {dtype}")
+
+    # ---- programs ----------------------------------------------------------------------------
+    def _source(self, name: str) -> str:
+        path = self.cl_dir / f"{name}.cl"
+        if not path.is_file():
+            raise FileNotFoundError(f"no OpenCL source {path}")
+        src = path.read_text()
+        # Inline the shared header so the binary cache key covers its text as well.
+        header = (self.cl_dir / "common.h").read_text()
+        return src.replace('#include "common.h"', header)
+
+    def program(self, name: str, defines: Optional[Dict[str, object]] = None):
+        """Build cl/<name>.cl once per (context, defines); pyopencl's binary cache stays on."""
+        key = (name, tuple(sorted((k, str(v)) for k, v in (defines or {}).items())))
+        with self._lock:
+            prog = self._programs.get(key)
+            if prog is not None:
+                return prog
+            options = ["-cl-fp32-correctly-rounded-divide-sqrt"]
+            options += [f"-D{k}={v}" for k, v in key[1]]
+            try:
+                prog = self.cl.Program(self.context, self._source(name)).build(options=options)
+            except self.cl.RuntimeError as exc:
+                raise KernelBuildError(f"building cl/{name}.cl with {options} failed on "
+                                       f"{self.device_name}:\n{exc}") from exc
+            self._programs[key] = prog
+            return prog
+
+    def kernel(self, name: str, kernel_name: str, defines: Optional[Dict[str, object]] = None):
+        prog = self.program(name, defines)
+        kkey = (id(prog), kernel_name)
+        k = self._kernels.get(kkey)
+        if k is None:
+            k = getattr(prog, kernel_name)
+            self._kernels[kkey] = k
+        return k
+
+    def work_group_size(self, kernel, preferred: int) -> int:
+        """Largest power of two ≤ preferred that the device, the limits and the kernel allow."""
+        cap = min(preferred, self.limits.max_work_group_size, kernel.get_work_group_info(
+            self.cl.kernel_work_group_info.WORK_GROUP_SIZE, self.device))
+        size = 1
+        while size * 2 <= cap:
+            size *= 2
+        return size
+
+    def launch(self, kernel, global_size: Sequence[int], local_size: Optional[Sequence[int]],
+               *args) -> None:
+        """Enqueue ``kernel``; global sizes are rounded up to the local size (kernels bound-check)."""
+        if any(g == 0 for g in global_size):
+            return
+        if local_size is not None:
+            global_size = [round_up(g, l) for g, l in zip(global_size, local_size)]
+        kernel(self.queue, tuple(int(g) for g in global_size),
+               None if local_size is None else tuple(int(l) for l in local_size), *args)
+
+    # ---- buffers -----------------------------------------------------------------------------
+    def upload(self, t: torch.Tensor, writable: bool = False) -> DeviceArray:
+        """A device view of a host tensor (zero-copy on host-unified devices)."""
+        t = t.detach()
+        if t.dtype == torch.bool:
+            t = t.to(torch.uint8)
+        t = t.contiguous()
+        cl = self.cl
+        if t.numel() == 0:
+            return DeviceArray(self, self._dummy(), t.shape, t.dtype, t)
+        if self.limits.host_unified_memory:
+            flags = (cl.mem_flags.READ_WRITE if writable else cl.mem_flags.READ_ONLY)
+            buf = cl.Buffer(self.context, flags | cl.mem_flags.USE_HOST_PTR, hostbuf=_np_view(t))
+            return DeviceArray(self, buf, t.shape, t.dtype, t)
+        buf = self._pool.allocate(t.numel() * t.element_size())
+        cl.enqueue_copy(self.queue, buf, _np_view(t), is_blocking=False)
+        # keep ``t`` alive until the non-blocking copy has been consumed
+        arr = DeviceArray(self, buf, t.shape, t.dtype, None)
+        arr._keepalive = t
+        return arr
+
+    def empty(self, shape: Sequence[int], dtype: torch.dtype) -> DeviceArray:
+        shape = tuple(int(s) for s in shape)
+        n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+        if n == 0:
+            return DeviceArray(self, self._dummy(), shape, dtype, torch.empty(shape, dtype=dtype))
+        if self.limits.host_unified_memory:
+            host = torch.empty(shape, dtype=dtype)
+            buf = self.cl.Buffer(self.context,
+                                 self.cl.mem_flags.READ_WRITE | self.cl.mem_flags.USE_HOST_PTR,
+                                 hostbuf=_np_view(host))
+            return DeviceArray(self, buf, shape, dtype, host)
+        elem = torch.empty((), dtype=dtype).element_size()
+        return DeviceArray(self, self._pool.allocate(n * elem), shape, dtype, None)
+
+    def scratch(self, shape: Sequence[int], dtype: torch.dtype) -> DeviceArray:
+        """A device-only temporary from the pool (never read back by the host)."""
+        shape = tuple(int(s) for s in shape)
+        n = max(1, int(np.prod(shape, dtype=np.int64)) if shape else 1)
+        elem = torch.empty((), dtype=dtype).element_size()
+        return DeviceArray(self, self._pool.allocate(n * elem), shape, dtype, None)
+
+    def zeros(self, shape: Sequence[int], dtype: torch.dtype) -> DeviceArray:
+        arr = self.empty(shape, dtype)
+        if arr.numel and arr.host is None:
+            self.cl.enqueue_fill_buffer(self.queue, arr.buf, np.zeros(1, np.uint8), 0, arr.nbytes)
+        elif arr.host is not None:
+            arr.host.zero_()
+        return arr
+
+    def _dummy(self):
+        # Kernels never touch a buffer of zero elements, but OpenCL needs a valid object.
+        if not hasattr(self, "_dummy_buf"):
+            self._dummy_buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_WRITE, 64)
+        return self._dummy_buf
+
+    def finish(self) -> None:
+        self.queue.finish()
+
+
+def round_up(n: int, m: int) -> int:
+    return ((int(n) + m - 1) // m) * m
+
+
+_runtime: Optional[Runtime] = None
+_runtime_error: Optional[OpenCLUnavailable] = None
+_runtime_lock = threading.Lock()
+
+
+def get_runtime() -> Runtime:
+    """The process-wide runtime on the chosen device; raises OpenCLUnavailable if there is none."""
+    global _runtime, _runtime_error
+    with _runtime_lock:
+        if _runtime is not None:
+            return _runtime
+        if _runtime_error is not None:
+            raise _runtime_error
+        try:
+            info, dev = _choose(_enumerate(), os.environ.get("VOLSPLAT_CL_DEVICE"))
+            _runtime = Runtime(info, dev)
+        except OpenCLUnavailable as exc:
+            _runtime_error = exc
+            raise
+        except Exception as exc:  # a broken driver must not crash "auto" callers
+            _runtime_error = OpenCLUnavailable(f"OpenCL initialisation failed: {exc}")
+            raise _runtime_error from exc
+        return _runtime
+
+
+def opencl_available() -> bool:
+    try:
+        get_runtime()
+        return True
+    except OpenCLUnavailable:
+        return False
+
+
+def reset_runtime() -> None:
+    """Forget the runtime (and the fallback warnings) so the environment is read again."""
+    global _runtime, _runtime_error
+    with _runtime_lock:
+        _runtime = None
+        _runtime_error = None
+    _warned.clear()
