@@ -1,0 +1,168 @@
+"""The runtime: device listing, backend switch and fallback, program cache, primitives."""
+import os
+import subprocess
+import sys
+import warnings
+
+import pytest
+import torch
+
+from conftest import requires_opencl
+from volsplat_cl import runtime
+from volsplat_cl.ops import primitives, voxel_scatter_mean
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _run_python(code, env_extra, cwd=REPO):
+    env = dict(os.environ, **env_extra)
+    return subprocess.run([sys.executable, "-c", code], env=env, cwd=cwd, capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_backend_validation():
+    with pytest.raises(ValueError, match="backend"):
+        runtime.resolve_backend("cuda")
+    with pytest.raises(ValueError, match="backend"):
+        with runtime.use_backend("gpu"):
+            pass
+    assert runtime.resolve_backend("torch") == "torch"
+    with runtime.use_backend("torch"):
+        assert runtime.resolve_backend(None) == "torch"
+
+
+def test_no_platform_falls_back_with_one_warning():
+    # An ICD list naming a library that does not exist: pyopencl finds no platform.
+    code = (
+        "import warnings, torch\n"
+        "from volsplat_cl import voxel_scatter_mean, runtime\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    for _ in range(3):\n"
+        "        g = voxel_scatter_mean(torch.rand(50, 3), torch.rand(50, 2), 0.3)\n"
+        "msgs = [str(x.message) for x in w if 'OpenCL' in str(x.message)]\n"
+        "assert len(msgs) == 1, msgs\n"
+        "print('fallback-ok', g.num_voxels > 0)\n"
+        "try:\n"
+        "    voxel_scatter_mean(torch.rand(5, 3), torch.rand(5, 2), 0.3, backend='opencl')\n"
+        "except runtime.OpenCLUnavailable as e:\n"
+        "    print('opencl-error', e)\n")
+    out = _run_python(code, {"OCL_ICD_FILENAMES": "/nonexistent/libnothing.so",
+                             "OCL_ICD_VENDORS": "/nonexistent", "VOLSPLAT_BACKEND": "auto"})
+    assert out.returncode == 0, out.stderr
+    assert "fallback-ok True" in out.stdout
+    assert "opencl-error" in out.stdout
+
+
+def test_bad_env_backend():
+    out = _run_python("import torch, volsplat_cl as v; v.voxel_scatter_mean(torch.rand(3,3),"
+                      " torch.rand(3,1), 0.1)", {"VOLSPLAT_BACKEND": "cuda"})
+    assert out.returncode != 0 and "VOLSPLAT_BACKEND" in out.stderr
+
+
+@requires_opencl
+def test_devices_listing_and_choice():
+    devs = runtime.list_devices()
+    assert devs, "opencl_available() but no device listed"
+    rt = runtime.get_runtime()
+    assert rt.info.label in [d.label for d in devs]
+    out = subprocess.run([sys.executable, "-m", "volsplat_cl.cli", "devices"], cwd=REPO,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "chosen" in out.stdout and devs[0].name in out.stdout
+    # choosing by a name substring and by an out-of-range index
+    ok = _run_python("from volsplat_cl import runtime; print(runtime.get_runtime().info.name)",
+                     {"VOLSPLAT_CL_DEVICE": devs[0].name[:6]})
+    assert ok.returncode == 0 and devs[0].name in ok.stdout
+    bad = _run_python("from volsplat_cl import runtime; runtime.get_runtime()",
+                      {"VOLSPLAT_CL_DEVICE": "99"})
+    assert bad.returncode != 0 and "VOLSPLAT_CL_DEVICE" in bad.stderr
+
+
+@requires_opencl
+def test_limit_overrides_only_narrow():
+    base = runtime.get_runtime().info.limits
+    narrowed = runtime._apply_limit_overrides(base, "max_work_group_size=64,local_mem_size=16384,"
+                                                    "fp64=0,int64_atomics=0")
+    assert narrowed.max_work_group_size == min(64, base.max_work_group_size)
+    assert narrowed.local_mem_size == min(16384, base.local_mem_size)
+    assert not narrowed.fp64 and not narrowed.int64_atomics
+    widened = runtime._apply_limit_overrides(base, "max_work_group_size=1000000,fp64=1")
+    assert widened.max_work_group_size == base.max_work_group_size
+    assert widened.fp64 == base.fp64
+    with pytest.raises(ValueError, match="VOLSPLAT_CL_LIMITS"):
+        runtime._apply_limit_overrides(base, "warp_size=32")
+
+
+@requires_opencl
+def test_no_fp64_device_is_refused_or_falls_back():
+    code = ("import torch, warnings\n"
+            "from volsplat_cl import voxel_scatter_mean, DeviceFeatureError\n"
+            "p = torch.rand(20, 3, dtype=torch.float64); f = torch.rand(20, 2, dtype=torch.float64)\n"
+            "try:\n"
+            "    voxel_scatter_mean(p, f, 0.2, backend='opencl')\n"
+            "except DeviceFeatureError as e:\n"
+            "    print('refused', 'fp64' in str(e))\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    g = voxel_scatter_mean(p, f, 0.2, backend='auto')\n"
+            "print('auto', g.feats.dtype, len(w))\n"
+            "g = voxel_scatter_mean(p.float(), f.float(), 0.2, backend='opencl')\n"
+            "print('fp32', g.num_voxels > 0)\n")
+    out = _run_python(code, {"VOLSPLAT_CL_LIMITS": "fp64=0,max_work_group_size=64"})
+    assert out.returncode == 0, out.stderr
+    assert "refused True" in out.stdout
+    assert "auto torch.float64 1" in out.stdout
+    assert "fp32 True" in out.stdout
+
+
+@requires_opencl
+def test_program_cache_and_build_error():
+    rt = runtime.get_runtime()
+    a = rt.program("scan_sort")
+    assert rt.program("scan_sort") is a
+    assert rt.program("scan_sort", {"REAL_IS_DOUBLE": 1}) is not a or not rt.limits.fp64
+    with pytest.raises(FileNotFoundError):
+        rt.program("no_such_family")
+    # a specialisation that does not compile: the error carries the compiler's log
+    with pytest.raises(runtime.KernelBuildError, match="voxel.cl"):
+        rt.program("voxel", {"CHANNEL_VEC": "oops("})
+
+
+@requires_opencl
+@pytest.mark.parametrize("n", [1, 7, 4096, 100_003])
+def test_exclusive_scan(n):
+    rt = runtime.get_runtime()
+    vals = torch.randint(0, 5, (n,), dtype=torch.int32)
+    buf = rt.upload(vals.clone(), writable=True)
+    out = rt.empty((n,), torch.int32)
+    total = primitives.exclusive_scan(rt, buf, n, out=out)
+    ref = primitives.exclusive_scan_reference(vals)
+    assert total == int(vals.sum())
+    assert torch.equal(out.torch().long(), ref)
+
+
+@requires_opencl
+@pytest.mark.parametrize("n,bits", [(1, 1), (1000, 3), (70_000, 17), (50_000, 64)])
+def test_radix_sort_pairs_stable(n, bits):
+    rt = runtime.get_runtime()
+    if bits == 64:
+        keys = torch.randint(-2 ** 62, 2 ** 62, (n,), dtype=torch.int64).abs()
+        keys[::7] = keys[0]  # many duplicates: stability decides their order
+    else:
+        keys = torch.randint(0, 2 ** bits, (n,), dtype=torch.int64)
+    sk, perm = primitives.radix_sort_pairs(rt, rt.upload(keys), n, 63 if bits == 64 else bits)
+    ref_keys, ref_perm = primitives.radix_sort_pairs_reference(keys)
+    host_keys = torch.empty(n, dtype=torch.int64)
+    host_perm = torch.empty(n, dtype=torch.int32)
+    rt.cl.enqueue_copy(rt.queue, host_keys.numpy(), sk.buf)
+    rt.cl.enqueue_copy(rt.queue, host_perm.numpy(), perm.buf, is_blocking=True)
+    assert torch.equal(host_keys, ref_keys)
+    assert torch.equal(host_perm.long(), ref_perm)
+
+
+@requires_opencl
+def test_fallback_warning_is_not_raised_when_device_exists():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        voxel_scatter_mean(torch.rand(20, 3), torch.rand(20, 2), 0.2, backend="auto")

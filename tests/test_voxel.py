@@ -1,0 +1,202 @@
+"""voxel_scatter_mean: OpenCL against the torch reference and against an fp64 oracle."""
+import pytest
+import torch
+
+from conftest import requires_fp64, requires_opencl
+from volsplat_cl.ops import voxel_scatter_mean, voxel_scatter_mean_reference
+
+
+def _oracle_means(points, feats, voxel_size, batch_index=None):
+    """Per-voxel fp64 means by a dictionary, independent of both implementations."""
+    ijk = torch.round(points / voxel_size).to(torch.int64)
+    b = torch.zeros(len(points), dtype=torch.int64) if batch_index is None else batch_index.long()
+    groups = {}
+    for p, key in enumerate(zip(b.tolist(), *ijk.T.tolist())):
+        groups.setdefault(key, []).append(p)
+    keys = sorted(groups)
+    means = torch.stack([feats[groups[k]].double().mean(0) for k in keys])
+    return torch.tensor(keys, dtype=torch.int32), means
+
+
+def _assert_same_grid(a, b, feat_tol, point_tol):
+    assert torch.equal(a.coords, b.coords)
+    assert torch.equal(a.counts, b.counts)
+    assert torch.equal(a.point_to_voxel, b.point_to_voxel)
+    assert a.batch_size == b.batch_size
+    torch.testing.assert_close(a.feats, b.feats, rtol=feat_tol, atol=feat_tol)
+    torch.testing.assert_close(a.mean_points, b.mean_points, rtol=point_tol, atol=point_tol)
+
+
+def _clustered(n, centres=20, spread=0.05):
+    c = torch.randn(centres, 3) * 3
+    return c[torch.randint(0, centres, (n,))] + spread * torch.randn(n, 3)
+
+
+# fp32 tolerance: both sides sum in float32, the kernel with Kahan compensation, torch's
+# index_add_ plainly, over at most a few hundred points per voxel here: |error| stays within a
+# few hundred ulps of values of size ~1, far under 1e-5.
+FP32_TOL = 1e-5
+
+
+@requires_opencl
+@pytest.mark.parametrize("case", ["random", "clustered", "one_voxel", "one_point", "negative",
+                                  "huge", "half_boundaries"])
+def test_matches_reference(case):
+    n, vs = 5000, 0.25
+    if case == "random":
+        pts = torch.rand(n, 3) * 10 - 5
+    elif case == "clustered":
+        pts = _clustered(n)
+    elif case == "one_voxel":
+        pts = 0.01 * torch.rand(n, 3)
+    elif case == "one_point":
+        pts = torch.randn(1, 3)
+    elif case == "negative":
+        pts = -torch.rand(n, 3) * 50 - 100
+    elif case == "huge":  # +-1e6 voxels along each axis
+        pts = (torch.rand(n, 3) * 2 - 1) * 1e6 * vs
+    else:  # points exactly on voxel boundaries: round-half-even must agree on both sides
+        pts = (torch.randint(-20, 20, (n, 3)).float() + 0.5) * vs
+    feats = torch.randn(len(pts), 7)
+    a = voxel_scatter_mean(pts, feats, vs, backend="opencl")
+    b = voxel_scatter_mean_reference(pts, feats, vs)
+    _assert_same_grid(a, b, FP32_TOL, 1e-5 * max(1.0, float(pts.abs().max())))
+    coords, means = _oracle_means(pts.double(), feats, vs)
+    assert torch.equal(a.coords, coords)
+    torch.testing.assert_close(a.feats.double(), means, rtol=FP32_TOL, atol=FP32_TOL)
+
+
+@requires_opencl
+@pytest.mark.parametrize("channels", [1, 3, 16, 17, 64, 164])
+def test_channel_counts_and_batches(channels):
+    pts = _clustered(3000, centres=50, spread=0.3)
+    feats = torch.randn(3000, channels)
+    batch = torch.randint(0, 4, (3000,))
+    a = voxel_scatter_mean(pts, feats, 0.1, batch_index=batch, backend="opencl")
+    b = voxel_scatter_mean_reference(pts, feats, 0.1, batch_index=batch)
+    _assert_same_grid(a, b, FP32_TOL, 1e-5)
+    assert a.batch_size == 4
+    # voxels are sorted by (b, i, j, k)
+    keys = a.coords.long()
+    lex = ((keys[:, 0] * 10_000 + keys[:, 1]) * 10_000 + keys[:, 2]) * 10_000 + keys[:, 3]
+    assert bool((lex[1:] > lex[:-1]).all())
+
+
+@requires_opencl
+def test_million_points_in_one_voxel():
+    # Kahan summation keeps the fp32 mean of 1e6 values within a few ulps of the fp64 mean,
+    # where plain sequential fp32 summation drifts by ~1e-4 relative.
+    n = 1_000_000
+    pts = torch.full((n, 3), 0.3) + 1e-3 * torch.rand(n, 3)
+    feats = torch.rand(n, 2) + 1.0
+    a = voxel_scatter_mean(pts, feats, 1.0, backend="opencl")
+    assert a.num_voxels == 1 and int(a.counts[0]) == n
+    exact = feats.double().mean(0)
+    torch.testing.assert_close(a.feats[0].double(), exact, rtol=1e-6, atol=0)
+
+
+@requires_opencl
+def test_million_random_points():
+    n = 1_000_000
+    pts = torch.rand(n, 3) * 20
+    feats = torch.randn(n, 4)
+    a = voxel_scatter_mean(pts, feats, 0.2, backend="opencl")
+    b = voxel_scatter_mean_reference(pts, feats, 0.2)
+    _assert_same_grid(a, b, FP32_TOL, 1e-5)
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("opencl", marks=requires_opencl)])
+def test_zero_points(backend):
+    g = voxel_scatter_mean(torch.zeros(0, 3), torch.zeros(0, 5), 0.1, backend=backend)
+    assert g.num_voxels == 0 and g.feats.shape == (0, 5) and g.coords.shape == (0, 4)
+    assert g.point_to_voxel.shape == (0,)
+
+
+@requires_opencl
+def test_deterministic_and_float64():
+    requires_fp64()
+    pts = _clustered(4000).double()
+    feats = torch.randn(4000, 9, dtype=torch.float64)
+    a = voxel_scatter_mean(pts, feats, 0.05, backend="opencl")
+    a2 = voxel_scatter_mean(pts, feats, 0.05, backend="opencl")
+    assert torch.equal(a.feats, a2.feats)  # bitwise: fixed summation order, no atomics
+    b = voxel_scatter_mean_reference(pts, feats, 0.05)
+    _assert_same_grid(a, b, 1e-12, 1e-12)
+    assert a.feats.dtype == torch.float64 and a.mean_points.dtype == torch.float64
+
+
+@requires_opencl
+def test_gradcheck_fp64():
+    requires_fp64()
+    pts = _clustered(60, centres=6, spread=0.02).double()
+    feats = torch.randn(60, 3, dtype=torch.float64, requires_grad=True)
+    batch = torch.randint(0, 2, (60,))
+    fn = lambda f: voxel_scatter_mean(pts, f, 0.1, batch_index=batch, backend="opencl").feats  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (feats,), eps=1e-6, atol=1e-8)
+
+
+@requires_opencl
+def test_gradient_matches_reference_fp32():
+    pts = _clustered(2000)
+    feats = torch.randn(2000, 33, requires_grad=True)
+    upstream = None
+    grads = []
+    for backend in ("opencl", "torch"):
+        g = voxel_scatter_mean(pts, feats, 0.1, backend=backend)
+        if upstream is None:
+            upstream = torch.randn_like(g.feats)
+        (gf,) = torch.autograd.grad((g.feats * upstream).sum(), feats)
+        grads.append(gf)
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("opencl", marks=requires_opencl)])
+def test_bad_inputs(backend):
+    pts, feats = torch.rand(10, 3), torch.rand(10, 4)
+    cases = [
+        (dict(points=torch.rand(10, 2)), "points"),
+        (dict(points=pts.to(torch.int32)), "points"),
+        (dict(feats=torch.rand(9, 4)), "feats"),
+        (dict(feats=torch.rand(10)), "feats"),
+        (dict(voxel_size=0.0), "voxel_size"),
+        (dict(voxel_size=-1.0), "voxel_size"),
+        (dict(voxel_size=float("nan")), "voxel_size"),
+        (dict(batch_index=torch.zeros(9, dtype=torch.int64)), "batch_index"),
+        (dict(batch_index=torch.zeros(10)), "batch_index"),
+        (dict(batch_index=-torch.ones(10, dtype=torch.int64)), "batch_index"),
+    ]
+    bad_pts = pts.clone()
+    bad_pts[3, 1] = float("nan")
+    cases.append((dict(points=bad_pts), "points"))
+    inf_pts = pts.clone()
+    inf_pts[0, 0] = float("inf")
+    cases.append((dict(points=inf_pts), "points"))
+    bad_feats = feats.clone()
+    bad_feats[2, 2] = float("inf")
+    cases.append((dict(feats=bad_feats), "feats"))
+    cases.append((dict(points=pts * 1e12, voxel_size=1e-3), "points"))
+    for override, name in cases:
+        kwargs = dict(points=pts, feats=feats, voxel_size=0.1, batch_index=None)
+        kwargs.update(override)
+        with pytest.raises(ValueError, match=name):
+            voxel_scatter_mean(backend=backend, **kwargs)
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("opencl", marks=requires_opencl)])
+def test_key_overflow_is_refused(backend):
+    # 2^31 voxels per axis in 3 axes need more than 63 bits: refused with an explicit error
+    # instead of wrapping around into wrong voxels.
+    pts = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], dtype=torch.float64) * 1.07e9
+    with pytest.raises(ValueError, match="63 bits"):
+        voxel_scatter_mean(pts, torch.ones(2, 1, dtype=torch.float64), 1.0, backend=backend)
+
+
+def test_torch_reference_against_oracle():
+    pts = _clustered(500)
+    feats = torch.randn(500, 3)
+    batch = torch.randint(0, 3, (500,))
+    g = voxel_scatter_mean_reference(pts, feats, 0.2, batch_index=batch)
+    coords, means = _oracle_means(pts, feats, 0.2, batch)
+    assert torch.equal(g.coords, coords)
+    torch.testing.assert_close(g.feats.double(), means, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(g.centers(), g.coords[:, 1:].float() * 0.2)
