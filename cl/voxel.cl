@@ -57,7 +57,7 @@ __kernel void voxel_quantize(__global const point_t *points, __global const int 
         chunk_minmax[8 * gid + a] = lo[a];
         chunk_minmax[8 * gid + 4 + a] = hi[a];
     }
-    if (flags) err[0] |= flags; /* benign race: the host only tests for non-zero bits */
+    if (flags) atomic_or(err, flags);
 }
 
 /* key = ((b * span_i + i - min_i) * span_j + j - min_j) * span_k + k - min_k; the host has
@@ -88,9 +88,9 @@ __kernel void voxel_segment_heads(__global const ulong *sorted_keys, const uint 
 __kernel void voxel_segment_starts(__global const uint *heads, __global const uint *head_scan,
                                    const uint n, const uint m, __global uint *starts) {
     const uint t = get_global_id(0);
-    if (t == 0) starts[m] = n;
     if (t >= n) return;
     if (heads[t]) starts[head_scan[t]] = t;
+    if (t == n - 1) starts[m] = n;
 }
 
 /* CHANNEL_VEC consecutive channels per work-item (16 on CPU drivers, which then stream whole
@@ -127,7 +127,7 @@ __kernel void voxel_reduce_feats(__global const real_t *feats, __global const ui
         }
     }
     /* The input check rides along the one read of every feature. */
-    if (!finite) err[0] |= ERR_FEAT_NONFINITE;
+    if (!finite) atomic_or(err, ERR_FEAT_NONFINITE);
     const real_t count = (real_t)(end - begin);
     __global real_t *dst = out + (size_t)v * c_total + c0;
     for (uint q = 0; q < nc; ++q) dst[q] = acc[q].sum / count;

@@ -28,7 +28,7 @@ def test_wheel_install_finds_kernels(tmp_path):
         "d = runtime.find_cl_dir()\n"
         f"assert str(d).startswith({str(target)!r}), d\n"
         "assert (d / 'voxel.cl').is_file() and (d / 'common.h').is_file()\n"
-        "backend = 'opencl' if runtime.opencl_available() else 'torch'\n"
+        "backend = runtime.resolve_backend(None)\n"
         "g = volsplat_cl.voxel_scatter_mean(torch.rand(100, 3), torch.rand(100, 4), 0.2,"
         " backend=backend)\n"
         "print('ok', backend, g.num_voxels)\n")

@@ -9,7 +9,12 @@ falls back to the torch reference with one warning when none is; "opencl" raises
 * ``VOLSPLAT_CL_DEVICE`` device index (as ``volsplat-cl devices`` numbers them) or a name substring.
 * ``VOLSPLAT_CL_LIMITS`` pretend the device is smaller than it is, e.g.
   ``max_work_group_size=64,local_mem_size=16384,fp64=0,int64_atomics=0``; kernels choose launch
-  shapes from :attr:`Runtime.limits`, so this exercises the paths of small mobile GPUs.
+  shapes from :attr:`Runtime.limits`, so this exercises the paths of small mobile GPUs
+  (``is_cpu=0`` selects the launch shapes meant for GPUs).
+* ``VOLSPLAT_CL_SYNC=1`` waits for every kernel launch to finish (like CUDA_LAUNCH_BLOCKING):
+  an error or an Oclgrind report then belongs to the launch that caused it. The Oclgrind target
+  sets it; Oclgrind's uninitialised-value tracking otherwise misreads pooled buffers that queued
+  commands hand on to each other.
 """
 from __future__ import annotations
 
@@ -178,8 +183,10 @@ def _device_limits(dev) -> DeviceLimits:
     )
 
 
+# is_cpu=0 makes kernels take the launch shapes they use on GPUs (a way to test those paths
+# on a CPU driver or under Oclgrind); every other key can only make the device smaller.
 _LIMIT_FIELDS = {"max_work_group_size": int, "local_mem_size": int, "compute_units": int,
-                 "fp64": bool, "fp16": bool, "int64_atomics": bool}
+                 "fp64": bool, "fp16": bool, "int64_atomics": bool, "is_cpu": bool}
 
 
 def _apply_limit_overrides(limits: DeviceLimits, spec: str) -> DeviceLimits:
@@ -340,6 +347,7 @@ class Runtime:
         self._kernels: Dict[Tuple[int, str], object] = {}
         self._lock = threading.Lock()
         self.cl_dir = find_cl_dir()
+        self.synchronous = os.environ.get("VOLSPLAT_CL_SYNC", "0").strip() not in ("", "0")
 
     @property
     def device_name(self) -> str:
@@ -417,6 +425,8 @@ class Runtime:
             global_size = [round_up(g, l) for g, l in zip(global_size, local_size)]
         kernel(self.queue, tuple(int(g) for g in global_size),
                None if local_size is None else tuple(int(l) for l in local_size), *args)
+        if self.synchronous:
+            self.queue.finish()
 
     # ---- buffers -----------------------------------------------------------------------------
     def upload(self, t: torch.Tensor, writable: bool = False) -> DeviceArray:
@@ -432,7 +442,7 @@ class Runtime:
             flags = (cl.mem_flags.READ_WRITE if writable else cl.mem_flags.READ_ONLY)
             buf = cl.Buffer(self.context, flags | cl.mem_flags.USE_HOST_PTR, hostbuf=_np_view(t))
             return DeviceArray(self, buf, t.shape, t.dtype, t)
-        buf = self._pool.allocate(t.numel() * t.element_size())
+        buf = self._allocate(t.numel() * t.element_size())
         cl.enqueue_copy(self.queue, buf, _np_view(t), is_blocking=False)
         # keep ``t`` alive until the non-blocking copy has been consumed
         arr = DeviceArray(self, buf, t.shape, t.dtype, None)
@@ -451,14 +461,14 @@ class Runtime:
                                  hostbuf=_np_view(host))
             return DeviceArray(self, buf, shape, dtype, host)
         elem = torch.empty((), dtype=dtype).element_size()
-        return DeviceArray(self, self._pool.allocate(n * elem), shape, dtype, None)
+        return DeviceArray(self, self._allocate(n * elem), shape, dtype, None)
 
     def scratch(self, shape: Sequence[int], dtype: torch.dtype) -> DeviceArray:
         """A device-only temporary from the pool (never read back by the host)."""
         shape = tuple(int(s) for s in shape)
         n = max(1, int(np.prod(shape, dtype=np.int64)) if shape else 1)
         elem = torch.empty((), dtype=dtype).element_size()
-        return DeviceArray(self, self._pool.allocate(n * elem), shape, dtype, None)
+        return DeviceArray(self, self._allocate(n * elem), shape, dtype, None)
 
     def zeros(self, shape: Sequence[int], dtype: torch.dtype) -> DeviceArray:
         arr = self.empty(shape, dtype)
@@ -467,6 +477,11 @@ class Runtime:
         elif arr.host is not None:
             arr.host.zero_()
         return arr
+
+    def _allocate(self, nbytes: int):
+        """A pooled device buffer of at least ``nbytes``, in whole 128-byte blocks (the widest
+        vector load a kernel may issue at the end of a buffer stays inside it)."""
+        return self._pool.allocate(round_up(max(1, nbytes), 128))
 
     def _dummy(self):
         # Kernels never touch a buffer of zero elements, but OpenCL needs a valid object.
