@@ -12,11 +12,11 @@ __all__ = ["ChunkError", "DatasetConfig", "EvaluationEntry", "NotEnoughFrames", 
            "Re10kEvalDataset", "Scene", "ViewSampler", "ViewSamplerConfig", "cameras_to_pixel",
            "decode_depth", "decode_image", "encode_depth", "encode_image", "list_chunks",
            "load_re10k_chunk", "load_scene_frames", "pixel_to_cameras", "read_evaluation_index",
-           "read_index", "read_raw_chunk", "resize_and_crop", "test_split_path", "write_evaluation_index",
+           "read_index", "read_raw_chunk", "resize_and_crop", "packaged_test_split", "write_evaluation_index",
            "write_index", "write_re10k_chunk", "make_data_main"]
 
 
-def test_split_path() -> pathlib.Path:
+def packaged_test_split() -> pathlib.Path:
     """The synthetic test split shipped inside the package (the embedded default dataset):
     chunks + index.json + evaluation_index_ctx2.json / evaluation_index_ctx6.json."""
     path = pathlib.Path(__file__).resolve().parent.parent / "assets" / "synthetic_test"

@@ -9,8 +9,9 @@ An example is ``{"scene": key, "context": views, "target": views, "skipped": n}`
 ``images[V,3,h,w]`` (float32 in [0,1]), ``Ks[V,3,3]`` (pixels), ``viewmats[V,4,4]`` (world-to-camera),
 ``near[V]``, ``far[V]``, ``index[V]`` and, when the chunks carry depth, ``depths[V,h,w]``.
 Nothing is skipped silently: scenes too short for the sampler (and, with ``on_error="skip"``, corrupt
-scenes) are logged and counted, in ``skipped`` of the next example from the same worker (so summing
-the batches' ``skipped`` counts them all, across workers) and in ``dataset.skip_log`` in-process.
+chunks and scenes) are logged and counted, in ``skipped`` of an example from the same worker (the
+next one, or the worker's last for skips at its end; summing the batches' ``skipped`` counts them all,
+across workers) and in ``dataset.skip_log`` in-process (num_workers=0).
 """
 from __future__ import annotations
 
@@ -124,7 +125,10 @@ class Re10kDataset(IterableDataset):
         # Every worker draws the same chunk order, then keeps its own share; views are then drawn
         # from a generator of its own so that workers do not repeat each other's choices.
         gen = torch.Generator().manual_seed(int(torch.randint(2 ** 62, (), generator=gen)) + worker)
+        # Each example carries the number of scenes skipped before it; the latest example is held
+        # back one step so that skips after it (the end of the share) ride on it too.
         pending = 0
+        held = None
         for path in chunks[worker::workers]:
             try:
                 raws = read_raw_chunk(path)
@@ -153,9 +157,14 @@ class Re10kDataset(IterableDataset):
                     pending += 1
                     continue
                 pending = 0
-                yield example
-        if pending:
-            log.warning("worker %d ended with %d skipped scene(s) not reported in any example",
+                if held is not None:
+                    yield held
+                held = example
+        if held is not None:
+            held["skipped"] += pending
+            yield held
+        elif pending:
+            log.warning("worker %d skipped all of its %d scene(s); no example carries the count",
                         worker, pending)
 
 

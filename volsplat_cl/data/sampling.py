@@ -89,8 +89,8 @@ class ViewSampler:
         c = self.config
         min_gap, max_gap = self.gap_range(num_views)
         if max_gap < min_gap:
-            raise NotEnoughFrames(f"scene {scene!r} has {num_views} frames; the context gap needs "
-                                  f"[{min_gap}, {max_gap}] (at least {min_gap + 1} frames)")
+            raise NotEnoughFrames(f"scene {scene!r} has {num_views} frames, too few for a context gap "
+                                  f"of at least {min_gap} (needs {min_gap + 1} frames)")
 
         def randint(lo: int, hi: int, n: Optional[int] = None):  # lo <= x < hi
             shape = () if n is None else (n,)

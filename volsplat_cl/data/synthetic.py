@@ -37,6 +37,7 @@ from .re10k import encode_depth, encode_image, pixel_to_cameras, write_index, wr
 from .sampling import EvaluationEntry, write_evaluation_index
 
 __all__ = ["SyntheticConfig", "Camera", "Material", "SyntheticScene", "build_scene", "render_view",
+           "render_points", "single_threaded",
            "render_scene", "scene_to_chunk_dict", "write_dataset", "make_evaluation_index",
            "make_data_main", "load_photo_textures"]
 
@@ -416,19 +417,33 @@ def cast_rays(scene: SyntheticScene, o: torch.Tensor, d: torch.Tensor):
     return t_hit, colour
 
 
-def _pixel_rays(cam: Camera, h: int, w: int, offsets: Sequence[float]):
+def _rays_through(cam: Camera, xy: torch.Tensor):
     """World-space ray origin and unnormalised directions (camera z = 1, so t is z-depth) through
-    the points (j + ox, i + oy) of every pixel, for each (ox, oy) offset pair: [S, H*W, 3]."""
+    continuous image points ``xy[N, 2]`` (pixel (i, j) has its centre at (j + 0.5, i + 0.5))."""
     c2w = torch.linalg.inv(cam.viewmat.double()).float()
     k_inv = torch.linalg.inv(cam.K.double()).float()
+    pix = torch.cat([xy.float(), torch.ones(xy.shape[0], 1)], 1)
+    return c2w[:3, 3], (pix @ k_inv.T) @ c2w[:3, :3].T
+
+
+def _pixel_rays(cam: Camera, h: int, w: int, offsets: Sequence[float]):
+    """Rays through the points (j + ox, i + oy) of every pixel, for each (ox, oy) offset pair:
+    origin [3] and directions [S, H*W, 3]."""
     i, j = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
                           indexing="ij")
     dirs = []
     for oy in offsets:
         for ox in offsets:
-            pix = torch.stack([j.reshape(-1) + ox, i.reshape(-1) + oy, torch.ones(h * w)], 1)
-            dirs.append((pix @ k_inv.T) @ c2w[:3, :3].T)
-    return c2w[:3, 3], torch.stack(dirs)
+            origin, d = _rays_through(cam, torch.stack([j.reshape(-1) + ox, i.reshape(-1) + oy], 1))
+            dirs.append(d)
+    return origin, torch.stack(dirs)
+
+
+def render_points(scene: SyntheticScene, cam: Camera, xy: torch.Tensor):
+    """(colour [N, 3], z-depth [N]) of the single rays through image points ``xy[N, 2]``."""
+    origin, d = _rays_through(cam, xy)
+    depth, colour = cast_rays(scene, origin, d)
+    return colour, depth
 
 
 def render_view(scene: SyntheticScene, cam: Camera, supersample: int = 2):
@@ -660,6 +675,8 @@ def write_dataset(out: pathlib.Path, num_scenes: int, seed: int, config: Synthet
     """Render ``num_scenes`` scenes into chunks under ``out`` (+ index.json, evaluation indices and a
     manifest of the parameters)."""
     from tqdm import tqdm
+    for n in evaluation_contexts:  # fail before rendering if the frames cannot hold the views
+        make_evaluation_index(["check"], config.frames, n, num_eval_targets, seed)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     photos = load_photo_textures()
