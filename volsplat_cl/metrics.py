@@ -73,6 +73,11 @@ def ssim(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     x = pred.reshape(-1, h, w, c).permute(0, 3, 1, 2).reshape(-1, 1, h, w)
     y = gt.reshape(-1, h, w, c).permute(0, 3, 1, 2).reshape(-1, 1, h, w)
     g = gaussian_window(dtype=pred.dtype).to(pred.device)
+    # (Co)variances are shift-invariant: filtering values centred on a per-image shift keeps
+    # E[x²] - E[x]² from cancelling in fp32 (the shift is added back to the means).
+    shift = (0.5 * (x.mean(dim=(-2, -1), keepdim=True) + y.mean(dim=(-2, -1), keepdim=True))).detach()
+    x = x - shift
+    y = y - shift
     stack = torch.cat([x, y, x * x, y * y, x * y], dim=1)  # [M, 5, H, W]
     m5 = stack.shape[1]
     stack = F.conv2d(stack, g.view(1, 1, 1, -1).expand(m5, 1, 1, -1), groups=m5)  # 'valid' in W
@@ -81,6 +86,9 @@ def ssim(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     var_x = e_xx - mu_x * mu_x
     var_y = e_yy - mu_y * mu_y
     cov = e_xy - mu_x * mu_y
+    shift = shift[:, 0]
+    mu_x = mu_x + shift
+    mu_y = mu_y + shift
     s = ((2 * mu_x * mu_y + SSIM_C1) * (2 * cov + SSIM_C2)) / (
         (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (var_x + var_y + SSIM_C2))
     per_channel = s.mean(dim=(-2, -1)).reshape(-1, c)
