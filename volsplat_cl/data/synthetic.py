@@ -691,9 +691,11 @@ def write_dataset(out: pathlib.Path, num_scenes: int, seed: int, config: Synthet
             chunk_keys[name] = [s["key"] for s in pending]
             pending.clear()
 
+    depth_range = [INF, 0.0]
     for i in tqdm(range(num_scenes), desc="rendering scenes", unit="scene", disable=not progress):
         scene = build_scene(seed, i, config, photos)
         images, depths = render_scene(scene, config.supersample)
+        depth_range = [min(depth_range[0], float(depths.min())), max(depth_range[1], float(depths.max()))]
         pending.append(scene_to_chunk_dict(scene, images, depths, config))
         keys.append(scene.key)
         if len(pending) >= scenes_per_chunk:
@@ -705,7 +707,10 @@ def write_dataset(out: pathlib.Path, num_scenes: int, seed: int, config: Synthet
                                make_evaluation_index(keys, config.frames, n, num_eval_targets, seed))
     manifest = {"generator": "volsplat_cl.data.synthetic", "scenes": num_scenes, "seed": seed,
                 "scenes_per_chunk": scenes_per_chunk, "evaluation_contexts": list(evaluation_contexts),
-                "num_eval_targets": num_eval_targets, "config": asdict(config)}
+                "num_eval_targets": num_eval_targets, "config": asdict(config),
+                "depth_range": depth_range,
+                # near/far planes for DatasetConfig that bracket every rendered depth.
+                "suggested_near_far": [round(0.8 * depth_range[0], 3), round(1.25 * depth_range[1], 3)]}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return out
 
@@ -752,6 +757,10 @@ def make_data_main(argv: Optional[Sequence[str]] = None) -> int:
                              jpeg_quality=args.jpeg_quality)
     out = write_dataset(pathlib.Path(args.out), args.scenes, args.seed, config, args.scenes_per_chunk,
                         args.eval_contexts, args.eval_targets, progress=not args.quiet)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["command"] = "volsplat-cl make-data " + " ".join(
+        a for a in (argv if argv is not None else sys.argv[1:]) if a != "--quiet")
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     print(f"wrote {args.scenes} scenes to {out}")
     return 0
 
