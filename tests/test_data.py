@@ -1,10 +1,7 @@
 """RealEstate10K-format data: chunk round trip, cameras, resize/crop, view sampling, datasets, the
 synthetic renderer (photometric consistency through its depth) and the packaged test split."""
 import json
-import math
-import pathlib
 
-import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader

@@ -187,7 +187,7 @@ def read_raw_chunk(path: PathLike) -> List[dict]:
     try:
         raw = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
-        raise
+        raise  # already names the file
     except Exception as e:  # torch raises several types for truncated / non-zip / pickled-object files
         raise ChunkError(f"{path}: cannot read chunk ({type(e).__name__}: {e})") from e
     if not isinstance(raw, list):
@@ -219,7 +219,11 @@ def load_scene_frames(raw: dict, path: PathLike = "", frames: Optional[Sequence[
     if not bool(torch.isfinite(cams).all()):
         raise ChunkError(f"{where}: cameras contain NaN/inf")
     t_all = cams.shape[0]
+    if t_all == 0:
+        raise ChunkError(f"{where}: the scene has no frames")
     idx = list(range(t_all)) if frames is None else [int(i) for i in frames]
+    if not idx:
+        raise ChunkError(f"{where}: no frames requested")
     for i in idx:
         if not 0 <= i < t_all:
             raise ChunkError(f"{where}: frame index {i} out of range [0, {t_all})")
@@ -227,7 +231,7 @@ def load_scene_frames(raw: dict, path: PathLike = "", frames: Optional[Sequence[
     shapes = {tuple(im.shape) for im in images}
     if len(shapes) > 1:
         raise ChunkError(f"{where}: frames have different sizes {sorted(shapes)}")
-    h, w = images[0].shape[-2:] if images else (1, 1)
+    h, w = images[0].shape[-2:]
     ks, viewmats = cameras_to_pixel(cams[idx], h, w)
     depths = None
     if with_depth and "depths" in raw:
@@ -239,7 +243,7 @@ def load_scene_frames(raw: dict, path: PathLike = "", frames: Optional[Sequence[
     extras = {k: v for k, v in raw.items()
               if k not in ("key", "url", "timestamps", "cameras", "images", "depths", "depth_scale")}
     return Scene(key=str(raw["key"]), url=str(raw.get("url", "")), timestamps=timestamps[idx],
-                 Ks=ks, viewmats=viewmats, images=torch.stack(images) if images else torch.zeros(0, 3, 1, 1),
+                 Ks=ks, viewmats=viewmats, images=torch.stack(images),
                  depths=depths, source=str(path), extras=extras)
 
 
