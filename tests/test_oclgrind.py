@@ -12,6 +12,7 @@ import sys
 import pytest
 
 import oclgrind_cases
+import oclgrind_shadow_repro
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OCLGRIND_ICD = os.environ.get("VOLSPLAT_OCLGRIND_ICD", "/usr/lib/oclgrind/liboclgrind-rt-icd.so")
@@ -53,19 +54,16 @@ def oclgrind_reports(stderr: str):
     return reports
 
 
-def _run_case(family: str, limits: str):
+def _oclgrind_env(**extra):
     env = dict(os.environ)
-    env.update({
-        "OCL_ICD_FILENAMES": OCLGRIND_ICD,
-        "VOLSPLAT_CL_DEVICE": "oclgrind",
-        "VOLSPLAT_BACKEND": "opencl",
-        "VOLSPLAT_CL_LIMITS": limits,
-        "OCLGRIND_CHECK_API": "1",
-        "OCLGRIND_DATA_RACES": "1",
-        "OCLGRIND_UNINITIALIZED": "1",
-        "VOLSPLAT_CL_SYNC": "1",
-        "PYOPENCL_NO_CACHE": "1",
-    })
+    env.update({"OCL_ICD_FILENAMES": OCLGRIND_ICD, "PYOPENCL_NO_CACHE": "1"}, **extra)
+    return env
+
+
+def _run_case(family: str, limits: str):
+    env = _oclgrind_env(VOLSPLAT_CL_DEVICE="oclgrind", VOLSPLAT_BACKEND="opencl",
+                        VOLSPLAT_CL_LIMITS=limits, OCLGRIND_CHECK_API="1",
+                        OCLGRIND_DATA_RACES="1", OCLGRIND_UNINITIALIZED="1", VOLSPLAT_CL_SYNC="1")
     return subprocess.run([sys.executable, os.path.join(HERE, "oclgrind_cases.py"), family],
                           env=env, capture_output=True, text=True, timeout=900)
 
@@ -90,3 +88,19 @@ def test_family_is_clean_under_oclgrind(family, variant):
     assert out.returncode == 0, f"{family} [{variant}] failed:\n{out.stdout}\n{out.stderr[-4000:]}"
     assert f"{family}: ok" in out.stdout
     assert "Oclgrind" in out.stdout  # it really ran on the simulator
+
+
+_UNINITIALIZED = re.compile(r"^(Uninitiali[sz]ed value|Controlflow depends on uninitiali[sz]ed|"
+                            r"Instruction depends on an uninitiali[sz]ed)", re.M)
+
+
+@pytest.mark.parametrize("scenario", sorted(oclgrind_shadow_repro.EXPECTED))
+def test_oclgrind_shadow_tracking_is_as_the_runtime_assumes(scenario):
+    """Pins the Oclgrind behaviour behind Runtime._allocate: if a scenario changes (a newer
+    Oclgrind), revisit the runtime's Oclgrind buffer handling and oclgrind_shadow_repro.py."""
+    out = subprocess.run([sys.executable, os.path.join(HERE, "oclgrind_shadow_repro.py"), scenario],
+                         env=_oclgrind_env(OCLGRIND_UNINITIALIZED="1"), capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0 and f"{scenario}: ran" in out.stdout, out.stdout + out.stderr[-4000:]
+    seen = "reports" if _UNINITIALIZED.search(out.stderr) else "clean"
+    assert seen == oclgrind_shadow_repro.EXPECTED[scenario], out.stderr[-4000:]

@@ -13,8 +13,10 @@ falls back to the torch reference with one warning when none is; "opencl" raises
   (``is_cpu=0`` selects the launch shapes meant for GPUs).
 * ``VOLSPLAT_CL_SYNC=1`` waits for every kernel launch to finish (like CUDA_LAUNCH_BLOCKING):
   an error or an Oclgrind report then belongs to the launch that caused it. The Oclgrind target
-  sets it; Oclgrind's uninitialised-value tracking otherwise misreads pooled buffers that queued
-  commands hand on to each other.
+  sets it.
+
+On the Oclgrind simulator the runtime allocates every device buffer on its own and never reuses
+or releases it, and zero-fills by a host write: see :meth:`Runtime._allocate` for why.
 """
 from __future__ import annotations
 
@@ -343,6 +345,9 @@ class Runtime:
         self.queue = cl.CommandQueue(self.context)
         self.limits = _apply_limit_overrides(info.limits, os.environ.get("VOLSPLAT_CL_LIMITS", ""))
         self._pool = cl_tools.MemoryPool(cl_tools.ImmediateAllocator(self.queue))
+        # Buffers Oclgrind's uninitialised-value checker can follow (see _allocate).
+        self.trackable_buffers = _is_simulator(info)
+        self._kept_buffers: List[object] = []
         self._programs: Dict[Tuple[str, Tuple[Tuple[str, str], ...]], object] = {}
         self._kernels: Dict[Tuple[int, str], object] = {}
         self._lock = threading.Lock()
@@ -472,7 +477,11 @@ class Runtime:
 
     def zeros(self, shape: Sequence[int], dtype: torch.dtype) -> DeviceArray:
         arr = self.empty(shape, dtype)
-        if arr.numel and arr.host is None:
+        if arr.numel and arr.host is None and self.trackable_buffers:
+            # One host store from offset 0, which Oclgrind records (see _allocate).
+            self.cl.enqueue_copy(self.queue, arr.buf, np.zeros(arr.nbytes, np.uint8),
+                                 is_blocking=True)
+        elif arr.numel and arr.host is None:
             self.cl.enqueue_fill_buffer(self.queue, arr.buf, np.zeros(1, np.uint8), 0, arr.nbytes)
         elif arr.host is not None:
             arr.host.zero_()
@@ -480,8 +489,23 @@ class Runtime:
 
     def _allocate(self, nbytes: int):
         """A pooled device buffer of at least ``nbytes``, in whole 128-byte blocks (the widest
-        vector load a kernel may issue at the end of a buffer stays inside it)."""
-        return self._pool.allocate(round_up(max(1, nbytes), 128))
+        vector load a kernel may issue at the end of a buffer stays inside it).
+
+        On Oclgrind every buffer is a fresh one, kept until the runtime goes. Its uninitialised-
+        value checker (21.10) keys its shadow state by buffer slot and, on every store from the
+        host side (write, copy, each element of a fill), replaces the slot's whole shadow by one
+        as long as that store; nor does it forget the shadow when a buffer is released and its
+        slot reused. A pooled buffer that once took a shorter upload, or any filled buffer, so
+        reads as uninitialised after a kernel has written all of it, and a recycled slot hides
+        real uninitialised reads. tests/oclgrind_shadow_repro.py shows each case in plain
+        pyopencl.
+        """
+        nbytes = round_up(max(1, nbytes), 128)
+        if self.trackable_buffers:
+            buf = self.cl.Buffer(self.context, self.cl.mem_flags.READ_WRITE, nbytes)
+            self._kept_buffers.append(buf)
+            return buf
+        return self._pool.allocate(nbytes)
 
     def _dummy(self):
         # Kernels never touch a buffer of zero elements, but OpenCL needs a valid object.
