@@ -182,13 +182,16 @@ def test_bad_inputs(backend):
             voxel_scatter_mean(backend=backend, **kwargs)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("backend", ["torch", pytest.param("opencl", marks=requires_opencl)])
-def test_key_overflow_is_refused(backend):
+def test_key_overflow_is_refused(backend, dtype):
     # 2^31 voxels per axis in 3 axes need more than 63 bits: refused with an explicit error
-    # instead of wrapping around into wrong voxels.
-    pts = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], dtype=torch.float64) * 1.07e9
+    # instead of wrapping around into wrong voxels. (1.07e9 is exact in float32 too.)
+    if backend == "opencl" and dtype == torch.float64:
+        requires_fp64()
+    pts = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], dtype=dtype) * 1.07e9
     with pytest.raises(ValueError, match="63 bits"):
-        voxel_scatter_mean(pts, torch.ones(2, 1, dtype=torch.float64), 1.0, backend=backend)
+        voxel_scatter_mean(pts, torch.ones(2, 1, dtype=dtype), 1.0, backend=backend)
 
 
 def test_torch_reference_against_oracle():
