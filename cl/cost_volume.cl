@@ -1,0 +1,331 @@
+/* Plane-sweep cost volume (DESIGN.md, kernel family 1), forward and backward.
+ *
+ * cost[b,d,p] = scale * sum_s sum_c ref[b,p,c] * bilinear(src[b,s,:,c], pi_s(depth[b,d,p] *
+ * K_ref^-1 (x+0.5, y+0.5, 1))), scale = 1 / (S sqrt(C)). The host passes features channels-last
+ * and zero-padded to CP = NVEC * VEC channels, ref [B, hw, CP] and src [B, S, hw + 1, CP]: row hw
+ * of every source image is zeros, and a bilinear tap outside the image reads that row, so the
+ * channel loops have no branches and padding_mode="zeros" holds exactly.
+ *
+ * A sample (b, s, d, p) is *valid* when its camera depth z > 1e-6 and at least one of its taps
+ * lies inside the source image with non-zero weight; only valid samples cost channel work.
+ *
+ * Backward without float atomics:
+ *   grad_ref: a gather per reference pixel (the forward's loop with the roles swapped).
+ *   grad_src: a bilinear scatter, made deterministic by binning. Every valid sample is keyed by
+ *     the source tile (TILE x TILE top-left taps) it lands in, the (key, sample) list is sorted
+ *     stably (scan_sort.cl), and one work-item per tile accumulates its samples, in that fixed
+ *     order, into a private (TILE+1)^2 x CP slice of a partial buffer. A last gather adds the
+ *     at most four slices that overlap every source pixel.
+ *
+ * Defines: REAL_IS_DOUBLE (common.h), VEC (1, 2, 4, 8 or 16 channels per vector), NVEC (vectors
+ * per padded channel row), NUM_SOURCES, TILE.
+ */
+#include "common.h"
+
+/* The backward recomputes the forward's sample positions and must get the same bits (the
+ * per-source counts of the forward size its buffers), so no kernel may contract a*b+c
+ * differently from another. */
+#pragma OPENCL FP_CONTRACT OFF
+
+#ifdef REAL_IS_DOUBLE
+#define REAL_NAME double
+#else
+#define REAL_NAME float
+#endif
+#define CAT_(a, b) a##b
+#define CAT(a, b) CAT_(a, b)
+
+#if VEC == 1
+#define REALV real_t
+#define VLOAD(ptr) (*(ptr))
+#define VSTORE(val, ptr) (*(ptr) = (val))
+#else
+#define REALV CAT(REAL_NAME, VEC)
+#define VLOAD(ptr) CAT(vload, VEC)(0, ptr)
+#define VSTORE(val, ptr) CAT(vstore, VEC)(val, 0, ptr)
+#endif
+
+#define CP (NVEC * VEC)
+#define Z_MIN REAL_C(1e-6)
+
+inline real_t hsum(const REALV v) {
+#if VEC == 1
+    return v;
+#else
+#if VEC == 16
+    const CAT(REAL_NAME, 8) v8 = v.lo + v.hi;
+#elif VEC == 8
+    const CAT(REAL_NAME, 8) v8 = v;
+#endif
+#if VEC >= 8
+    const CAT(REAL_NAME, 4) v4 = v8.lo + v8.hi;
+#elif VEC == 4
+    const CAT(REAL_NAME, 4) v4 = v;
+#endif
+#if VEC >= 4
+    const CAT(REAL_NAME, 2) v2 = v4.lo + v4.hi;
+#else
+    const CAT(REAL_NAME, 2) v2 = v;
+#endif
+    return v2.s0 + v2.s1;
+#endif
+}
+
+/* One sample's four taps: rows into the padded source image (hw = the zero row) and weights. */
+typedef struct {
+    uint row[4]; /* (x0,y0) (x0+1,y0) (x0,y0+1) (x0+1,y0+1) */
+    real_t wt[4];
+    int x0, y0;
+} taps_t;
+
+/* cam (16 reals per (b, s)): P = K_src R K_ref^-1 row-major [0..8], q = K_src t [9..11], the
+ * third row of R K_ref^-1 [12..14] and t_z [15]. Pixel (u, v) at depth `depth` lands at
+ * p = depth * P (u, v, 1) + q, camera depth z = depth * row3 . (u, v, 1) + t_z. Fills the taps
+ * and returns 1 for a valid sample. x, y are in index space: the centre of pixel j is at j. */
+inline int sample_taps(__global const real_t *cam, const real_t u, const real_t v,
+                       const real_t depth, const int w, const int h, taps_t *t) {
+    const real_t z = depth * (cam[12] * u + cam[13] * v + cam[14]) + cam[15];
+    const real_t pz = depth * (cam[6] * u + cam[7] * v + cam[8]) + cam[11];
+    const real_t px = depth * (cam[0] * u + cam[1] * v + cam[2]) + cam[9];
+    const real_t py = depth * (cam[3] * u + cam[4] * v + cam[5]) + cam[10];
+    const real_t x = px / pz - REAL_C(0.5);
+    const real_t y = py / pz - REAL_C(0.5);
+    /* NaN fails every comparison, so degenerate projections are invalid too. */
+    if (!(z > Z_MIN && x > REAL_C(-1.0) && x < (real_t)w && y > REAL_C(-1.0) && y < (real_t)h))
+        return 0;
+    const real_t xf = floor(x), yf = floor(y);
+    const real_t fx = x - xf, fy = y - yf;
+    const int x0 = (int)xf, y0 = (int)yf;
+    const uint zero_row = (uint)(w * h);
+    const int in_x0 = x0 >= 0, in_x1 = x0 + 1 < w, in_y0 = y0 >= 0, in_y1 = y0 + 1 < h;
+    t->x0 = x0;
+    t->y0 = y0;
+    t->row[0] = (in_x0 && in_y0) ? (uint)(y0 * w + x0) : zero_row;
+    t->row[1] = (in_x1 && in_y0) ? (uint)(y0 * w + x0 + 1) : zero_row;
+    t->row[2] = (in_x0 && in_y1) ? (uint)((y0 + 1) * w + x0) : zero_row;
+    t->row[3] = (in_x1 && in_y1) ? (uint)((y0 + 1) * w + x0 + 1) : zero_row;
+    t->wt[0] = (REAL_C(1.0) - fx) * (REAL_C(1.0) - fy);
+    t->wt[1] = fx * (REAL_C(1.0) - fy);
+    t->wt[2] = (REAL_C(1.0) - fx) * fy;
+    t->wt[3] = fx * fy;
+    return 1;
+}
+
+/* Depth of candidate d at pixel p: depths is [B, D, hw] (pixel_step 1) or [B, D] (0). */
+inline real_t depth_at(__global const real_t *depths, const uint b, const uint d, const uint D,
+                       const uint p, const uint hw, const uint pixel_step) {
+    const size_t plane = pixel_step ? (size_t)hw : 1;
+    return depths[((size_t)b * D + d) * plane + (size_t)p * pixel_step];
+}
+
+/* One work-item per (b, p): its reference row stays in registers over all D x S samples. */
+__kernel void cost_volume_forward(__global const real_t *ref, __global const real_t *src,
+                                  __global const real_t *cams, __global const real_t *depths,
+                                  const uint pixel_step, const uint B, const uint D,
+                                  const int h, const int w, const real_t scale,
+                                  __global real_t *cost, __global uint *valid_counts,
+                                  __global uint *empty_counts) {
+    const uint gid = get_global_id(0);
+    const uint hw = (uint)(h * w);
+    if (gid >= B * hw) return;
+    const uint b = gid / hw, p = gid % hw;
+    const real_t u = (real_t)(p % (uint)w) + REAL_C(0.5);
+    const real_t v = (real_t)(p / (uint)w) + REAL_C(0.5);
+    REALV r[NVEC];
+    __global const real_t *ref_row = ref + ((size_t)b * hw + p) * CP;
+    for (int k = 0; k < NVEC; ++k) r[k] = VLOAD(ref_row + k * VEC);
+    uint valid[NUM_SOURCES];
+    for (int s = 0; s < NUM_SOURCES; ++s) valid[s] = 0;
+    uint empty = 0;
+    for (uint d = 0; d < D; ++d) {
+        const real_t depth = depth_at(depths, b, d, D, p, hw, pixel_step);
+        real_t total = REAL_C(0.0);
+        int any = 0;
+        for (int s = 0; s < NUM_SOURCES; ++s) {
+            const size_t bs = (size_t)b * NUM_SOURCES + s;
+            taps_t t;
+            if (!sample_taps(cams + 16 * bs, u, v, depth, w, h, &t)) continue;
+            any = 1;
+            valid[s] += 1;
+            __global const real_t *img = src + bs * (hw + 1) * CP;
+            __global const real_t *t0 = img + (size_t)t.row[0] * CP;
+            __global const real_t *t1 = img + (size_t)t.row[1] * CP;
+            __global const real_t *t2 = img + (size_t)t.row[2] * CP;
+            __global const real_t *t3 = img + (size_t)t.row[3] * CP;
+            REALV acc = (REALV)(REAL_C(0.0));
+            for (int k = 0; k < NVEC; ++k) {
+                const REALV sampled = t.wt[0] * VLOAD(t0 + k * VEC) + t.wt[1] * VLOAD(t1 + k * VEC)
+                                    + t.wt[2] * VLOAD(t2 + k * VEC) + t.wt[3] * VLOAD(t3 + k * VEC);
+                acc += r[k] * sampled;
+            }
+            total += hsum(acc);
+        }
+        cost[((size_t)b * D + d) * hw + p] = total * scale;
+        empty += !any;
+    }
+    for (int s = 0; s < NUM_SOURCES; ++s) valid_counts[((size_t)b * NUM_SOURCES + s) * hw + p] = valid[s];
+    empty_counts[(size_t)b * hw + p] = empty;
+}
+
+/* Tile of a sample's top-left tap (x0, y0 in [-1, w-1] x [-1, h-1]). */
+inline uint tile_of(const taps_t *t, const uint tiles_x) {
+    return (uint)((t->y0 + 1) / TILE) * tiles_x + (uint)((t->x0 + 1) / TILE);
+}
+
+/* Backward, part 1, for batch element b: grad_ref (a gather) and the binning list. One
+ * work-item per reference pixel p. offsets[s * hw + p] is the exclusive scan of the forward's
+ * valid counts of this b; the samples of (s, p) go to keys/samples[offsets .. + count) with
+ * key = s * tiles + tile and sample = p * D + d. */
+__kernel void cost_volume_backward_ref(__global const real_t *src, __global const real_t *cams,
+                                       __global const real_t *depths, const uint pixel_step,
+                                       const uint b, const uint D, const int h, const int w,
+                                       const real_t scale, __global const real_t *grad_cost,
+                                       __global const uint *counts, __global const uint *offsets,
+                                       const uint tiles_x, const uint tiles,
+                                       __global real_t *grad_ref, __global ulong *keys,
+                                       __global uint *samples, __global int *err) {
+    const uint p = get_global_id(0);
+    const uint hw = (uint)(h * w);
+    if (p >= hw) return;
+    const real_t u = (real_t)(p % (uint)w) + REAL_C(0.5);
+    const real_t v = (real_t)(p / (uint)w) + REAL_C(0.5);
+    REALV acc[NVEC];
+    for (int k = 0; k < NVEC; ++k) acc[k] = (REALV)(REAL_C(0.0));
+    uint pos[NUM_SOURCES], end[NUM_SOURCES];
+    for (int s = 0; s < NUM_SOURCES; ++s) {
+        pos[s] = offsets[s * hw + p];
+        end[s] = pos[s] + counts[((size_t)b * NUM_SOURCES + s) * hw + p];
+    }
+    int mismatch = 0;
+    for (uint d = 0; d < D; ++d) {
+        const real_t depth = depth_at(depths, b, d, D, p, hw, pixel_step);
+        const real_t g = grad_cost[((size_t)b * D + d) * hw + p] * scale;
+        for (int s = 0; s < NUM_SOURCES; ++s) {
+            const size_t bs = (size_t)b * NUM_SOURCES + s;
+            taps_t t;
+            if (!sample_taps(cams + 16 * bs, u, v, depth, w, h, &t)) continue;
+            if (pos[s] < end[s]) {
+                keys[pos[s]] = (ulong)s * tiles + tile_of(&t, tiles_x);
+                samples[pos[s]] = p * D + d;
+                pos[s] += 1;
+            } else {
+                mismatch = 1;
+            }
+            __global const real_t *img = src + bs * (hw + 1) * CP;
+            __global const real_t *t0 = img + (size_t)t.row[0] * CP;
+            __global const real_t *t1 = img + (size_t)t.row[1] * CP;
+            __global const real_t *t2 = img + (size_t)t.row[2] * CP;
+            __global const real_t *t3 = img + (size_t)t.row[3] * CP;
+            const real_t w0 = g * t.wt[0], w1 = g * t.wt[1], w2 = g * t.wt[2], w3 = g * t.wt[3];
+            for (int k = 0; k < NVEC; ++k)
+                acc[k] += w0 * VLOAD(t0 + k * VEC) + w1 * VLOAD(t1 + k * VEC)
+                        + w2 * VLOAD(t2 + k * VEC) + w3 * VLOAD(t3 + k * VEC);
+        }
+    }
+    for (int s = 0; s < NUM_SOURCES; ++s) mismatch |= pos[s] != end[s];
+    if (mismatch) err[0] = 1; /* benign race: the host only tests for non-zero */
+    __global real_t *dst = grad_ref + (size_t)p * CP;
+    for (int k = 0; k < NVEC; ++k) VSTORE(acc[k], dst + k * VEC);
+}
+
+/* starts[k] = first position of key k in the sorted keys (lower bound), k in [0, num_keys]. */
+__kernel void cost_volume_segment_starts(__global const ulong *sorted_keys, const uint n,
+                                         const uint num_keys, __global uint *starts) {
+    const uint k = get_global_id(0);
+    if (k > num_keys) return;
+    uint lo = 0, hi = n;
+    while (lo < hi) {
+        const uint mid = lo + (hi - lo) / 2;
+        if (sorted_keys[mid] < (ulong)k) lo = mid + 1; else hi = mid;
+    }
+    starts[k] = lo;
+}
+
+#define SLICE_SIDE (TILE + 1)
+
+/* Backward, part 2: one work-item per key (s, tile) of batch element b accumulates
+ * scale * grad_cost * weight * ref over its samples, in sorted order, into its own slice
+ * partial[key] of (TILE+1)^2 taps x CP channels; slice tap (ly, lx) is source pixel
+ * (ty*TILE - 1 + ly, tx*TILE - 1 + lx). */
+__kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
+                                             __global const real_t *cams,
+                                             __global const real_t *depths,
+                                             const uint pixel_step, const uint b, const uint D,
+                                             const int h, const int w, const real_t scale,
+                                             __global const real_t *grad_cost,
+                                             __global const uint *samples,
+                                             __global const uint *starts, const uint tiles_x,
+                                             const uint tiles, __global real_t *partial,
+                                             __global int *err) {
+    const uint key = get_global_id(0);
+    if (key >= NUM_SOURCES * tiles) return;
+    const uint s = key / tiles, tile = key % tiles;
+    const int x_base = (int)(tile % tiles_x) * TILE - 1;
+    const int y_base = (int)(tile / tiles_x) * TILE - 1;
+    const uint hw = (uint)(h * w);
+    __global real_t *slice = partial + (size_t)key * SLICE_SIDE * SLICE_SIDE * CP;
+    for (uint i = 0; i < SLICE_SIDE * SLICE_SIDE * NVEC; ++i)
+        VSTORE((REALV)(REAL_C(0.0)), slice + (size_t)i * VEC);
+    __global const real_t *cam = cams + 16 * ((size_t)b * NUM_SOURCES + s);
+    int bad = 0;
+    const uint end = starts[key + 1];
+    for (uint i = starts[key]; i < end; ++i) {
+        const uint sample = samples[i];
+        const uint p = sample / D, d = sample % D;
+        const real_t u = (real_t)(p % (uint)w) + REAL_C(0.5);
+        const real_t v = (real_t)(p / (uint)w) + REAL_C(0.5);
+        taps_t t;
+        if (!sample_taps(cam, u, v, depth_at(depths, b, d, D, p, hw, pixel_step), w, h, &t)) {
+            bad = 1;
+            continue;
+        }
+        const int ox = t.x0 - x_base, oy = t.y0 - y_base;
+        if (ox < 0 || ox >= TILE || oy < 0 || oy >= TILE) {
+            bad = 1;
+            continue;
+        }
+        const real_t g = grad_cost[((size_t)b * D + d) * hw + p] * scale;
+        __global const real_t *ref_row = ref + ((size_t)b * hw + p) * CP;
+        const uint zero_row = hw;
+        for (int q = 0; q < 4; ++q) {
+            if (t.row[q] == zero_row) continue; /* tap outside the source image */
+            const real_t coef = g * t.wt[q];
+            __global real_t *dst = slice + (size_t)((oy + (q >> 1)) * SLICE_SIDE + ox + (q & 1)) * CP;
+            for (int k = 0; k < NVEC; ++k)
+                VSTORE(VLOAD(dst + k * VEC) + coef * VLOAD(ref_row + k * VEC), dst + k * VEC);
+        }
+    }
+    if (bad) err[0] = 1;
+}
+
+/* Backward, part 3: grad_src[s, y*w + x, :] of batch element b = the sum, in a fixed order, of
+ * the slices of the (at most 2 x 2) tiles whose region holds pixel (y, x). One work-item per
+ * (s, pixel); output channels-last [S, hw, CP]. */
+__kernel void cost_volume_backward_src_gather(__global const real_t *partial, const int h,
+                                              const int w, const uint tiles_x,
+                                              const uint tiles_y, __global real_t *grad_src) {
+    const uint gid = get_global_id(0);
+    const uint hw = (uint)(h * w);
+    if (gid >= NUM_SOURCES * hw) return;
+    const uint s = gid / hw, p = gid % hw;
+    const int x = (int)(p % (uint)w), y = (int)(p / (uint)w);
+    REALV acc[NVEC];
+    for (int k = 0; k < NVEC; ++k) acc[k] = (REALV)(REAL_C(0.0));
+    /* Tile tx covers pixels [tx*TILE - 1, tx*TILE + TILE - 1]. */
+    const int tx_hi = (x + 1) / TILE, ty_hi = (y + 1) / TILE;
+    const int tx_lo = ((x + 1) % TILE == 0 && tx_hi > 0) ? tx_hi - 1 : tx_hi;
+    const int ty_lo = ((y + 1) % TILE == 0 && ty_hi > 0) ? ty_hi - 1 : ty_hi;
+    for (int ty = ty_lo; ty <= ty_hi; ++ty) {
+        if (ty >= (int)tiles_y) continue;
+        for (int tx = tx_lo; tx <= tx_hi; ++tx) {
+            if (tx >= (int)tiles_x) continue;
+            const size_t key = (size_t)s * tiles_x * tiles_y + (size_t)ty * tiles_x + tx;
+            const int ly = y - (ty * TILE - 1), lx = x - (tx * TILE - 1);
+            __global const real_t *row =
+                partial + (key * SLICE_SIDE * SLICE_SIDE + (size_t)(ly * SLICE_SIDE + lx)) * CP;
+            for (int k = 0; k < NVEC; ++k) acc[k] += VLOAD(row + k * VEC);
+        }
+    }
+    __global real_t *dst = grad_src + ((size_t)s * hw + p) * CP;
+    for (int k = 0; k < NVEC; ++k) VSTORE(acc[k], dst + k * VEC);
+}

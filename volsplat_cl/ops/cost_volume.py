@@ -1,0 +1,391 @@
+"""Plane-sweep cost volume (DESIGN.md, kernel family 1) and its depth helpers.
+
+``plane_sweep_cost_volume`` runs cl/cost_volume.cl: one fused kernel that projects, samples and
+correlates without materialising the warped S*D*C*h*w volume, and a backward to both feature
+tensors with no float atomics (a gather for ``ref_feats``; for ``src_feats`` the bilinear
+scatter is binned by source tile, sorted stably and accumulated tile by tile, so results are
+deterministic). ``plane_sweep_cost_volume_reference`` is the same function written the way
+MVSplat writes it (grid_sample of each source over the [D] candidate planes, then a channel
+dot product): the CPU fallback and the tests' oracle.
+
+Conventions (DESIGN.md): the centre of pixel (row i, column j) is (j + 0.5, i + 0.5); bilinear
+sampling is grid_sample(align_corners=False, padding_mode="zeros"); a sample with camera depth
+z <= 1e-6 in the source view contributes 0; the cost is averaged over the S sources and scaled by
+1 / sqrt(C).
+
+Skipping: a *sample* (b, s, d, pixel) whose point is behind source s or whose four taps all miss
+its image costs no channel work in either direction; a *candidate* (b, d, pixel) whose samples
+are all skipped lands in no source view. ``return_stats=True`` returns a
+:class:`CostVolumeStats` with both counts next to the cost.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Optional, Tuple, Union
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..runtime import get_runtime, resolve_backend
+from .checks import FLOAT_DTYPES, check_tensor
+from .primitives import bits_needed, exclusive_scan, radix_sort_pairs
+
+_PROGRAM = "cost_volume"
+Z_MIN = 1e-6
+# Source tiles of the binned grad_src: TILE x TILE top-left taps per tile; each tile's slice is
+# (TILE + 1)^2 x C, i.e. (1 + 1/TILE)^2 times the gradient it holds.
+TILE = 8
+# A K with |det K| below this fraction of max|K|^3 cannot be inverted reliably in float32.
+_SINGULAR_RTOL = 1e-9
+
+
+@dataclasses.dataclass(frozen=True)
+class CostVolumeStats:
+    """What the cost volume skipped.
+
+    samples: B*S*D*h*w (reference pixel, candidate, source) triples; skipped_samples: those behind
+    the source camera or wholly outside its image (no channel work). candidates: B*D*h*w;
+    skipped_candidates: those that land in no source view (their cost is 0).
+    """
+
+    samples: int
+    skipped_samples: int
+    candidates: int
+    skipped_candidates: int
+
+    @property
+    def skipped_sample_fraction(self) -> float:
+        return self.skipped_samples / self.samples if self.samples else 0.0
+
+    @property
+    def skipped_candidate_fraction(self) -> float:
+        return self.skipped_candidates / self.candidates if self.candidates else 0.0
+
+
+# --------------------------------------------------------------------------------------------
+# Depth helpers
+
+
+def inverse_depth_candidates(near, far, num_depths: int) -> torch.Tensor:
+    """[B, num_depths] depths uniform in inverse depth, ordered as MVSplat orders them: index 0
+    is ``far`` (smallest inverse depth), the last index is ``near``. near, far: [B] (or floats)
+    with 0 < near < far, finite."""
+    near_t = torch.as_tensor(near)
+    far_t = torch.as_tensor(far)
+    dtype = near_t.dtype if near_t.is_floating_point() else torch.float32
+    near_t, far_t = near_t.to(dtype).reshape(-1), far_t.to(dtype).reshape(-1)
+    if near_t.shape != far_t.shape:
+        raise ValueError(f"near and far must have the same shape [B], got {list(near_t.shape)} "
+                         f"and {list(far_t.shape)}")
+    if not (isinstance(num_depths, int) and num_depths >= 1):
+        raise ValueError(f"num_depths must be a positive int, got {num_depths!r}")
+    if not bool(torch.isfinite(near_t).all() and torch.isfinite(far_t).all()):
+        raise ValueError("near and far must be finite")
+    if not bool((near_t > 0).all() and (far_t > near_t).all()):
+        raise ValueError(f"need 0 < near < far, got near={near_t.tolist()} far={far_t.tolist()}")
+    steps = torch.linspace(0, 1, num_depths, dtype=torch.float64)
+    inv_far, inv_near = 1.0 / far_t.double(), 1.0 / near_t.double()
+    inv = inv_far[:, None] + steps[None, :] * (inv_near - inv_far)[:, None]
+    return (1.0 / inv).to(dtype)
+
+
+def soft_argmax_depth(cost: torch.Tensor, depths: torch.Tensor) -> torch.Tensor:
+    """Depth [B, h, w] from a cost volume [B, D, h, w]: softmax over D, the probability-weighted
+    mean of the candidates' inverse depths, inverted. depths: [B, D] or [B, D, h, w]."""
+    check_tensor("cost", cost, ("B", "D", None, None), FLOAT_DTYPES)
+    if depths.dim() == 2:
+        check_tensor("depths", depths, (cost.shape[0], cost.shape[1]), FLOAT_DTYPES)
+        inv = (1.0 / depths)[:, :, None, None]
+    else:
+        check_tensor("depths", depths, tuple(cost.shape), FLOAT_DTYPES)
+        inv = 1.0 / depths
+    prob = torch.softmax(cost, dim=1)
+    return 1.0 / (prob * inv.to(cost.dtype)).sum(1)
+
+
+# --------------------------------------------------------------------------------------------
+# Checks and geometry shared by both backends
+
+
+def _check_inputs(ref_feats, src_feats, K_ref, K_src, ref_to_src, depths):
+    sizes = {}
+    check_tensor("ref_feats", ref_feats, ("B", "C", "h", "w"), FLOAT_DTYPES, sizes)
+    check_tensor("src_feats", src_feats, ("B", "S", "C", "h", "w"), FLOAT_DTYPES, sizes)
+    if src_feats.dtype != ref_feats.dtype:
+        raise ValueError(f"src_feats must have the dtype of ref_feats ({ref_feats.dtype}), got "
+                         f"{src_feats.dtype}")
+    check_tensor("K_ref", K_ref, ("B", 3, 3), FLOAT_DTYPES, sizes, finite=True)
+    check_tensor("K_src", K_src, ("B", "S", 3, 3), FLOAT_DTYPES, sizes, finite=True)
+    check_tensor("ref_to_src", ref_to_src, ("B", "S", 4, 4), FLOAT_DTYPES, sizes, finite=True)
+    if depths.dim() == 2:
+        check_tensor("depths", depths, ("B", "D"), FLOAT_DTYPES, sizes, finite=True)
+    else:
+        check_tensor("depths", depths, ("B", "D", "h", "w"), FLOAT_DTYPES, sizes, finite=True)
+    if sizes["S"] < 1 or sizes["C"] < 1 or sizes["D"] < 1:
+        raise ValueError(f"need S, C, D >= 1, got S={sizes['S']} C={sizes['C']} D={sizes['D']}")
+    if depths.numel() and not bool((depths > 0).all()):
+        raise ValueError(f"depths must be > 0, got min {float(depths.min()):.3g}")
+    for name, K in (("K_ref", K_ref), ("K_src", K_src)):
+        Kd = K.detach().double().reshape(-1, 3, 3)
+        scale = Kd.abs().amax(dim=(1, 2)).clamp_min(1e-300) ** 3
+        det = torch.linalg.det(Kd).abs()
+        if not bool((det > _SINGULAR_RTOL * scale).all()):
+            raise ValueError(f"{name} must be invertible 3x3 intrinsics, got |det| "
+                             f"{float(det.min()):.3g} (relative {float((det / scale).min()):.3g})")
+    return sizes
+
+
+def _pixel_centres(h: int, w: int, dtype) -> torch.Tensor:
+    """[3, h*w] homogeneous pixel centres (j + 0.5, i + 0.5, 1), row-major."""
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype) + 0.5, torch.arange(w, dtype=dtype) + 0.5,
+                            indexing="ij")
+    return torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(h * w, dtype=dtype)])
+
+
+def _camera_params(K_ref, K_src, ref_to_src) -> torch.Tensor:
+    """[B, S, 16] per-source constants of cl/cost_volume.cl's sample_taps, computed in float64:
+    P = K_src R K_ref^-1, q = K_src t, the third row of R K_ref^-1 and t_z."""
+    Kr = K_ref.detach().double()
+    Ks = K_src.detach().double()
+    R = ref_to_src.detach().double()[..., :3, :3]
+    t = ref_to_src.detach().double()[..., :3, 3]
+    A = R @ torch.linalg.inv(Kr)[:, None]
+    P = Ks @ A
+    q = (Ks @ t[..., None])[..., 0]
+    return torch.cat([P.reshape(*P.shape[:2], 9), q, A[..., 2, :], t[..., 2:3]], dim=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# torch reference (MVSplat style)
+
+
+def plane_sweep_cost_volume_reference(ref_feats, src_feats, K_ref, K_src, ref_to_src, depths,
+                                      return_stats: bool = False):
+    """The cost volume as MVSplat computes it: per source, warp the source features onto every
+    candidate plane with one grid_sample (a [B, C, D, h, w] volume), multiply by the reference
+    features, sum over C, then average the sources. Differentiable by autograd."""
+    sizes = _check_inputs(ref_feats, src_feats, K_ref, K_src, ref_to_src, depths)
+    B, C, h, w, S, D = (sizes[k] for k in ("B", "C", "h", "w", "S", "D"))
+    dtype = ref_feats.dtype
+    rays = torch.linalg.inv(K_ref.to(dtype)) @ _pixel_centres(h, w, dtype)  # [B, 3, hw]
+    depth = (depths[:, :, None] if depths.dim() == 2 else depths.reshape(B, D, h * w)).to(dtype)
+    depth = depth.expand(B, D, h * w)
+    per_source = []
+    valid_all = []
+    for s in range(S):
+        R = ref_to_src[:, s, :3, :3].to(dtype)
+        t = ref_to_src[:, s, :3, 3].to(dtype)
+        cam = (R @ rays)[:, :, None, :] * depth[:, None] + t[:, :, None, None]  # [B, 3, D, hw]
+        pix = K_src[:, s].to(dtype) @ cam.reshape(B, 3, D * h * w)
+        z = cam[:, 2].reshape(B, D * h * w)
+        xy = pix[:, :2] / pix[:, 2:3]
+        grid = torch.stack([2.0 * xy[:, 0] / w - 1.0, 2.0 * xy[:, 1] / h - 1.0], -1)
+        valid = (z > Z_MIN) & torch.isfinite(grid).all(-1)
+        # Points behind the camera go far outside the image (zeros); the clamp keeps huge
+        # coordinates out of grid_sample's integer conversion without changing any value.
+        grid = torch.where(valid[..., None], grid.clamp(-2.0, 2.0), torch.full_like(grid, -2.0))
+        warped = F.grid_sample(src_feats[:, s], grid.reshape(B, D * h, w, 2), mode="bilinear",
+                               padding_mode="zeros", align_corners=False)
+        warped = warped.reshape(B, C, D, h, w)
+        per_source.append((ref_feats[:, :, None] * warped).sum(1) / math.sqrt(C))
+        if return_stats:
+            ix = (xy[:, 0] - 0.5).reshape(B, D, h * w)
+            iy = (xy[:, 1] - 0.5).reshape(B, D, h * w)
+            inside = (ix > -1) & (ix < w) & (iy > -1) & (iy < h)
+            valid_all.append(valid.reshape(B, D, h * w) & inside)
+    cost = torch.stack(per_source, 0).mean(0)
+    if not return_stats:
+        return cost
+    valid = torch.stack(valid_all, 1)  # [B, S, D, hw]
+    stats = CostVolumeStats(samples=valid.numel(), skipped_samples=int((~valid).sum()),
+                            candidates=B * D * h * w,
+                            skipped_candidates=int((~valid.any(1)).sum()))
+    return cost, stats
+
+
+# --------------------------------------------------------------------------------------------
+# OpenCL
+
+
+def _vector_width(rt, dtype) -> int:
+    """Channels per vector: the device's native width (16 floats with AVX-512), at most 16."""
+    native = (rt.device.native_vector_width_double if dtype == torch.float64
+              else rt.device.native_vector_width_float)
+    vec = 1
+    while vec * 2 <= min(16, max(1, int(native))):
+        vec *= 2
+    return vec
+
+
+def _defines(rt, dtype, channels: int, sources: int):
+    vec = _vector_width(rt, dtype)
+    nvec = -(-channels // vec)
+    return dict(rt.real_defines(dtype), VEC=vec, NVEC=nvec, NUM_SOURCES=sources, TILE=TILE), \
+        nvec * vec
+
+
+def _channels_last(x: torch.Tensor, cp: int, zero_row: bool) -> torch.Tensor:
+    """[..., C, h, w] -> [..., h*w (+1 zero row), cp] zero-padded, contiguous."""
+    *lead, c, h, w = x.shape
+    out = x.new_zeros(*lead, h * w + int(zero_row), cp)
+    out[..., :h * w, :c] = x.detach().reshape(*lead, c, h * w).transpose(-1, -2)
+    return out
+
+
+def _local_size(rt, kernel, items: int) -> int:
+    """Work-items per group: CPU drivers run a group as a loop on one thread, so a few groups per
+    core suffice; GPUs get their usual 64-256."""
+    preferred = 16 if rt.limits.is_cpu else 128
+    return max(1, min(rt.work_group_size(kernel, preferred), items))
+
+
+def _launch_1d(rt, kernel, items: int, *args):
+    rt.launch(kernel, (items,), (_local_size(rt, kernel, items),), *args)
+
+
+def _forward_opencl(ref_cl, src_cl, cams, depths, B, S, C, D, h, w, defines):
+    rt = get_runtime()
+    real = np.float64 if ref_cl.dtype == torch.float64 else np.float32
+    hw = h * w
+    cost = rt.empty((B, D, h, w), ref_cl.dtype)
+    valid = rt.empty((B, S, hw), torch.int32)
+    empty = rt.empty((B, hw), torch.int32)
+    k = rt.kernel(_PROGRAM, "cost_volume_forward", defines)
+    _launch_1d(rt, k, B * hw, rt.upload(ref_cl).buf, rt.upload(src_cl).buf, rt.upload(cams).buf,
+               rt.upload(depths).buf, np.uint32(depths.dim() == 4), np.uint32(B), np.uint32(D),
+               np.int32(h), np.int32(w), real(1.0 / (S * math.sqrt(C))), cost.buf, valid.buf,
+               empty.buf)
+    return cost.torch(), valid.torch(), empty.torch()
+
+
+def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, B, S, C, D, h, w, defines,
+                     need_ref: bool, need_src: bool):
+    rt = get_runtime()
+    dtype = ref_cl.dtype
+    real = np.float64 if dtype == torch.float64 else np.float32
+    u = np.uint32
+    hw = h * w
+    cp = ref_cl.shape[-1]
+    tiles_x, tiles_y = w // TILE + 1, h // TILE + 1
+    tiles = tiles_x * tiles_y
+    scale = real(1.0 / (S * math.sqrt(C)))
+    pixel_step = u(depths.dim() == 4)
+    grad_cost = grad_cost.contiguous().to(dtype)
+    g_buf, cams_buf, depths_buf = (rt.upload(grad_cost).buf, rt.upload(cams).buf,
+                                   rt.upload(depths).buf)
+    src_buf, ref_buf = rt.upload(src_cl).buf, rt.upload(ref_cl).buf
+    k_ref = rt.kernel(_PROGRAM, "cost_volume_backward_ref", defines)
+    k_starts = rt.kernel(_PROGRAM, "cost_volume_segment_starts", defines)
+    k_tiles = rt.kernel(_PROGRAM, "cost_volume_backward_src_tiles", defines)
+    k_gather = rt.kernel(_PROGRAM, "cost_volume_backward_src_gather", defines)
+    err = rt.zeros((1,), torch.int32)
+    grad_ref = rt.empty((B, hw, cp), dtype)
+    grad_src = rt.empty((B, S, hw, cp), dtype)
+    partial = rt.scratch((S * tiles * (TILE + 1) ** 2, cp), dtype)
+    key_bits = bits_needed(S * tiles)
+    valid_buf = rt.upload(valid).buf
+    elem = dtype.itemsize
+    # One batch element at a time bounds the binning buffers to S*D*h*w samples.
+    for b in range(B):
+        counts = rt.upload(valid[b].reshape(-1))
+        offsets = rt.scratch((S * hw,), torch.int32)
+        n = exclusive_scan(rt, counts, S * hw, out=offsets)
+        keys = rt.scratch((max(n, 1),), torch.int64)
+        samples = rt.scratch((max(n, 1),), torch.int32)
+        ref_out = rt.scratch((hw, cp), dtype)
+        _launch_1d(rt, k_ref, hw, src_buf, cams_buf, depths_buf, pixel_step, u(b), u(D),
+                   np.int32(h), np.int32(w), scale, g_buf, valid_buf, offsets.buf,
+                   u(tiles_x), u(tiles), ref_out.buf, keys.buf, samples.buf, err.buf)
+        rt.cl.enqueue_copy(rt.queue, grad_ref.buf, ref_out.buf, byte_count=hw * cp * elem,
+                           dst_offset=b * hw * cp * elem)
+        if not need_src:
+            continue
+        sorted_keys, sorted_samples = radix_sort_pairs(rt, keys, n, key_bits, values=samples)
+        starts = rt.scratch((S * tiles + 1,), torch.int32)
+        _launch_1d(rt, k_starts, S * tiles + 1, sorted_keys.buf, u(n), u(S * tiles), starts.buf)
+        _launch_1d(rt, k_tiles, S * tiles, ref_buf, cams_buf, depths_buf, pixel_step, u(b), u(D),
+                   np.int32(h), np.int32(w), scale, g_buf, sorted_samples.buf, starts.buf,
+                   u(tiles_x), u(tiles), partial.buf, err.buf)
+        src_out = rt.scratch((S, hw, cp), dtype)
+        _launch_1d(rt, k_gather, S * hw, partial.buf, np.int32(h), np.int32(w), u(tiles_x),
+                   u(tiles_y), src_out.buf)
+        rt.cl.enqueue_copy(rt.queue, grad_src.buf, src_out.buf, byte_count=S * hw * cp * elem,
+                           dst_offset=b * S * hw * cp * elem)
+    if int(err.torch()[0]):
+        raise RuntimeError("cost_volume backward: the recomputed samples disagree with the "
+                           "forward's (a device that does not honour FP_CONTRACT OFF?)")
+    d_ref = d_src = None
+    if need_ref:
+        d_ref = grad_ref.torch()[..., :C].transpose(1, 2).reshape(B, C, h, w).contiguous()
+    if need_src:
+        d_src = grad_src.torch()[..., :C].transpose(2, 3).reshape(B, S, C, h, w).contiguous()
+    return d_ref, d_src
+
+
+class _PlaneSweepCostVolumeOpenCL(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, ref_feats, src_feats, cams, depths, dims):
+        B, S, C, D, h, w = dims
+        defines, cp = _defines(get_runtime(), ref_feats.dtype, C, S)
+        ref_cl = _channels_last(ref_feats, cp, zero_row=False)
+        src_cl = _channels_last(src_feats, cp, zero_row=True)
+        cost, valid, empty = _forward_opencl(ref_cl, src_cl, cams, depths, B, S, C, D, h, w,
+                                             defines)
+        ctx.save_for_backward(ref_cl, src_cl, cams, depths, valid)
+        ctx.dims, ctx.defines = dims, defines
+        ctx.mark_non_differentiable(valid, empty)
+        return cost, valid, empty
+
+    @staticmethod
+    def backward(ctx, grad_cost, *_):
+        ref_cl, src_cl, cams, depths, valid = ctx.saved_tensors
+        B, S, C, D, h, w = ctx.dims
+        need_ref, need_src = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        d_ref = d_src = None
+        if need_ref or need_src:
+            d_ref, d_src = _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, B, S,
+                                            C, D, h, w, ctx.defines, need_ref, need_src)
+        return d_ref, d_src, None, None, None
+
+
+def plane_sweep_cost_volume(ref_feats: torch.Tensor, src_feats: torch.Tensor,
+                            K_ref: torch.Tensor, K_src: torch.Tensor, ref_to_src: torch.Tensor,
+                            depths: torch.Tensor, backend: Optional[str] = None,
+                            return_stats: bool = False
+                            ) -> Union[torch.Tensor, Tuple[torch.Tensor, CostVolumeStats]]:
+    """Plane-sweep correlation cost volume [B, D, h, w] (DESIGN.md, family 1).
+
+    ref_feats [B,C,h,w], src_feats [B,S,C,h,w] (float32 or float64, same dtype; both carry
+    gradients), K_ref [B,3,3], K_src [B,S,3,3] pixel intrinsics of the feature maps, ref_to_src
+    [B,S,4,4] reference-camera to source-camera transforms (OpenCV axes), depths [B,D] shared
+    per batch or [B,D,h,w] per pixel (> 0). With ``return_stats`` also returns
+    :class:`CostVolumeStats` (how many samples/candidates were skipped).
+    """
+    tensors = [t for t in (ref_feats, src_feats, K_ref, K_src, ref_to_src, depths)
+               if isinstance(t, torch.Tensor)]
+    dtype = ref_feats.dtype if isinstance(ref_feats, torch.Tensor) else None
+    which = resolve_backend(backend, dtype=dtype, tensors=tensors)
+    if which == "torch":
+        return plane_sweep_cost_volume_reference(ref_feats, src_feats, K_ref, K_src, ref_to_src,
+                                                 depths, return_stats=return_stats)
+    sizes = _check_inputs(ref_feats, src_feats, K_ref, K_src, ref_to_src, depths)
+    B, C, h, w, S, D = (sizes[k] for k in ("B", "C", "h", "w", "S", "D"))
+    if B * S * (h * w + 1) * C >= 2 ** 31 or h * w * D >= 2 ** 32:
+        raise ValueError(f"cost volume too large for 32-bit indexing: B={B} S={S} C={C} D={D} "
+                         f"h={h} w={w}")
+    if B * h * w == 0:
+        cost = ref_feats.new_zeros(B, D, h, w) + 0 * (ref_feats.sum() + src_feats.sum())
+        stats = CostVolumeStats(0, 0, 0, 0)
+        return (cost, stats) if return_stats else cost
+    cams = _camera_params(K_ref, K_src, ref_to_src).to(dtype).contiguous()
+    depths_real = depths.detach().to(dtype).contiguous()
+    cost, valid, empty = _PlaneSweepCostVolumeOpenCL.apply(ref_feats, src_feats, cams,
+                                                           depths_real, (B, S, C, D, h, w))
+    if not return_stats:
+        return cost
+    samples = B * S * D * h * w
+    stats = CostVolumeStats(samples=samples, skipped_samples=samples - int(valid.sum()),
+                            candidates=B * D * h * w, skipped_candidates=int(empty.sum()))
+    return cost, stats
