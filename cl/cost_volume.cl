@@ -17,15 +17,18 @@
  *     order, into a private (TILE+1)^2 x CP slice of a partial buffer. A last gather adds the
  *     at most four slices that overlap every source pixel.
  *
+ * The host packs features channels-last with cost_volume_pack (a pooled device buffer, no page
+ * faults per call) and the backward writes the NCHW gradients directly.
+ *
  * Defines: REAL_IS_DOUBLE (common.h), VEC (1, 2, 4, 8 or 16 channels per vector), NVEC (vectors
  * per padded channel row), NUM_SOURCES, TILE.
  */
 #include "common.h"
 
-/* The backward recomputes the forward's sample positions and must get the same bits (the
- * per-source counts of the forward size its buffers), so no kernel may contract a*b+c
- * differently from another. */
-#pragma OPENCL FP_CONTRACT OFF
+/* Channel loops may fuse a*b+c (FMA); the geometry below may not: the backward recomputes the
+ * forward's sample positions and must get the same bits (the forward's per-source counts size
+ * its buffers), so every geometry function switches contraction off for itself. */
+#pragma OPENCL FP_CONTRACT ON
 
 #ifdef REAL_IS_DOUBLE
 #define REAL_NAME double
@@ -71,44 +74,64 @@ inline real_t hsum(const REALV v) {
 #endif
 }
 
-/* One sample's four taps: rows into the padded source image (hw = the zero row) and weights. */
-typedef struct {
-    uint row[4]; /* (x0,y0) (x0+1,y0) (x0,y0+1) (x0+1,y0+1) */
-    real_t wt[4];
-    int x0, y0;
-} taps_t;
+/* features [N, C, hw] (NCHW) -> packed [N, rows, CP]: channels-last, channels C..CP-1 zero and
+ * rows hw..rows-1 zero (rows = hw + 1 for source images: the tap that misses the image reads
+ * the zero row, so the channel loops need no branches and padding_mode="zeros" holds). */
+__kernel void cost_volume_pack(__global const real_t *feats, const uint images, const uint c_in,
+                               const uint hw, const uint rows, __global real_t *packed) {
+    const uint gid = get_global_id(0);
+    if (gid >= images * rows) return;
+    const uint img = gid / rows, p = gid % rows;
+    __global real_t *dst = packed + (size_t)gid * CP;
+    __global const real_t *src = feats + (size_t)img * c_in * hw + p;
+    for (uint c = 0; c < CP; ++c)
+        dst[c] = (p < hw && c < c_in) ? src[(size_t)c * hw] : REAL_C(0.0);
+}
 
 /* cam (16 reals per (b, s)): P = K_src R K_ref^-1 row-major [0..8], q = K_src t [9..11], the
- * third row of R K_ref^-1 [12..14] and t_z [15]. Pixel (u, v) at depth `depth` lands at
- * p = depth * P (u, v, 1) + q, camera depth z = depth * row3 . (u, v, 1) + t_z. Fills the taps
- * and returns 1 for a valid sample. x, y are in index space: the centre of pixel j is at j. */
-inline int sample_taps(__global const real_t *cam, const real_t u, const real_t v,
-                       const real_t depth, const int w, const int h, taps_t *t) {
-    const real_t z = depth * (cam[12] * u + cam[13] * v + cam[14]) + cam[15];
-    const real_t pz = depth * (cam[6] * u + cam[7] * v + cam[8]) + cam[11];
-    const real_t px = depth * (cam[0] * u + cam[1] * v + cam[2]) + cam[9];
-    const real_t py = depth * (cam[3] * u + cam[4] * v + cam[5]) + cam[10];
-    const real_t x = px / pz - REAL_C(0.5);
-    const real_t y = py / pz - REAL_C(0.5);
-    /* NaN fails every comparison, so degenerate projections are invalid too. */
-    if (!(z > Z_MIN && x > REAL_C(-1.0) && x < (real_t)w && y > REAL_C(-1.0) && y < (real_t)h))
-        return 0;
+ * third row of R K_ref^-1 [12..14] and t_z [15]. ray = (P u, row3 . u) for u = (u, v, 1). */
+inline void ray_terms(__global const real_t *cam, const real_t u, const real_t v, real_t *ray) {
+#pragma OPENCL FP_CONTRACT OFF
+    ray[0] = cam[0] * u + cam[1] * v + cam[2];
+    ray[1] = cam[3] * u + cam[4] * v + cam[5];
+    ray[2] = cam[6] * u + cam[7] * v + cam[8];
+    ray[3] = cam[12] * u + cam[13] * v + cam[14];
+}
+
+/* The point at `depth` along the ray lands at (x, y) in index space (the centre of pixel j is
+ * at j). Returns 1 for a valid sample: camera depth z > 1e-6 and at least one tap inside the
+ * image with non-zero weight, i.e. x in (-1, w), y in (-1, h). NaN fails every comparison. */
+inline int project(__global const real_t *cam, const real_t *ray, const real_t depth,
+                   const int w, const int h, real_t *x, real_t *y) {
+#pragma OPENCL FP_CONTRACT OFF
+    const real_t z = depth * ray[3] + cam[15];
+    const real_t pz = depth * ray[2] + cam[11];
+    *x = (depth * ray[0] + cam[9]) / pz - REAL_C(0.5);
+    *y = (depth * ray[1] + cam[10]) / pz - REAL_C(0.5);
+    return z > Z_MIN && *x > REAL_C(-1.0) && *x < (real_t)w && *y > REAL_C(-1.0)
+        && *y < (real_t)h;
+}
+
+/* Taps of a valid sample: rows (x0,y0) (x0+1,y0) (x0,y0+1) (x0+1,y0+1) of the packed image
+ * (hw = the zero row for a tap outside) and their bilinear weights. */
+inline void bilinear_taps(const real_t x, const real_t y, const int w, const int h, int *x0,
+                          int *y0, uint *row, real_t *wt) {
+#pragma OPENCL FP_CONTRACT OFF
     const real_t xf = floor(x), yf = floor(y);
     const real_t fx = x - xf, fy = y - yf;
-    const int x0 = (int)xf, y0 = (int)yf;
+    *x0 = (int)xf;
+    *y0 = (int)yf;
+    const int in_x0 = *x0 >= 0, in_x1 = *x0 + 1 < w, in_y0 = *y0 >= 0, in_y1 = *y0 + 1 < h;
     const uint zero_row = (uint)(w * h);
-    const int in_x0 = x0 >= 0, in_x1 = x0 + 1 < w, in_y0 = y0 >= 0, in_y1 = y0 + 1 < h;
-    t->x0 = x0;
-    t->y0 = y0;
-    t->row[0] = (in_x0 && in_y0) ? (uint)(y0 * w + x0) : zero_row;
-    t->row[1] = (in_x1 && in_y0) ? (uint)(y0 * w + x0 + 1) : zero_row;
-    t->row[2] = (in_x0 && in_y1) ? (uint)((y0 + 1) * w + x0) : zero_row;
-    t->row[3] = (in_x1 && in_y1) ? (uint)((y0 + 1) * w + x0 + 1) : zero_row;
-    t->wt[0] = (REAL_C(1.0) - fx) * (REAL_C(1.0) - fy);
-    t->wt[1] = fx * (REAL_C(1.0) - fy);
-    t->wt[2] = (REAL_C(1.0) - fx) * fy;
-    t->wt[3] = fx * fy;
-    return 1;
+    const uint base = (uint)(*y0 * w + *x0); /* only used where the tap is inside */
+    row[0] = (in_x0 && in_y0) ? base : zero_row;
+    row[1] = (in_x1 && in_y0) ? base + 1 : zero_row;
+    row[2] = (in_x0 && in_y1) ? base + (uint)w : zero_row;
+    row[3] = (in_x1 && in_y1) ? base + (uint)w + 1 : zero_row;
+    wt[0] = (REAL_C(1.0) - fx) * (REAL_C(1.0) - fy);
+    wt[1] = fx * (REAL_C(1.0) - fy);
+    wt[2] = (REAL_C(1.0) - fx) * fy;
+    wt[3] = fx * fy;
 }
 
 /* Depth of candidate d at pixel p: depths is [B, D, hw] (pixel_step 1) or [B, D] (0). */
@@ -133,55 +156,70 @@ __kernel void cost_volume_forward(__global const real_t *ref, __global const rea
     const real_t v = (real_t)(p / (uint)w) + REAL_C(0.5);
     REALV r[NVEC];
     __global const real_t *ref_row = ref + ((size_t)b * hw + p) * CP;
+#pragma unroll
     for (int k = 0; k < NVEC; ++k) r[k] = VLOAD(ref_row + k * VEC);
+    real_t ray[NUM_SOURCES][4];
     uint valid[NUM_SOURCES];
-    for (int s = 0; s < NUM_SOURCES; ++s) valid[s] = 0;
+    for (int s = 0; s < NUM_SOURCES; ++s) {
+        ray_terms(cams + 16 * ((size_t)b * NUM_SOURCES + s), u, v, ray[s]);
+        valid[s] = 0;
+    }
     uint empty = 0;
     for (uint d = 0; d < D; ++d) {
         const real_t depth = depth_at(depths, b, d, D, p, hw, pixel_step);
-        real_t total = REAL_C(0.0);
+        REALV acc = (REALV)(REAL_C(0.0));
         int any = 0;
         for (int s = 0; s < NUM_SOURCES; ++s) {
             const size_t bs = (size_t)b * NUM_SOURCES + s;
-            taps_t t;
-            if (!sample_taps(cams + 16 * bs, u, v, depth, w, h, &t)) continue;
+            real_t x, y;
+            if (!project(cams + 16 * bs, ray[s], depth, w, h, &x, &y)) continue;
+            int x0, y0;
+            uint row[4];
+            real_t wt[4];
+            bilinear_taps(x, y, w, h, &x0, &y0, row, wt);
             any = 1;
             valid[s] += 1;
             __global const real_t *img = src + bs * (hw + 1) * CP;
-            __global const real_t *t0 = img + (size_t)t.row[0] * CP;
-            __global const real_t *t1 = img + (size_t)t.row[1] * CP;
-            __global const real_t *t2 = img + (size_t)t.row[2] * CP;
-            __global const real_t *t3 = img + (size_t)t.row[3] * CP;
-            REALV acc = (REALV)(REAL_C(0.0));
-            for (int k = 0; k < NVEC; ++k) {
-                const REALV sampled = t.wt[0] * VLOAD(t0 + k * VEC) + t.wt[1] * VLOAD(t1 + k * VEC)
-                                    + t.wt[2] * VLOAD(t2 + k * VEC) + t.wt[3] * VLOAD(t3 + k * VEC);
-                acc += r[k] * sampled;
-            }
-            total += hsum(acc);
+            __global const real_t *t0 = img + (size_t)row[0] * CP;
+            __global const real_t *t1 = img + (size_t)row[1] * CP;
+            __global const real_t *t2 = img + (size_t)row[2] * CP;
+            __global const real_t *t3 = img + (size_t)row[3] * CP;
+            REALV part[NVEC];
+#pragma unroll
+            for (int k = 0; k < NVEC; ++k)
+                part[k] = r[k] * (wt[0] * VLOAD(t0 + k * VEC) + wt[1] * VLOAD(t1 + k * VEC)
+                                  + wt[2] * VLOAD(t2 + k * VEC) + wt[3] * VLOAD(t3 + k * VEC));
+            /* pairwise sum: a chain of log2(NVEC) adds instead of NVEC dependent FMAs */
+#pragma unroll
+            for (int step = 1; step < NVEC; step *= 2)
+#pragma unroll
+                for (int k = 0; k + step < NVEC; k += 2 * step) part[k] += part[k + step];
+            acc += part[0];
         }
-        cost[((size_t)b * D + d) * hw + p] = total * scale;
+        cost[((size_t)b * D + d) * hw + p] = hsum(acc) * scale;
         empty += !any;
     }
-    for (int s = 0; s < NUM_SOURCES; ++s) valid_counts[((size_t)b * NUM_SOURCES + s) * hw + p] = valid[s];
+    for (int s = 0; s < NUM_SOURCES; ++s)
+        valid_counts[((size_t)b * NUM_SOURCES + s) * hw + p] = valid[s];
     empty_counts[(size_t)b * hw + p] = empty;
 }
 
 /* Tile of a sample's top-left tap (x0, y0 in [-1, w-1] x [-1, h-1]). */
-inline uint tile_of(const taps_t *t, const uint tiles_x) {
-    return (uint)((t->y0 + 1) / TILE) * tiles_x + (uint)((t->x0 + 1) / TILE);
+inline uint tile_of(const int x0, const int y0, const uint tiles_x) {
+    return (uint)((y0 + 1) / TILE) * tiles_x + (uint)((x0 + 1) / TILE);
 }
 
-/* Backward, part 1, for batch element b: grad_ref (a gather) and the binning list. One
- * work-item per reference pixel p. offsets[s * hw + p] is the exclusive scan of the forward's
- * valid counts of this b; the samples of (s, p) go to keys/samples[offsets .. + count) with
- * key = s * tiles + tile and sample = p * D + d. */
+/* Backward, part 1, for batch element b: grad_ref (a gather, written NCHW to grad_ref[b]) and
+ * the binning list. One work-item per reference pixel p. offsets[s * hw + p] is the exclusive
+ * scan of the forward's valid counts of this b; the samples of (s, p) go to
+ * keys/samples[offsets .. + count) with key = s * tiles + tile and sample = p * D + d. */
 __kernel void cost_volume_backward_ref(__global const real_t *src, __global const real_t *cams,
                                        __global const real_t *depths, const uint pixel_step,
                                        const uint b, const uint D, const int h, const int w,
-                                       const real_t scale, __global const real_t *grad_cost,
+                                       const uint c_out, const real_t scale,
+                                       __global const real_t *grad_cost,
                                        __global const uint *counts, __global const uint *offsets,
-                                       const uint tiles_x, const uint tiles,
+                                       const uint tiles_x, const uint tiles, const int want_ref,
                                        __global real_t *grad_ref, __global ulong *keys,
                                        __global uint *samples, __global int *err) {
     const uint p = get_global_id(0);
@@ -190,9 +228,12 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
     const real_t u = (real_t)(p % (uint)w) + REAL_C(0.5);
     const real_t v = (real_t)(p / (uint)w) + REAL_C(0.5);
     REALV acc[NVEC];
+#pragma unroll
     for (int k = 0; k < NVEC; ++k) acc[k] = (REALV)(REAL_C(0.0));
+    real_t ray[NUM_SOURCES][4];
     uint pos[NUM_SOURCES], end[NUM_SOURCES];
     for (int s = 0; s < NUM_SOURCES; ++s) {
+        ray_terms(cams + 16 * ((size_t)b * NUM_SOURCES + s), u, v, ray[s]);
         pos[s] = offsets[s * hw + p];
         end[s] = pos[s] + counts[((size_t)b * NUM_SOURCES + s) * hw + p];
     }
@@ -202,21 +243,27 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
         const real_t g = grad_cost[((size_t)b * D + d) * hw + p] * scale;
         for (int s = 0; s < NUM_SOURCES; ++s) {
             const size_t bs = (size_t)b * NUM_SOURCES + s;
-            taps_t t;
-            if (!sample_taps(cams + 16 * bs, u, v, depth, w, h, &t)) continue;
+            real_t x, y;
+            if (!project(cams + 16 * bs, ray[s], depth, w, h, &x, &y)) continue;
+            int x0, y0;
+            uint row[4];
+            real_t wt[4];
+            bilinear_taps(x, y, w, h, &x0, &y0, row, wt);
             if (pos[s] < end[s]) {
-                keys[pos[s]] = (ulong)s * tiles + tile_of(&t, tiles_x);
+                keys[pos[s]] = (ulong)s * tiles + tile_of(x0, y0, tiles_x);
                 samples[pos[s]] = p * D + d;
                 pos[s] += 1;
             } else {
                 mismatch = 1;
             }
+            if (!want_ref) continue;
             __global const real_t *img = src + bs * (hw + 1) * CP;
-            __global const real_t *t0 = img + (size_t)t.row[0] * CP;
-            __global const real_t *t1 = img + (size_t)t.row[1] * CP;
-            __global const real_t *t2 = img + (size_t)t.row[2] * CP;
-            __global const real_t *t3 = img + (size_t)t.row[3] * CP;
-            const real_t w0 = g * t.wt[0], w1 = g * t.wt[1], w2 = g * t.wt[2], w3 = g * t.wt[3];
+            __global const real_t *t0 = img + (size_t)row[0] * CP;
+            __global const real_t *t1 = img + (size_t)row[1] * CP;
+            __global const real_t *t2 = img + (size_t)row[2] * CP;
+            __global const real_t *t3 = img + (size_t)row[3] * CP;
+            const real_t w0 = g * wt[0], w1 = g * wt[1], w2 = g * wt[2], w3 = g * wt[3];
+#pragma unroll
             for (int k = 0; k < NVEC; ++k)
                 acc[k] += w0 * VLOAD(t0 + k * VEC) + w1 * VLOAD(t1 + k * VEC)
                         + w2 * VLOAD(t2 + k * VEC) + w3 * VLOAD(t3 + k * VEC);
@@ -224,8 +271,12 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
     }
     for (int s = 0; s < NUM_SOURCES; ++s) mismatch |= pos[s] != end[s];
     if (mismatch) err[0] = 1; /* benign race: the host only tests for non-zero */
-    __global real_t *dst = grad_ref + (size_t)p * CP;
-    for (int k = 0; k < NVEC; ++k) VSTORE(acc[k], dst + k * VEC);
+    if (!want_ref) return;
+    real_t out[CP];
+#pragma unroll
+    for (int k = 0; k < NVEC; ++k) VSTORE(acc[k], out + k * VEC);
+    __global real_t *dst = grad_ref + (size_t)b * c_out * hw + p;
+    for (uint c = 0; c < c_out; ++c) dst[(size_t)c * hw] = out[c];
 }
 
 /* starts[k] = first position of key k in the sorted keys (lower bound), k in [0, num_keys]. */
@@ -274,42 +325,51 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
         const uint p = sample / D, d = sample % D;
         const real_t u = (real_t)(p % (uint)w) + REAL_C(0.5);
         const real_t v = (real_t)(p / (uint)w) + REAL_C(0.5);
-        taps_t t;
-        if (!sample_taps(cam, u, v, depth_at(depths, b, d, D, p, hw, pixel_step), w, h, &t)) {
+        real_t ray[4], x, y;
+        ray_terms(cam, u, v, ray);
+        if (!project(cam, ray, depth_at(depths, b, d, D, p, hw, pixel_step), w, h, &x, &y)) {
             bad = 1;
             continue;
         }
-        const int ox = t.x0 - x_base, oy = t.y0 - y_base;
+        int x0, y0;
+        uint row[4];
+        real_t wt[4];
+        bilinear_taps(x, y, w, h, &x0, &y0, row, wt);
+        const int ox = x0 - x_base, oy = y0 - y_base;
         if (ox < 0 || ox >= TILE || oy < 0 || oy >= TILE) {
             bad = 1;
             continue;
         }
         const real_t g = grad_cost[((size_t)b * D + d) * hw + p] * scale;
         __global const real_t *ref_row = ref + ((size_t)b * hw + p) * CP;
-        const uint zero_row = hw;
+        REALV r[NVEC];
+#pragma unroll
+        for (int k = 0; k < NVEC; ++k) r[k] = VLOAD(ref_row + k * VEC);
         for (int q = 0; q < 4; ++q) {
-            if (t.row[q] == zero_row) continue; /* tap outside the source image */
-            const real_t coef = g * t.wt[q];
+            if (row[q] == hw) continue; /* tap outside the source image */
+            const real_t coef = g * wt[q];
             __global real_t *dst = slice + (size_t)((oy + (q >> 1)) * SLICE_SIDE + ox + (q & 1)) * CP;
+#pragma unroll
             for (int k = 0; k < NVEC; ++k)
-                VSTORE(VLOAD(dst + k * VEC) + coef * VLOAD(ref_row + k * VEC), dst + k * VEC);
+                VSTORE(VLOAD(dst + k * VEC) + coef * r[k], dst + k * VEC);
         }
     }
     if (bad) err[0] = 1;
 }
 
-/* Backward, part 3: grad_src[s, y*w + x, :] of batch element b = the sum, in a fixed order, of
- * the slices of the (at most 2 x 2) tiles whose region holds pixel (y, x). One work-item per
- * (s, pixel); output channels-last [S, hw, CP]. */
-__kernel void cost_volume_backward_src_gather(__global const real_t *partial, const int h,
-                                              const int w, const uint tiles_x,
-                                              const uint tiles_y, __global real_t *grad_src) {
+/* Backward, part 3: grad_src[b, s, :, pixel] (NCHW) = the sum, in a fixed order, of the slices
+ * of the (at most 2 x 2) tiles whose region holds the pixel. One work-item per (s, pixel). */
+__kernel void cost_volume_backward_src_gather(__global const real_t *partial, const uint b,
+                                              const int h, const int w, const uint c_out,
+                                              const uint tiles_x, const uint tiles_y,
+                                              __global real_t *grad_src) {
     const uint gid = get_global_id(0);
     const uint hw = (uint)(h * w);
     if (gid >= NUM_SOURCES * hw) return;
     const uint s = gid / hw, p = gid % hw;
     const int x = (int)(p % (uint)w), y = (int)(p / (uint)w);
     REALV acc[NVEC];
+#pragma unroll
     for (int k = 0; k < NVEC; ++k) acc[k] = (REALV)(REAL_C(0.0));
     /* Tile tx covers pixels [tx*TILE - 1, tx*TILE + TILE - 1]. */
     const int tx_hi = (x + 1) / TILE, ty_hi = (y + 1) / TILE;
@@ -323,9 +383,13 @@ __kernel void cost_volume_backward_src_gather(__global const real_t *partial, co
             const int ly = y - (ty * TILE - 1), lx = x - (tx * TILE - 1);
             __global const real_t *row =
                 partial + (key * SLICE_SIDE * SLICE_SIDE + (size_t)(ly * SLICE_SIDE + lx)) * CP;
+#pragma unroll
             for (int k = 0; k < NVEC; ++k) acc[k] += VLOAD(row + k * VEC);
         }
     }
-    __global real_t *dst = grad_src + ((size_t)s * hw + p) * CP;
-    for (int k = 0; k < NVEC; ++k) VSTORE(acc[k], dst + k * VEC);
+    real_t out[CP];
+#pragma unroll
+    for (int k = 0; k < NVEC; ++k) VSTORE(acc[k], out + k * VEC);
+    __global real_t *dst = grad_src + ((size_t)b * NUM_SOURCES + s) * c_out * hw + p;
+    for (uint c = 0; c < c_out; ++c) dst[(size_t)c * hw] = out[c];
 }

@@ -226,14 +226,6 @@ def _defines(rt, dtype, channels: int, sources: int):
         nvec * vec
 
 
-def _channels_last(x: torch.Tensor, cp: int, zero_row: bool) -> torch.Tensor:
-    """[..., C, h, w] -> [..., h*w (+1 zero row), cp] zero-padded, contiguous."""
-    *lead, c, h, w = x.shape
-    out = x.new_zeros(*lead, h * w + int(zero_row), cp)
-    out[..., :h * w, :c] = x.detach().reshape(*lead, c, h * w).transpose(-1, -2)
-    return out
-
-
 def _local_size(rt, kernel, items: int) -> int:
     """Work-items per group: CPU drivers run a group as a loop on one thread, so a few groups per
     core suffice; GPUs get their usual 64-256."""
@@ -245,24 +237,38 @@ def _launch_1d(rt, kernel, items: int, *args):
     rt.launch(kernel, (items,), (_local_size(rt, kernel, items),), *args)
 
 
-def _forward_opencl(ref_cl, src_cl, cams, depths, B, S, C, D, h, w, defines):
+def _pack(rt, feats: torch.Tensor, images: int, c: int, hw: int, rows: int, cp: int, defines):
+    """NCHW features -> a pooled device buffer [images, rows, cp] (see cost_volume_pack)."""
+    packed = rt.scratch((images, rows, cp), feats.dtype)
+    k = rt.kernel(_PROGRAM, "cost_volume_pack", defines)
+    _launch_1d(rt, k, images * rows, rt.upload(feats).buf, np.uint32(images), np.uint32(c),
+               np.uint32(hw), np.uint32(rows), packed.buf)
+    return packed
+
+
+def _forward_opencl(ref_feats, src_feats, cams, depths, dims, defines, cp):
+    """Returns (cost, valid [B,S,hw] int32, empty [B,hw] int32, packed ref, packed src)."""
     rt = get_runtime()
-    real = np.float64 if ref_cl.dtype == torch.float64 else np.float32
+    B, S, C, D, h, w = dims
+    dtype = ref_feats.dtype
+    real = np.float64 if dtype == torch.float64 else np.float32
     hw = h * w
-    cost = rt.empty((B, D, h, w), ref_cl.dtype)
+    ref_cl = _pack(rt, ref_feats.detach().contiguous(), B, C, hw, hw, cp, defines)
+    src_cl = _pack(rt, src_feats.detach().contiguous(), B * S, C, hw, hw + 1, cp, defines)
+    cost = rt.empty((B, D, h, w), dtype)
     valid = rt.empty((B, S, hw), torch.int32)
     empty = rt.empty((B, hw), torch.int32)
     k = rt.kernel(_PROGRAM, "cost_volume_forward", defines)
-    _launch_1d(rt, k, B * hw, rt.upload(ref_cl).buf, rt.upload(src_cl).buf, rt.upload(cams).buf,
-               rt.upload(depths).buf, np.uint32(depths.dim() == 4), np.uint32(B), np.uint32(D),
-               np.int32(h), np.int32(w), real(1.0 / (S * math.sqrt(C))), cost.buf, valid.buf,
-               empty.buf)
-    return cost.torch(), valid.torch(), empty.torch()
+    _launch_1d(rt, k, B * hw, ref_cl.buf, src_cl.buf, rt.upload(cams).buf, rt.upload(depths).buf,
+               np.uint32(depths.dim() == 4), np.uint32(B), np.uint32(D), np.int32(h),
+               np.int32(w), real(1.0 / (S * math.sqrt(C))), cost.buf, valid.buf, empty.buf)
+    return cost.torch(), valid.torch(), empty.torch(), ref_cl, src_cl
 
 
-def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, B, S, C, D, h, w, defines,
+def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, dims, defines,
                      need_ref: bool, need_src: bool):
     rt = get_runtime()
+    B, S, C, D, h, w = dims
     dtype = ref_cl.dtype
     real = np.float64 if dtype == torch.float64 else np.float32
     u = np.uint32
@@ -275,78 +281,63 @@ def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, B, S, C, D,
     grad_cost = grad_cost.contiguous().to(dtype)
     g_buf, cams_buf, depths_buf = (rt.upload(grad_cost).buf, rt.upload(cams).buf,
                                    rt.upload(depths).buf)
-    src_buf, ref_buf = rt.upload(src_cl).buf, rt.upload(ref_cl).buf
+    valid_buf = rt.upload(valid).buf
     k_ref = rt.kernel(_PROGRAM, "cost_volume_backward_ref", defines)
     k_starts = rt.kernel(_PROGRAM, "cost_volume_segment_starts", defines)
     k_tiles = rt.kernel(_PROGRAM, "cost_volume_backward_src_tiles", defines)
     k_gather = rt.kernel(_PROGRAM, "cost_volume_backward_src_gather", defines)
     err = rt.zeros((1,), torch.int32)
-    grad_ref = rt.empty((B, hw, cp), dtype)
-    grad_src = rt.empty((B, S, hw, cp), dtype)
+    grad_ref = rt.empty((B, C, h, w), dtype) if need_ref else None
+    grad_src = rt.empty((B, S, C, h, w), dtype) if need_src else None
     partial = rt.scratch((S * tiles * (TILE + 1) ** 2, cp), dtype)
     key_bits = bits_needed(S * tiles)
-    valid_buf = rt.upload(valid).buf
-    elem = dtype.itemsize
     # One batch element at a time bounds the binning buffers to S*D*h*w samples.
     for b in range(B):
-        counts = rt.upload(valid[b].reshape(-1))
         offsets = rt.scratch((S * hw,), torch.int32)
-        n = exclusive_scan(rt, counts, S * hw, out=offsets)
+        n = exclusive_scan(rt, rt.upload(valid[b].reshape(-1)), S * hw, out=offsets)
         keys = rt.scratch((max(n, 1),), torch.int64)
         samples = rt.scratch((max(n, 1),), torch.int32)
-        ref_out = rt.scratch((hw, cp), dtype)
-        _launch_1d(rt, k_ref, hw, src_buf, cams_buf, depths_buf, pixel_step, u(b), u(D),
-                   np.int32(h), np.int32(w), scale, g_buf, valid_buf, offsets.buf,
-                   u(tiles_x), u(tiles), ref_out.buf, keys.buf, samples.buf, err.buf)
-        rt.cl.enqueue_copy(rt.queue, grad_ref.buf, ref_out.buf, byte_count=hw * cp * elem,
-                           dst_offset=b * hw * cp * elem)
+        _launch_1d(rt, k_ref, hw, src_cl.buf, cams_buf, depths_buf, pixel_step, u(b), u(D),
+                   np.int32(h), np.int32(w), u(C), scale, g_buf, valid_buf, offsets.buf,
+                   u(tiles_x), u(tiles), np.int32(need_ref),
+                   grad_ref.buf if need_ref else partial.buf, keys.buf, samples.buf, err.buf)
         if not need_src:
             continue
         sorted_keys, sorted_samples = radix_sort_pairs(rt, keys, n, key_bits, values=samples)
         starts = rt.scratch((S * tiles + 1,), torch.int32)
         _launch_1d(rt, k_starts, S * tiles + 1, sorted_keys.buf, u(n), u(S * tiles), starts.buf)
-        _launch_1d(rt, k_tiles, S * tiles, ref_buf, cams_buf, depths_buf, pixel_step, u(b), u(D),
-                   np.int32(h), np.int32(w), scale, g_buf, sorted_samples.buf, starts.buf,
+        _launch_1d(rt, k_tiles, S * tiles, ref_cl.buf, cams_buf, depths_buf, pixel_step, u(b),
+                   u(D), np.int32(h), np.int32(w), scale, g_buf, sorted_samples.buf, starts.buf,
                    u(tiles_x), u(tiles), partial.buf, err.buf)
-        src_out = rt.scratch((S, hw, cp), dtype)
-        _launch_1d(rt, k_gather, S * hw, partial.buf, np.int32(h), np.int32(w), u(tiles_x),
-                   u(tiles_y), src_out.buf)
-        rt.cl.enqueue_copy(rt.queue, grad_src.buf, src_out.buf, byte_count=S * hw * cp * elem,
-                           dst_offset=b * S * hw * cp * elem)
+        _launch_1d(rt, k_gather, S * hw, partial.buf, u(b), np.int32(h), np.int32(w), u(C),
+                   u(tiles_x), u(tiles_y), grad_src.buf)
     if int(err.torch()[0]):
         raise RuntimeError("cost_volume backward: the recomputed samples disagree with the "
                            "forward's (a device that does not honour FP_CONTRACT OFF?)")
-    d_ref = d_src = None
-    if need_ref:
-        d_ref = grad_ref.torch()[..., :C].transpose(1, 2).reshape(B, C, h, w).contiguous()
-    if need_src:
-        d_src = grad_src.torch()[..., :C].transpose(2, 3).reshape(B, S, C, h, w).contiguous()
-    return d_ref, d_src
+    return (grad_ref.torch() if need_ref else None), (grad_src.torch() if need_src else None)
 
 
 class _PlaneSweepCostVolumeOpenCL(torch.autograd.Function):
     @staticmethod
     def forward(ctx, ref_feats, src_feats, cams, depths, dims):
-        B, S, C, D, h, w = dims
-        defines, cp = _defines(get_runtime(), ref_feats.dtype, C, S)
-        ref_cl = _channels_last(ref_feats, cp, zero_row=False)
-        src_cl = _channels_last(src_feats, cp, zero_row=True)
-        cost, valid, empty = _forward_opencl(ref_cl, src_cl, cams, depths, B, S, C, D, h, w,
-                                             defines)
-        ctx.save_for_backward(ref_cl, src_cl, cams, depths, valid)
+        defines, cp = _defines(get_runtime(), ref_feats.dtype, dims[2], dims[1])
+        cost, valid, empty, ref_cl, src_cl = _forward_opencl(ref_feats, src_feats, cams, depths,
+                                                             dims, defines, cp)
+        ctx.save_for_backward(cams, depths, valid)
+        # The packed features stay on the device for the backward (pooled buffers).
+        ctx.packed = (ref_cl, src_cl)
         ctx.dims, ctx.defines = dims, defines
         ctx.mark_non_differentiable(valid, empty)
         return cost, valid, empty
 
     @staticmethod
     def backward(ctx, grad_cost, *_):
-        ref_cl, src_cl, cams, depths, valid = ctx.saved_tensors
-        B, S, C, D, h, w = ctx.dims
+        cams, depths, valid = ctx.saved_tensors
         need_ref, need_src = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         d_ref = d_src = None
         if need_ref or need_src:
-            d_ref, d_src = _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, B, S,
-                                            C, D, h, w, ctx.defines, need_ref, need_src)
+            d_ref, d_src = _backward_opencl(grad_cost, *ctx.packed, cams, depths, valid,
+                                            ctx.dims, ctx.defines, need_ref, need_src)
         return d_ref, d_src, None, None, None
 
 

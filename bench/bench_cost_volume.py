@@ -1,0 +1,201 @@
+"""Benchmark: plane-sweep cost volume, OpenCL vs the MVSplat-style torch reference.
+
+Settings of issue 3 (6 views, each the reference of one batch row matched against its 2
+nearest views, as MVSplat flattens (batch, view)):
+  * scale 1: C=128, 64x64 features, D=128 candidates shared per view;
+  * scale 2: C=128, 128x128 features, D=32 per-pixel candidates around a previous estimate.
+Forward and forward+backward (gradients to both feature tensors), medians over repeats after a
+warm-up, both backends in the same run. Errors are max |opencl - reference| over the float32
+reference, absolute and relative to max |reference| (the float64 reference is the tie-breaker:
+``err64`` is each fp32 result against it). Peak memory is the growth of the process's peak
+resident set (VmHWM, reset through /proc/self/clear_refs) over one call: it counts torch tensors,
+OpenCL buffers and driver scratch alike.
+
+    PYTHONPATH=. python bench/bench_cost_volume.py [--quick]
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import math
+import statistics
+import time
+from typing import Callable, Dict, List
+
+import torch
+
+from volsplat_cl.ops.cost_volume import (inverse_depth_candidates, plane_sweep_cost_volume,
+                                         plane_sweep_cost_volume_reference)
+
+
+def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
+    theta = float(axis_angle.norm())
+    if theta == 0:
+        return torch.eye(3, dtype=torch.float64)
+    k = axis_angle / theta
+    kx = torch.tensor([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]], dtype=torch.float64)
+    return torch.eye(3, dtype=torch.float64) + math.sin(theta) * kx + (1 - math.cos(theta)) * kx @ kx
+
+
+def make_views(views: int, sources: int, h: int, w: int, seed: int = 0):
+    """A smooth RealEstate-like path of ``views`` cameras; each view is matched against its
+    ``sources`` nearest views. Returns K_ref [V,3,3], K_src [V,S,3,3], ref_to_src [V,S,4,4]."""
+    gen = torch.Generator().manual_seed(seed)
+    K = torch.tensor([[0.9 * w, 0, w / 2], [0, 0.9 * h, h / 2], [0, 0, 1]], dtype=torch.float64)
+    world_to_cam = []
+    for v in range(views):
+        R = _rotation(torch.tensor([0.0, 0.05 * v, 0.0], dtype=torch.float64)
+                      + 0.01 * torch.randn(3, generator=gen, dtype=torch.float64))
+        centre = torch.tensor([0.15 * v, 0.02 * math.sin(v), 0.1 * v], dtype=torch.float64)
+        m = torch.eye(4, dtype=torch.float64)
+        m[:3, :3] = R
+        m[:3, 3] = -R @ centre
+        world_to_cam.append(m)
+    world_to_cam = torch.stack(world_to_cam)
+    centres = torch.linalg.inv(world_to_cam)[:, :3, 3]
+    dist = torch.cdist(centres, centres) + torch.eye(views, dtype=torch.float64) * 1e9
+    nearest = dist.argsort(1)[:, :sources]
+    ref_to_src = world_to_cam[nearest] @ torch.linalg.inv(world_to_cam)[:, None]
+    return K.expand(views, 3, 3).clone(), K.expand(views, sources, 3, 3).clone(), ref_to_src
+
+
+def make_setting(name: str, views: int, sources: int, channels: int, h: int, w: int,
+                 depths: int, per_pixel: bool, seed: int = 0) -> Dict:
+    gen = torch.Generator().manual_seed(seed)
+    K_ref, K_src, ref_to_src = make_views(views, sources, h, w, seed)
+    near = torch.full((views,), 0.5, dtype=torch.float64)
+    far = torch.full((views,), 20.0, dtype=torch.float64)
+    if per_pixel:
+        # coarse-to-fine: candidates within +-10% inverse depth of a previous estimate
+        prev = 2.0 + torch.rand(views, 1, h, w, generator=gen, dtype=torch.float64)
+        steps = torch.linspace(-0.1, 0.1, depths, dtype=torch.float64)[None, :, None, None]
+        cand = 1.0 / ((1.0 / prev) * (1.0 + steps))
+    else:
+        cand = inverse_depth_candidates(near, far, depths)
+    ref = torch.randn(views, channels, h, w, generator=gen, dtype=torch.float64)
+    src = torch.randn(views, sources, channels, h, w, generator=gen, dtype=torch.float64)
+    return dict(name=name, args=(ref, src, K_ref, K_src, ref_to_src, cand),
+                shape=f"V={views} S={sources} C={channels} {h}x{w} D={depths}"
+                      f"{' per-pixel' if per_pixel else ''}")
+
+
+def _as(args, dtype):
+    return tuple(a.to(dtype) for a in args)
+
+
+def _peak_rss_growth(fn: Callable[[], object]) -> float:
+    """MiB the process's peak RSS grows by while fn runs (Linux; NaN where unavailable)."""
+    def read(field):
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(field):
+                    return int(line.split()[1]) / 1024.0
+        return float("nan")
+    gc.collect()
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        return float("nan")
+    base = read("VmRSS:")
+    result = fn()
+    peak = read("VmHWM:")
+    del result
+    return peak - base
+
+
+def _median_time(fn: Callable[[], object], repeats: int) -> float:
+    fn()  # warm-up (builds kernels)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _fwd(op, args, **kw):
+    with torch.no_grad():
+        return op(*args, **kw)
+
+
+def _fwd_bwd(op, args, grad, **kw):
+    ref = args[0].clone().requires_grad_(True)
+    src = args[1].clone().requires_grad_(True)
+    cost = op(ref, src, *args[2:], **kw)
+    cost.backward(grad)
+    return cost.detach(), ref.grad, src.grad
+
+
+def _errors(got, want):
+    err = max(float((g - w).abs().max()) for g, w in zip(got, want))
+    scale = max(float(w.abs().max()) for w in want)
+    return err, err / scale
+
+
+def run(quick: bool = False) -> List[Dict]:
+    torch.set_grad_enabled(True)
+    if quick:
+        settings = [make_setting("scale 1 (quick)", 2, 2, 32, 32, 32, 32, False),
+                    make_setting("scale 2 (quick)", 2, 2, 32, 48, 48, 16, True)]
+        repeats = 3
+    else:
+        settings = [make_setting("scale 1", 6, 2, 128, 64, 64, 128, False),
+                    make_setting("scale 2", 6, 2, 128, 128, 128, 32, True)]
+        repeats = 3
+    opencl = lambda *a, **k: plane_sweep_cost_volume(*a, backend="opencl", **k)  # noqa: E731
+    reference = plane_sweep_cost_volume_reference
+    rows = []
+    for st in settings:
+        args64 = st["args"]
+        args = _as(args64, torch.float32)
+        grad = torch.randn(args[0].shape[0], args[5].shape[1], *args[0].shape[2:],
+                           generator=torch.Generator().manual_seed(1))
+        out_cl = _fwd_bwd(opencl, args, grad)
+        out_ref = _fwd_bwd(reference, args, grad)
+        out_64 = _fwd_bwd(reference, args64, grad.double())
+        _, stats = _fwd(opencl, args, return_stats=True)
+        abs_err, rel_err = _errors(out_cl, out_ref)
+        _, rel_cl64 = _errors([o.double() for o in out_cl], out_64)
+        _, rel_ref64 = _errors([o.double() for o in out_ref], out_64)
+        del out_cl, out_ref, out_64
+        for mode in ("fwd", "fwd+bwd"):
+            if mode == "fwd":
+                run_cl = lambda: _fwd(opencl, args)  # noqa: E731
+                run_ref = lambda: _fwd(reference, args)  # noqa: E731
+            else:
+                run_cl = lambda: _fwd_bwd(opencl, args, grad)  # noqa: E731
+                run_ref = lambda: _fwd_bwd(reference, args, grad)  # noqa: E731
+            mem_cl = _peak_rss_growth(run_cl)
+            mem_ref = _peak_rss_growth(run_ref)
+            t_cl = _median_time(run_cl, repeats)
+            t_ref = _median_time(run_ref, repeats)
+            rows.append(dict(setting=st["name"], shape=st["shape"], mode=mode,
+                             opencl_ms=1e3 * t_cl, reference_ms=1e3 * t_ref,
+                             speedup=t_ref / t_cl, opencl_peak_mib=mem_cl,
+                             reference_peak_mib=mem_ref, memory_ratio=mem_ref / mem_cl,
+                             max_abs_err=abs_err, max_rel_err=rel_err,
+                             rel_err_opencl_vs_fp64=rel_cl64, rel_err_reference_vs_fp64=rel_ref64,
+                             skipped_samples=stats.skipped_sample_fraction,
+                             skipped_candidates=stats.skipped_candidate_fraction))
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
+    rows = run(quick=parser.parse_args().quick)
+    cols = [("setting", "{}"), ("shape", "{}"), ("mode", "{}"), ("opencl_ms", "{:.1f}"),
+            ("reference_ms", "{:.1f}"), ("speedup", "{:.2f}x"), ("opencl_peak_mib", "{:.0f}"),
+            ("reference_peak_mib", "{:.0f}"), ("memory_ratio", "{:.1f}x"),
+            ("max_abs_err", "{:.2e}"), ("max_rel_err", "{:.2e}"),
+            ("rel_err_opencl_vs_fp64", "{:.2e}"), ("rel_err_reference_vs_fp64", "{:.2e}"),
+            ("skipped_samples", "{:.1%}"), ("skipped_candidates", "{:.1%}")]
+    print("| " + " | ".join(c for c, _ in cols) + " |")
+    print("|" + "---|" * len(cols))
+    for r in rows:
+        print("| " + " | ".join(f.format(r[c]) for c, f in cols) + " |")
+
+
+if __name__ == "__main__":
+    main()
