@@ -38,15 +38,18 @@
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
 
+/* VLOAD/VSTORE touch packed rows of device buffers: CP is a multiple of VEC and OpenCL aligns
+ * buffers to CL_DEVICE_MEM_BASE_ADDR_ALIGN (at least the largest vector type), so every row is
+ * vector-aligned and is read with whole aligned vector loads. PSTORE writes private arrays. */
 #if VEC == 1
 #define REALV real_t
-#define VLOAD(ptr) (*(ptr))
-#define VSTORE(val, ptr) (*(ptr) = (val))
+#define PSTORE(val, ptr) (*(ptr) = (val))
 #else
 #define REALV CAT(REAL_NAME, VEC)
-#define VLOAD(ptr) CAT(vload, VEC)(0, ptr)
-#define VSTORE(val, ptr) CAT(vstore, VEC)(val, 0, ptr)
+#define PSTORE(val, ptr) CAT(vstore, VEC)(val, 0, ptr)
 #endif
+#define VLOAD(ptr) (*(__global const REALV *)(ptr))
+#define VSTORE(val, ptr) (*(__global REALV *)(ptr) = (val))
 
 #define CP (NVEC * VEC)
 #define Z_MIN REAL_C(1e-6)
@@ -76,16 +79,33 @@ inline real_t hsum(const REALV v) {
 
 /* features [N, C, hw] (NCHW) -> packed [N, rows, CP]: channels-last, channels C..CP-1 zero and
  * rows hw..rows-1 zero (rows = hw + 1 for source images: the tap that misses the image reads
- * the zero row, so the channel loops need no branches and padding_mode="zeros" holds). */
+ * the zero row, so the channel loops need no branches and padding_mode="zeros" holds). One
+ * work-item transposes a VEC x VEC block (pixels x channels) through private memory: rows of
+ * the input are read contiguously, the output is written in whole aligned vectors. */
 __kernel void cost_volume_pack(__global const real_t *feats, const uint images, const uint c_in,
                                const uint hw, const uint rows, __global real_t *packed) {
+    const uint pixel_blocks = (rows + VEC - 1) / VEC;
     const uint gid = get_global_id(0);
-    if (gid >= images * rows) return;
-    const uint img = gid / rows, p = gid % rows;
-    __global real_t *dst = packed + (size_t)gid * CP;
-    __global const real_t *src = feats + (size_t)img * c_in * hw + p;
-    for (uint c = 0; c < CP; ++c)
-        dst[c] = (p < hw && c < c_in) ? src[(size_t)c * hw] : REAL_C(0.0);
+    if (gid >= images * pixel_blocks * NVEC) return;
+    const uint cb = gid % NVEC, pb = (gid / NVEC) % pixel_blocks, img = gid / (NVEC * pixel_blocks);
+    const uint c0 = cb * VEC, p0 = pb * VEC;
+    real_t tile[VEC][VEC]; /* [pixel][channel] */
+    for (uint ci = 0; ci < VEC; ++ci) {
+        const uint c = c0 + ci;
+        for (uint pi = 0; pi < VEC; ++pi) {
+            const uint p = p0 + pi;
+            tile[pi][ci] = (c < c_in && p < hw) ? feats[((size_t)img * c_in + c) * hw + p]
+                                                : REAL_C(0.0);
+        }
+    }
+    for (uint pi = 0; pi < VEC && p0 + pi < rows; ++pi) {
+        __global real_t *dst = packed + ((size_t)img * rows + p0 + pi) * CP + c0;
+#if VEC == 1
+        VSTORE(tile[pi][0], dst);
+#else
+        VSTORE(CAT(vload, VEC)(0, tile[pi]), dst);
+#endif
+    }
 }
 
 /* cam (16 reals per (b, s)): P = K_src R K_ref^-1 row-major [0..8], q = K_src t [9..11], the
@@ -108,8 +128,35 @@ inline int project(__global const real_t *cam, const real_t *ray, const real_t d
     const real_t pz = depth * ray[2] + cam[11];
     *x = (depth * ray[0] + cam[9]) / pz - REAL_C(0.5);
     *y = (depth * ray[1] + cam[10]) / pz - REAL_C(0.5);
-    return z > Z_MIN && *x > REAL_C(-1.0) && *x < (real_t)w && *y > REAL_C(-1.0)
-        && *y < (real_t)h;
+    /* bitwise & keeps this branch-free, so loops over candidates vectorise */
+    return (z > Z_MIN) & (*x > REAL_C(-1.0)) & (*x < (real_t)w) & (*y > REAL_C(-1.0))
+        & (*y < (real_t)h);
+}
+
+/* Candidates per geometry chunk: project_chunk() is project() on 16 candidates at once in
+ * explicit 16-wide vectors (element for element the same IEEE operations, so the same bits as
+ * the scalar project() that the tile pass uses); the channel work follows per valid sample. */
+#define CHUNK 16
+typedef CAT(REAL_NAME, 16) chunk_t;
+#ifdef REAL_IS_DOUBLE
+#define CHUNK_MASK(m) convert_int16(m)
+#else
+#define CHUNK_MASK(m) (m)
+#endif
+
+inline void project_chunk(__global const real_t *cam, const real_t *ray, const real_t *dep,
+                          const int w, const int h, real_t *xs, real_t *ys, int *ok) {
+#pragma OPENCL FP_CONTRACT OFF
+    const chunk_t depth = vload16(0, dep);
+    const chunk_t z = depth * ray[3] + cam[15];
+    const chunk_t pz = depth * ray[2] + cam[11];
+    const chunk_t x = (depth * ray[0] + cam[9]) / pz - REAL_C(0.5);
+    const chunk_t y = (depth * ray[1] + cam[10]) / pz - REAL_C(0.5);
+    const int16 valid = CHUNK_MASK((z > Z_MIN) & (x > REAL_C(-1.0)) & (x < (real_t)w)
+                                   & (y > REAL_C(-1.0)) & (y < (real_t)h));
+    vstore16(x, 0, xs);
+    vstore16(y, 0, ys);
+    vstore16(valid, 0, ok);
 }
 
 /* Taps of a valid sample: rows (x0,y0) (x0+1,y0) (x0,y0+1) (x0+1,y0+1) of the packed image
@@ -141,6 +188,28 @@ inline real_t depth_at(__global const real_t *depths, const uint b, const uint d
     return depths[((size_t)b * D + d) * plane + (size_t)p * pixel_step];
 }
 
+/* r . row over the padded channels. */
+inline real_t dot_row(const REALV *r, __global const real_t *row) {
+    /* two accumulators halve the dependent FMA chain */
+    REALV a0 = (REALV)(REAL_C(0.0)), a1 = (REALV)(REAL_C(0.0));
+#pragma unroll
+    for (int k = 0; k + 1 < NVEC; k += 2) {
+        a0 += r[k] * VLOAD(row + k * VEC);
+        a1 += r[k + 1] * VLOAD(row + (k + 1) * VEC);
+    }
+#if NVEC % 2
+    a0 += r[NVEC - 1] * VLOAD(row + (NVEC - 1) * VEC);
+#endif
+    return hsum(a0 + a1);
+}
+
+/* Consecutive candidates of one pixel move along the epipolar line by a fraction of a pixel,
+ * so they mostly share taps. Every kernel below keeps the previous sample's four taps per source
+ * and does channel work once per distinct tap, not once per sample:
+ *   forward: cost = sum_k w_k (r . src[tap_k]), each tap's dot product computed once;
+ *   backward: the scalar weights of a tap are summed while consecutive samples keep hitting it,
+ *             and one channel-wide multiply-add is done when it is left behind ("flushed"). */
+
 /* One work-item per (b, p): its reference row stays in registers over all D x S samples. */
 __kernel void cost_volume_forward(__global const real_t *ref, __global const real_t *src,
                                   __global const real_t *cams, __global const real_t *depths,
@@ -160,48 +229,109 @@ __kernel void cost_volume_forward(__global const real_t *ref, __global const rea
     for (int k = 0; k < NVEC; ++k) r[k] = VLOAD(ref_row + k * VEC);
     real_t ray[NUM_SOURCES][4];
     uint valid[NUM_SOURCES];
+    uint seen_row[NUM_SOURCES][4]; /* the previous sample's taps and their dot products */
+    real_t seen_dot[NUM_SOURCES][4];
     for (int s = 0; s < NUM_SOURCES; ++s) {
         ray_terms(cams + 16 * ((size_t)b * NUM_SOURCES + s), u, v, ray[s]);
         valid[s] = 0;
+        for (int q = 0; q < 4; ++q) {
+            seen_row[s][q] = hw;
+            seen_dot[s][q] = REAL_C(0.0);
+        }
     }
     uint empty = 0;
-    for (uint d = 0; d < D; ++d) {
-        const real_t depth = depth_at(depths, b, d, D, p, hw, pixel_step);
-        REALV acc = (REALV)(REAL_C(0.0));
-        int any = 0;
+    for (uint d0 = 0; d0 < D; d0 += CHUNK) {
+        const uint n = min((uint)CHUNK, D - d0);
+        real_t dep[CHUNK], total[CHUNK];
+        int any[CHUNK];
+        for (int i = 0; i < CHUNK; ++i) {
+            dep[i] = depth_at(depths, b, min(d0 + i, D - 1), D, p, hw, pixel_step);
+            total[i] = REAL_C(0.0);
+            any[i] = 0;
+        }
+        /* unrolled over sources and taps so the tap caches live in registers */
+#pragma unroll
         for (int s = 0; s < NUM_SOURCES; ++s) {
             const size_t bs = (size_t)b * NUM_SOURCES + s;
-            real_t x, y;
-            if (!project(cams + 16 * bs, ray[s], depth, w, h, &x, &y)) continue;
-            int x0, y0;
-            uint row[4];
-            real_t wt[4];
-            bilinear_taps(x, y, w, h, &x0, &y0, row, wt);
-            any = 1;
-            valid[s] += 1;
+            __global const real_t *cam = cams + 16 * bs;
+            real_t xs[CHUNK], ys[CHUNK];
+            int ok[CHUNK];
+            project_chunk(cam, ray[s], dep, w, h, xs, ys, ok);
             __global const real_t *img = src + bs * (hw + 1) * CP;
-            __global const real_t *t0 = img + (size_t)row[0] * CP;
-            __global const real_t *t1 = img + (size_t)row[1] * CP;
-            __global const real_t *t2 = img + (size_t)row[2] * CP;
-            __global const real_t *t3 = img + (size_t)row[3] * CP;
-            REALV part[NVEC];
+            for (uint i = 0; i < n; ++i) {
+                if (!ok[i]) continue;
+                int x0, y0;
+                uint row[4];
+                real_t wt[4], dots[4];
+                bilinear_taps(xs[i], ys[i], w, h, &x0, &y0, row, wt);
+                any[i] = 1;
+                valid[s] += 1;
 #pragma unroll
-            for (int k = 0; k < NVEC; ++k)
-                part[k] = r[k] * (wt[0] * VLOAD(t0 + k * VEC) + wt[1] * VLOAD(t1 + k * VEC)
-                                  + wt[2] * VLOAD(t2 + k * VEC) + wt[3] * VLOAD(t3 + k * VEC));
-            /* pairwise sum: a chain of log2(NVEC) adds instead of NVEC dependent FMAs */
+                for (int q = 0; q < 4; ++q) {
+                    real_t dq = REAL_C(0.0); /* the zero row's dot product */
+                    int found = row[q] == hw;
 #pragma unroll
-            for (int step = 1; step < NVEC; step *= 2)
+                    for (int j = 0; j < 4; ++j) { /* selects, not branches */
+                        const int match = seen_row[s][j] == row[q];
+                        dq = match ? seen_dot[s][j] : dq;
+                        found |= match;
+                    }
+                    if (!found) dq = dot_row(r, img + (size_t)row[q] * CP);
+                    dots[q] = dq;
+                }
 #pragma unroll
-                for (int k = 0; k + step < NVEC; k += 2 * step) part[k] += part[k + step];
-            acc += part[0];
+                for (int q = 0; q < 4; ++q) {
+                    seen_row[s][q] = row[q];
+                    seen_dot[s][q] = dots[q];
+                }
+                total[i] += wt[0] * dots[0] + wt[1] * dots[1] + wt[2] * dots[2] + wt[3] * dots[3];
+            }
         }
-        cost[((size_t)b * D + d) * hw + p] = hsum(acc) * scale;
-        empty += !any;
+        for (uint i = 0; i < n; ++i) {
+            cost[((size_t)b * D + d0 + i) * hw + p] = total[i] * scale;
+            empty += !any[i];
+        }
     }
     for (int s = 0; s < NUM_SOURCES; ++s)
         valid_counts[((size_t)b * NUM_SOURCES + s) * hw + p] = valid[s];
     empty_counts[(size_t)b * hw + p] = empty;
+}
+
+/* Pending scalar weights of up to four taps (slot free: tag == none). Before a new sample's
+ * taps are added, the pending taps it does not share are flushed by the caller. */
+typedef struct {
+    uint tag[4];
+    real_t coef[4];
+} pending_t;
+
+inline void pending_clear(pending_t *pd, const uint none) {
+    for (int j = 0; j < 4; ++j) {
+        pd->tag[j] = none;
+        pd->coef[j] = REAL_C(0.0);
+    }
+}
+
+/* Is pending slot j's tap among the new taps? */
+inline int pending_kept(const pending_t *pd, const int j, const uint *tags) {
+    return (pd->tag[j] == tags[0]) | (pd->tag[j] == tags[1]) | (pd->tag[j] == tags[2])
+         | (pd->tag[j] == tags[3]);
+}
+
+/* Add weight c to tap `tag` (after the flush at most four distinct taps are pending). */
+inline void pending_add(pending_t *pd, const uint tag, const real_t c, const uint none) {
+    for (int j = 0; j < 4; ++j) {
+        if (pd->tag[j] == tag) {
+            pd->coef[j] += c;
+            return;
+        }
+    }
+    for (int j = 0; j < 4; ++j) {
+        if (pd->tag[j] == none) {
+            pd->tag[j] = tag;
+            pd->coef[j] = c;
+            return;
+        }
+    }
 }
 
 /* Tile of a sample's top-left tap (x0, y0 in [-1, w-1] x [-1, h-1]). */
@@ -232,49 +362,72 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
     for (int k = 0; k < NVEC; ++k) acc[k] = (REALV)(REAL_C(0.0));
     real_t ray[NUM_SOURCES][4];
     uint pos[NUM_SOURCES], end[NUM_SOURCES];
+    pending_t pend[NUM_SOURCES]; /* tag = source row, none = hw (the zero row) */
     for (int s = 0; s < NUM_SOURCES; ++s) {
         ray_terms(cams + 16 * ((size_t)b * NUM_SOURCES + s), u, v, ray[s]);
         pos[s] = offsets[s * hw + p];
         end[s] = pos[s] + counts[((size_t)b * NUM_SOURCES + s) * hw + p];
+        pending_clear(&pend[s], hw);
     }
     int mismatch = 0;
-    for (uint d = 0; d < D; ++d) {
-        const real_t depth = depth_at(depths, b, d, D, p, hw, pixel_step);
-        const real_t g = grad_cost[((size_t)b * D + d) * hw + p] * scale;
+    for (uint d0 = 0; d0 < D; d0 += CHUNK) {
+        const uint n = min((uint)CHUNK, D - d0);
+        real_t dep[CHUNK], gs[CHUNK];
+        for (int i = 0; i < CHUNK; ++i) {
+            const uint d = min(d0 + i, D - 1);
+            dep[i] = depth_at(depths, b, d, D, p, hw, pixel_step);
+            gs[i] = grad_cost[((size_t)b * D + d) * hw + p] * scale;
+        }
         for (int s = 0; s < NUM_SOURCES; ++s) {
             const size_t bs = (size_t)b * NUM_SOURCES + s;
-            real_t x, y;
-            if (!project(cams + 16 * bs, ray[s], depth, w, h, &x, &y)) continue;
-            int x0, y0;
-            uint row[4];
-            real_t wt[4];
-            bilinear_taps(x, y, w, h, &x0, &y0, row, wt);
-            if (pos[s] < end[s]) {
-                keys[pos[s]] = (ulong)s * tiles + tile_of(x0, y0, tiles_x);
-                samples[pos[s]] = p * D + d;
-                pos[s] += 1;
-            } else {
-                mismatch = 1;
-            }
-            if (!want_ref) continue;
+            __global const real_t *cam = cams + 16 * bs;
+            real_t xs[CHUNK], ys[CHUNK];
+            int ok[CHUNK];
+            project_chunk(cam, ray[s], dep, w, h, xs, ys, ok);
             __global const real_t *img = src + bs * (hw + 1) * CP;
-            __global const real_t *t0 = img + (size_t)row[0] * CP;
-            __global const real_t *t1 = img + (size_t)row[1] * CP;
-            __global const real_t *t2 = img + (size_t)row[2] * CP;
-            __global const real_t *t3 = img + (size_t)row[3] * CP;
-            const real_t w0 = g * wt[0], w1 = g * wt[1], w2 = g * wt[2], w3 = g * wt[3];
+            for (uint i = 0; i < n; ++i) {
+                if (!ok[i]) continue;
+                int x0, y0;
+                uint row[4];
+                real_t wt[4];
+                bilinear_taps(xs[i], ys[i], w, h, &x0, &y0, row, wt);
+                if (pos[s] < end[s]) {
+                    keys[pos[s]] = (ulong)s * tiles + tile_of(x0, y0, tiles_x);
+                    samples[pos[s]] = p * D + d0 + i;
+                    pos[s] += 1;
+                } else {
+                    mismatch = 1;
+                }
+                if (!want_ref) continue;
+                for (int j = 0; j < 4; ++j) {
+                    if (pend[s].tag[j] == hw || pending_kept(&pend[s], j, row)) continue;
+                    __global const real_t *t = img + (size_t)pend[s].tag[j] * CP;
+                    const real_t c = pend[s].coef[j];
 #pragma unroll
-            for (int k = 0; k < NVEC; ++k)
-                acc[k] += w0 * VLOAD(t0 + k * VEC) + w1 * VLOAD(t1 + k * VEC)
-                        + w2 * VLOAD(t2 + k * VEC) + w3 * VLOAD(t3 + k * VEC);
+                    for (int k = 0; k < NVEC; ++k) acc[k] += c * VLOAD(t + k * VEC);
+                    pend[s].tag[j] = hw;
+                }
+                for (int q = 0; q < 4; ++q)
+                    if (row[q] != hw) pending_add(&pend[s], row[q], gs[i] * wt[q], hw);
+            }
         }
     }
     for (int s = 0; s < NUM_SOURCES; ++s) mismatch |= pos[s] != end[s];
     if (mismatch) err[0] = 1; /* benign race: the host only tests for non-zero */
     if (!want_ref) return;
+    for (int s = 0; s < NUM_SOURCES; ++s) {
+        __global const real_t *img = src + ((size_t)b * NUM_SOURCES + s) * (hw + 1) * CP;
+        for (int j = 0; j < 4; ++j) {
+            if (pend[s].tag[j] == hw) continue;
+            __global const real_t *t = img + (size_t)pend[s].tag[j] * CP;
+            const real_t c = pend[s].coef[j];
+#pragma unroll
+            for (int k = 0; k < NVEC; ++k) acc[k] += c * VLOAD(t + k * VEC);
+        }
+    }
     real_t out[CP];
 #pragma unroll
-    for (int k = 0; k < NVEC; ++k) VSTORE(acc[k], out + k * VEC);
+    for (int k = 0; k < NVEC; ++k) PSTORE(acc[k], out + k * VEC);
     __global real_t *dst = grad_ref + (size_t)b * c_out * hw + p;
     for (uint c = 0; c < c_out; ++c) dst[(size_t)c * hw] = out[c];
 }
@@ -319,40 +472,64 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
         VSTORE((REALV)(REAL_C(0.0)), slice + (size_t)i * VEC);
     __global const real_t *cam = cams + 16 * ((size_t)b * NUM_SOURCES + s);
     int bad = 0;
+    /* Samples come sorted by (pixel, candidate) within the tile: weights of the current pixel
+     * pile up per slice tap (tag = slice tap index, none = SLICE_SIDE^2) and are flushed as
+     * coef * ref[pixel] when the pixel leaves a tap behind or the pixel changes. */
+    const uint none = SLICE_SIDE * SLICE_SIDE;
+    pending_t pend;
+    pending_clear(&pend, none);
+    uint current = 0xffffffffu;
+    REALV r[NVEC];
     const uint end = starts[key + 1];
-    for (uint i = starts[key]; i < end; ++i) {
-        const uint sample = samples[i];
-        const uint p = sample / D, d = sample % D;
-        const real_t u = (real_t)(p % (uint)w) + REAL_C(0.5);
-        const real_t v = (real_t)(p / (uint)w) + REAL_C(0.5);
-        real_t ray[4], x, y;
-        ray_terms(cam, u, v, ray);
-        if (!project(cam, ray, depth_at(depths, b, d, D, p, hw, pixel_step), w, h, &x, &y)) {
-            bad = 1;
-            continue;
+    for (uint i = starts[key]; i <= end; ++i) {
+        uint p = 0xffffffffu, d = 0;
+        uint tags[4] = {none, none, none, none};
+        real_t wt[4] = {REAL_C(0.0), REAL_C(0.0), REAL_C(0.0), REAL_C(0.0)};
+        int have = 0;
+        if (i < end) {
+            const uint sample = samples[i];
+            p = sample / D;
+            d = sample % D;
+            const real_t u = (real_t)(p % (uint)w) + REAL_C(0.5);
+            const real_t v = (real_t)(p / (uint)w) + REAL_C(0.5);
+            real_t ray[4], x, y;
+            ray_terms(cam, u, v, ray);
+            int x0, y0;
+            uint row[4];
+            if (project(cam, ray, depth_at(depths, b, d, D, p, hw, pixel_step), w, h, &x, &y)) {
+                bilinear_taps(x, y, w, h, &x0, &y0, row, wt);
+                const int ox = x0 - x_base, oy = y0 - y_base;
+                if (ox >= 0 && ox < TILE && oy >= 0 && oy < TILE) {
+                    have = 1;
+                    for (int q = 0; q < 4; ++q)
+                        if (row[q] != hw) /* taps outside the source image get nothing */
+                            tags[q] = (uint)((oy + (q >> 1)) * SLICE_SIDE + ox + (q & 1));
+                }
+            }
+            if (!have) {
+                bad = 1;
+                continue;
+            }
         }
-        int x0, y0;
-        uint row[4];
-        real_t wt[4];
-        bilinear_taps(x, y, w, h, &x0, &y0, row, wt);
-        const int ox = x0 - x_base, oy = y0 - y_base;
-        if (ox < 0 || ox >= TILE || oy < 0 || oy >= TILE) {
-            bad = 1;
-            continue;
+        /* flush what this sample does not continue (everything when the pixel changes) */
+        for (int j = 0; j < 4; ++j) {
+            if (pend.tag[j] == none || (p == current && pending_kept(&pend, j, tags))) continue;
+            __global real_t *dst = slice + (size_t)pend.tag[j] * CP;
+            const real_t c = pend.coef[j];
+#pragma unroll
+            for (int k = 0; k < NVEC; ++k) VSTORE(VLOAD(dst + k * VEC) + c * r[k], dst + k * VEC);
+            pend.tag[j] = none;
+        }
+        if (i == end) break;
+        if (p != current) {
+            current = p;
+            __global const real_t *ref_row = ref + ((size_t)b * hw + p) * CP;
+#pragma unroll
+            for (int k = 0; k < NVEC; ++k) r[k] = VLOAD(ref_row + k * VEC);
         }
         const real_t g = grad_cost[((size_t)b * D + d) * hw + p] * scale;
-        __global const real_t *ref_row = ref + ((size_t)b * hw + p) * CP;
-        REALV r[NVEC];
-#pragma unroll
-        for (int k = 0; k < NVEC; ++k) r[k] = VLOAD(ref_row + k * VEC);
-        for (int q = 0; q < 4; ++q) {
-            if (row[q] == hw) continue; /* tap outside the source image */
-            const real_t coef = g * wt[q];
-            __global real_t *dst = slice + (size_t)((oy + (q >> 1)) * SLICE_SIDE + ox + (q & 1)) * CP;
-#pragma unroll
-            for (int k = 0; k < NVEC; ++k)
-                VSTORE(VLOAD(dst + k * VEC) + coef * r[k], dst + k * VEC);
-        }
+        for (int q = 0; q < 4; ++q)
+            if (tags[q] != none) pending_add(&pend, tags[q], g * wt[q], none);
     }
     if (bad) err[0] = 1;
 }
@@ -389,7 +566,7 @@ __kernel void cost_volume_backward_src_gather(__global const real_t *partial, co
     }
     real_t out[CP];
 #pragma unroll
-    for (int k = 0; k < NVEC; ++k) VSTORE(acc[k], out + k * VEC);
+    for (int k = 0; k < NVEC; ++k) PSTORE(acc[k], out + k * VEC);
     __global real_t *dst = grad_src + ((size_t)b * NUM_SOURCES + s) * c_out * hw + p;
     for (uint c = 0; c < c_out; ++c) dst[(size_t)c * hw] = out[c];
 }

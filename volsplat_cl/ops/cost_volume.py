@@ -241,7 +241,9 @@ def _pack(rt, feats: torch.Tensor, images: int, c: int, hw: int, rows: int, cp: 
     """NCHW features -> a pooled device buffer [images, rows, cp] (see cost_volume_pack)."""
     packed = rt.scratch((images, rows, cp), feats.dtype)
     k = rt.kernel(_PROGRAM, "cost_volume_pack", defines)
-    _launch_1d(rt, k, images * rows, rt.upload(feats).buf, np.uint32(images), np.uint32(c),
+    vec = int(defines["VEC"])
+    blocks = images * (-(-rows // vec)) * (cp // vec)
+    _launch_1d(rt, k, blocks, rt.upload(feats).buf, np.uint32(images), np.uint32(c),
                np.uint32(hw), np.uint32(rows), packed.buf)
     return packed
 
