@@ -8,8 +8,9 @@ Forward and forward+backward (gradients to both feature tensors), medians over r
 warm-up, both backends in the same run. Errors are max |opencl - reference| over the float32
 reference, absolute and relative to max |reference| (the float64 reference is the tie-breaker:
 ``err64`` is each fp32 result against it). Peak memory is the growth of the process's peak
-resident set (VmHWM, reset through /proc/self/clear_refs) over one call: it counts torch tensors,
-OpenCL buffers and driver scratch alike.
+resident set (VmHWM, reset through /proc/self/clear_refs) over one call, measured after the
+OpenCL buffer pool was emptied: it counts torch tensors, OpenCL buffers and driver scratch alike
+(inputs and the float32 features exist before the call and are not counted).
 
     PYTHONPATH=. python bench/bench_cost_volume.py [--quick]
 """
@@ -83,8 +84,18 @@ def _as(args, dtype):
     return tuple(a.to(dtype) for a in args)
 
 
+def _release_pooled_buffers() -> None:
+    """Return the OpenCL runtime's pooled buffers to the system, so that the peak measured next
+    includes the device buffers the call allocates instead of reusing (hiding) earlier ones."""
+    from volsplat_cl.runtime import get_runtime
+    pool = getattr(get_runtime(), "_pool", None)
+    if pool is not None:
+        pool.free_held()
+
+
 def _peak_rss_growth(fn: Callable[[], object]) -> float:
     """MiB the process's peak RSS grows by while fn runs (Linux; NaN where unavailable)."""
+    _release_pooled_buffers()
     def read(field):
         with open("/proc/self/status") as fh:
             for line in fh:
@@ -105,7 +116,7 @@ def _peak_rss_growth(fn: Callable[[], object]) -> float:
 
 
 def _median_time(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm-up (builds kernels)
+    """Median wall time; callers warm up first (the memory measurement does)."""
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -173,7 +184,8 @@ def run(quick: bool = False) -> List[Dict]:
             rows.append(dict(setting=st["name"], shape=st["shape"], mode=mode,
                              opencl_ms=1e3 * t_cl, reference_ms=1e3 * t_ref,
                              speedup=t_ref / t_cl, opencl_peak_mib=mem_cl,
-                             reference_peak_mib=mem_ref, memory_ratio=mem_ref / mem_cl,
+                             reference_peak_mib=mem_ref,
+                             memory_ratio=mem_ref / mem_cl if mem_cl > 0 else float("inf"),
                              max_abs_err=abs_err, max_rel_err=rel_err,
                              rel_err_opencl_vs_fp64=rel_cl64, rel_err_reference_vs_fp64=rel_ref64,
                              skipped_samples=stats.skipped_sample_fraction,

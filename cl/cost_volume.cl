@@ -234,6 +234,7 @@ __kernel void cost_volume_forward(__global const real_t *ref, __global const rea
     for (int s = 0; s < NUM_SOURCES; ++s) {
         ray_terms(cams + 16 * ((size_t)b * NUM_SOURCES + s), u, v, ray[s]);
         valid[s] = 0;
+#pragma unroll
         for (int q = 0; q < 4; ++q) {
             seen_row[s][q] = hw;
             seen_dot[s][q] = REAL_C(0.0);
@@ -305,6 +306,7 @@ typedef struct {
 } pending_t;
 
 inline void pending_clear(pending_t *pd, const uint none) {
+#pragma unroll
     for (int j = 0; j < 4; ++j) {
         pd->tag[j] = none;
         pd->coef[j] = REAL_C(0.0);
@@ -319,12 +321,14 @@ inline int pending_kept(const pending_t *pd, const int j, const uint *tags) {
 
 /* Add weight c to tap `tag` (after the flush at most four distinct taps are pending). */
 inline void pending_add(pending_t *pd, const uint tag, const real_t c, const uint none) {
+#pragma unroll
     for (int j = 0; j < 4; ++j) {
         if (pd->tag[j] == tag) {
             pd->coef[j] += c;
             return;
         }
     }
+#pragma unroll
     for (int j = 0; j < 4; ++j) {
         if (pd->tag[j] == none) {
             pd->tag[j] = tag;
@@ -340,16 +344,18 @@ inline uint tile_of(const int x0, const int y0, const uint tiles_x) {
 }
 
 /* Backward, part 1, for batch element b: grad_ref (a gather, written NCHW to grad_ref[b]) and
- * the binning list. One work-item per reference pixel p. offsets[s * hw + p] is the exclusive
- * scan of the forward's valid counts of this b; the samples of (s, p) go to
- * keys/samples[offsets .. + count) with key = s * tiles + tile and sample = p * D + d. */
+ * the binning list. One work-item per reference pixel p = (y, x). offsets[s * hw + p] is the
+ * exclusive scan of the forward's valid counts of this b; the samples of (s, p) go to
+ * keys/samples[offsets .. + count) with key = s * tiles + tile and sample = the bit fields
+ * y | x (x_bits) | d (d_bits), which sort like p * D + d. */
 __kernel void cost_volume_backward_ref(__global const real_t *src, __global const real_t *cams,
                                        __global const real_t *depths, const uint pixel_step,
                                        const uint b, const uint D, const int h, const int w,
                                        const uint c_out, const real_t scale,
                                        __global const real_t *grad_cost,
                                        __global const uint *counts, __global const uint *offsets,
-                                       const uint tiles_x, const uint tiles, const int want_ref,
+                                       const uint tiles_x, const uint tiles, const uint x_bits,
+                                       const uint d_bits, const int want_ref,
                                        __global real_t *grad_ref, __global ulong *keys,
                                        __global uint *samples, __global int *err) {
     const uint p = get_global_id(0);
@@ -378,6 +384,7 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
             dep[i] = depth_at(depths, b, d, D, p, hw, pixel_step);
             gs[i] = grad_cost[((size_t)b * D + d) * hw + p] * scale;
         }
+#pragma unroll
         for (int s = 0; s < NUM_SOURCES; ++s) {
             const size_t bs = (size_t)b * NUM_SOURCES + s;
             __global const real_t *cam = cams + 16 * bs;
@@ -393,12 +400,13 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
                 bilinear_taps(xs[i], ys[i], w, h, &x0, &y0, row, wt);
                 if (pos[s] < end[s]) {
                     keys[pos[s]] = (ulong)s * tiles + tile_of(x0, y0, tiles_x);
-                    samples[pos[s]] = p * D + d0 + i;
+                    samples[pos[s]] = (((p / (uint)w) << x_bits | p % (uint)w) << d_bits) | (d0 + i);
                     pos[s] += 1;
                 } else {
                     mismatch = 1;
                 }
                 if (!want_ref) continue;
+#pragma unroll
                 for (int j = 0; j < 4; ++j) {
                     if (pend[s].tag[j] == hw || pending_kept(&pend[s], j, row)) continue;
                     __global const real_t *t = img + (size_t)pend[s].tag[j] * CP;
@@ -407,6 +415,7 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
                     for (int k = 0; k < NVEC; ++k) acc[k] += c * VLOAD(t + k * VEC);
                     pend[s].tag[j] = hw;
                 }
+#pragma unroll
                 for (int q = 0; q < 4; ++q)
                     if (row[q] != hw) pending_add(&pend[s], row[q], gs[i] * wt[q], hw);
             }
@@ -417,6 +426,7 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
     if (!want_ref) return;
     for (int s = 0; s < NUM_SOURCES; ++s) {
         __global const real_t *img = src + ((size_t)b * NUM_SOURCES + s) * (hw + 1) * CP;
+#pragma unroll
         for (int j = 0; j < 4; ++j) {
             if (pend[s].tag[j] == hw) continue;
             __global const real_t *t = img + (size_t)pend[s].tag[j] * CP;
@@ -459,7 +469,8 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
                                              __global const real_t *grad_cost,
                                              __global const uint *samples,
                                              __global const uint *starts, const uint tiles_x,
-                                             const uint tiles, __global real_t *partial,
+                                             const uint tiles, const uint x_bits,
+                                             const uint d_bits, __global real_t *partial,
                                              __global int *err) {
     const uint key = get_global_id(0);
     if (key >= NUM_SOURCES * tiles) return;
@@ -487,11 +498,14 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
         real_t wt[4] = {REAL_C(0.0), REAL_C(0.0), REAL_C(0.0), REAL_C(0.0)};
         int have = 0;
         if (i < end) {
+            /* bit fields, not p * D + d: no integer division per sample */
             const uint sample = samples[i];
-            p = sample / D;
-            d = sample % D;
-            const real_t u = (real_t)(p % (uint)w) + REAL_C(0.5);
-            const real_t v = (real_t)(p / (uint)w) + REAL_C(0.5);
+            d = sample & ((1u << d_bits) - 1u);
+            const uint px = (sample >> d_bits) & ((1u << x_bits) - 1u);
+            const uint py = sample >> (d_bits + x_bits);
+            p = py * (uint)w + px;
+            const real_t u = (real_t)px + REAL_C(0.5);
+            const real_t v = (real_t)py + REAL_C(0.5);
             real_t ray[4], x, y;
             ray_terms(cam, u, v, ray);
             int x0, y0;
@@ -501,6 +515,7 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
                 const int ox = x0 - x_base, oy = y0 - y_base;
                 if (ox >= 0 && ox < TILE && oy >= 0 && oy < TILE) {
                     have = 1;
+#pragma unroll
                     for (int q = 0; q < 4; ++q)
                         if (row[q] != hw) /* taps outside the source image get nothing */
                             tags[q] = (uint)((oy + (q >> 1)) * SLICE_SIDE + ox + (q & 1));
@@ -512,6 +527,7 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
             }
         }
         /* flush what this sample does not continue (everything when the pixel changes) */
+#pragma unroll
         for (int j = 0; j < 4; ++j) {
             if (pend.tag[j] == none || (p == current && pending_kept(&pend, j, tags))) continue;
             __global real_t *dst = slice + (size_t)pend.tag[j] * CP;
@@ -528,6 +544,7 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
             for (int k = 0; k < NVEC; ++k) r[k] = VLOAD(ref_row + k * VEC);
         }
         const real_t g = grad_cost[((size_t)b * D + d) * hw + p] * scale;
+#pragma unroll
         for (int q = 0; q < 4; ++q)
             if (tags[q] != none) pending_add(&pend, tags[q], g * wt[q], none);
     }

@@ -219,22 +219,31 @@ def _vector_width(rt, dtype) -> int:
     return vec
 
 
+def _sample_bits(h: int, w: int, depths: int) -> Tuple[int, int]:
+    """Bits of the x and d fields of a binned sample (y | x | d packed in 32 bits)."""
+    x_bits, d_bits = bits_needed(w - 1), bits_needed(depths - 1)
+    if bits_needed(h - 1) + x_bits + d_bits > 32:
+        raise ValueError(f"h={h}, w={w}, D={depths}: (y, x, d) must pack into 32 bits")
+    return x_bits, d_bits
+
+
 def _defines(rt, dtype, channels: int, sources: int):
+    """Program specialisation: one build per (dtype, padded C, S); sizes are kernel arguments."""
     vec = _vector_width(rt, dtype)
     nvec = -(-channels // vec)
     return dict(rt.real_defines(dtype), VEC=vec, NVEC=nvec, NUM_SOURCES=sources, TILE=TILE), \
         nvec * vec
 
 
-def _local_size(rt, kernel, items: int) -> int:
+def _local_size(rt, kernel) -> int:
     """Work-items per group: CPU drivers run a group as a loop on one thread, so a few groups per
-    core suffice; GPUs get their usual 64-256."""
-    preferred = 16 if rt.limits.is_cpu else 128
-    return max(1, min(rt.work_group_size(kernel, preferred), items))
+    core suffice; GPUs get their usual 64-256. Fixed per kernel (not shrunk for small launches):
+    PoCL compiles a kernel once per local size."""
+    return rt.work_group_size(kernel, 16 if rt.limits.is_cpu else 128)
 
 
 def _launch_1d(rt, kernel, items: int, *args):
-    rt.launch(kernel, (items,), (_local_size(rt, kernel, items),), *args)
+    rt.launch(kernel, (items,), (_local_size(rt, kernel),), *args)
 
 
 def _pack(rt, feats: torch.Tensor, images: int, c: int, hw: int, rows: int, cp: int, defines):
@@ -293,6 +302,7 @@ def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, dims, defin
     grad_src = rt.empty((B, S, C, h, w), dtype) if need_src else None
     partial = rt.scratch((S * tiles * (TILE + 1) ** 2, cp), dtype)
     key_bits = bits_needed(S * tiles)
+    x_bits, d_bits = (u(v) for v in _sample_bits(h, w, D))
     # One batch element at a time bounds the binning buffers to S*D*h*w samples.
     for b in range(B):
         offsets = rt.scratch((S * hw,), torch.int32)
@@ -301,7 +311,7 @@ def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, dims, defin
         samples = rt.scratch((max(n, 1),), torch.int32)
         _launch_1d(rt, k_ref, hw, src_cl.buf, cams_buf, depths_buf, pixel_step, u(b), u(D),
                    np.int32(h), np.int32(w), u(C), scale, g_buf, valid_buf, offsets.buf,
-                   u(tiles_x), u(tiles), np.int32(need_ref),
+                   u(tiles_x), u(tiles), x_bits, d_bits, np.int32(need_ref),
                    grad_ref.buf if need_ref else partial.buf, keys.buf, samples.buf, err.buf)
         if not need_src:
             continue
@@ -310,7 +320,7 @@ def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, dims, defin
         _launch_1d(rt, k_starts, S * tiles + 1, sorted_keys.buf, u(n), u(S * tiles), starts.buf)
         _launch_1d(rt, k_tiles, S * tiles, ref_cl.buf, cams_buf, depths_buf, pixel_step, u(b),
                    u(D), np.int32(h), np.int32(w), scale, g_buf, sorted_samples.buf, starts.buf,
-                   u(tiles_x), u(tiles), partial.buf, err.buf)
+                   u(tiles_x), u(tiles), x_bits, d_bits, partial.buf, err.buf)
         _launch_1d(rt, k_gather, S * hw, partial.buf, u(b), np.int32(h), np.int32(w), u(C),
                    u(tiles_x), u(tiles_y), grad_src.buf)
     if int(err.torch()[0]):
@@ -365,9 +375,10 @@ def plane_sweep_cost_volume(ref_feats: torch.Tensor, src_feats: torch.Tensor,
                                                  depths, return_stats=return_stats)
     sizes = _check_inputs(ref_feats, src_feats, K_ref, K_src, ref_to_src, depths)
     B, C, h, w, S, D = (sizes[k] for k in ("B", "C", "h", "w", "S", "D"))
-    if B * S * (h * w + 1) * C >= 2 ** 31 or h * w * D >= 2 ** 32:
-        raise ValueError(f"cost volume too large for 32-bit indexing: B={B} S={S} C={C} D={D} "
-                         f"h={h} w={w}")
+    if S * h * w * D >= 2 ** 32:
+        raise ValueError(f"cost volume too large for 32-bit sample counts: S={S} D={D} h={h} "
+                         f"w={w}")
+    _sample_bits(h, w, D)
     if B * h * w == 0:
         cost = ref_feats.new_zeros(B, D, h, w) + 0 * (ref_feats.sum() + src_feats.sum())
         stats = CostVolumeStats(0, 0, 0, 0)
