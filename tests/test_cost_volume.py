@@ -359,3 +359,22 @@ def test_bad_inputs_raise(backend):
         call(depths=torch.ones(1, 3, 5, 7))  # per-pixel with the wrong h
     with pytest.raises(ValueError, match="src_feats"):
         call(src_feats=base[1].double())
+
+
+# --------------------------------------------------------------------------------------------
+# Other vector widths: GPUs run the same kernels with VEC = 1 (one channel per instruction);
+# the widths in between are what other CPUs report as native.
+
+
+@needs_opencl
+@pytest.mark.parametrize("vec,dtype", [(1, torch.float32)] + [
+    pytest.param(v, d, marks=pytest.mark.slow)
+    for v in (1, 2, 4, 8) for d in (torch.float32, torch.float64) if (v, d) != (1, torch.float32)])
+def test_other_vector_widths(monkeypatch, vec, dtype):
+    import volsplat_cl.ops.cost_volume as cost_volume_module
+    monkeypatch.setattr(cost_volume_module, "_vector_width", lambda rt, dt: vec)
+    tol = TOL if dtype == torch.float32 else 1e-10
+    args = make_case(B=1, S=2, C=5, h=7, w=9, D=18, per_pixel=vec % 2 == 0, seed=20 + vec)
+    (c1, r1, s1, _), (c2, r2, s2, _) = run_both(args, dtype=dtype)
+    for got, want, what in ((c1, c2, "cost"), (r1, r2, "grad ref"), (s1, s2, "grad src")):
+        assert_close_scaled(got, want, tol, what)

@@ -27,6 +27,7 @@ from typing import Optional, Tuple, Union
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
 from ..runtime import get_runtime, resolve_backend
 from .checks import FLOAT_DTYPES, check_tensor
@@ -343,6 +344,7 @@ class _PlaneSweepCostVolumeOpenCL(torch.autograd.Function):
         return cost, valid, empty
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad_cost, *_):
         cams, depths, valid = ctx.saved_tensors
         need_ref, need_src = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
