@@ -84,10 +84,9 @@ inline real_t hsum(const REALV v) {
  * the input are read contiguously, the output is written in whole aligned vectors. */
 __kernel void cost_volume_pack(__global const real_t *feats, const uint images, const uint c_in,
                                const uint hw, const uint rows, __global real_t *packed) {
-    const uint pixel_blocks = (rows + VEC - 1) / VEC;
-    const uint gid = get_global_id(0);
-    if (gid >= images * pixel_blocks * NVEC) return;
-    const uint cb = gid % NVEC, pb = (gid / NVEC) % pixel_blocks, img = gid / (NVEC * pixel_blocks);
+    /* 3D launch (channel block, pixel block, image): no div/rem index arithmetic */
+    const uint cb = get_global_id(0), pb = get_global_id(1), img = get_global_id(2);
+    if (cb >= NVEC || pb * VEC >= rows || img >= images) return;
     const uint c0 = cb * VEC, p0 = pb * VEC;
     real_t tile[VEC][VEC]; /* [pixel][channel] */
     for (uint ci = 0; ci < VEC; ++ci) {
@@ -217,12 +216,12 @@ __kernel void cost_volume_forward(__global const real_t *ref, __global const rea
                                   const int h, const int w, const real_t scale,
                                   __global real_t *cost, __global uint *valid_counts,
                                   __global uint *empty_counts) {
-    const uint gid = get_global_id(0);
-    const uint hw = (uint)(h * w);
-    if (gid >= B * hw) return;
-    const uint b = gid / hw, p = gid % hw;
-    const real_t u = (real_t)(p % (uint)w) + REAL_C(0.5);
-    const real_t v = (real_t)(p / (uint)w) + REAL_C(0.5);
+    /* 3D launch (x, y, b) */
+    const uint px = get_global_id(0), py = get_global_id(1), b = get_global_id(2);
+    if (px >= (uint)w || py >= (uint)h || b >= B) return;
+    const uint hw = (uint)(h * w), p = py * (uint)w + px;
+    const real_t u = (real_t)px + REAL_C(0.5);
+    const real_t v = (real_t)py + REAL_C(0.5);
     REALV r[NVEC];
     __global const real_t *ref_row = ref + ((size_t)b * hw + p) * CP;
 #pragma unroll
@@ -358,11 +357,12 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
                                        const uint d_bits, const int want_ref,
                                        __global real_t *grad_ref, __global ulong *keys,
                                        __global uint *samples, __global int *err) {
-    const uint p = get_global_id(0);
-    const uint hw = (uint)(h * w);
-    if (p >= hw) return;
-    const real_t u = (real_t)(p % (uint)w) + REAL_C(0.5);
-    const real_t v = (real_t)(p / (uint)w) + REAL_C(0.5);
+    /* 2D launch (x, y) */
+    const uint px = get_global_id(0), py = get_global_id(1);
+    if (px >= (uint)w || py >= (uint)h) return;
+    const uint hw = (uint)(h * w), p = py * (uint)w + px;
+    const real_t u = (real_t)px + REAL_C(0.5);
+    const real_t v = (real_t)py + REAL_C(0.5);
     REALV acc[NVEC];
 #pragma unroll
     for (int k = 0; k < NVEC; ++k) acc[k] = (REALV)(REAL_C(0.0));
@@ -400,7 +400,7 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
                 bilinear_taps(xs[i], ys[i], w, h, &x0, &y0, row, wt);
                 if (pos[s] < end[s]) {
                     keys[pos[s]] = (ulong)s * tiles + tile_of(x0, y0, tiles_x);
-                    samples[pos[s]] = (((p / (uint)w) << x_bits | p % (uint)w) << d_bits) | (d0 + i);
+                    samples[pos[s]] = ((py << x_bits | px) << d_bits) | (d0 + i);
                     pos[s] += 1;
                 } else {
                     mismatch = 1;
@@ -472,11 +472,12 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
                                              const uint tiles, const uint x_bits,
                                              const uint d_bits, __global real_t *partial,
                                              __global int *err) {
-    const uint key = get_global_id(0);
-    if (key >= NUM_SOURCES * tiles) return;
-    const uint s = key / tiles, tile = key % tiles;
-    const int x_base = (int)(tile % tiles_x) * TILE - 1;
-    const int y_base = (int)(tile / tiles_x) * TILE - 1;
+    /* 3D launch (tile x, tile y, source) */
+    const uint tx = get_global_id(0), ty = get_global_id(1), s = get_global_id(2);
+    if (tx >= tiles_x || ty * tiles_x >= tiles || s >= NUM_SOURCES) return;
+    const uint key = s * tiles + ty * tiles_x + tx;
+    const int x_base = (int)tx * TILE - 1;
+    const int y_base = (int)ty * TILE - 1;
     const uint hw = (uint)(h * w);
     __global real_t *slice = partial + (size_t)key * SLICE_SIDE * SLICE_SIDE * CP;
     for (uint i = 0; i < SLICE_SIDE * SLICE_SIDE * NVEC; ++i)
@@ -552,16 +553,16 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
 }
 
 /* Backward, part 3: grad_src[b, s, :, pixel] (NCHW) = the sum, in a fixed order, of the slices
- * of the (at most 2 x 2) tiles whose region holds the pixel. One work-item per (s, pixel). */
+ * of the (at most 2 x 2) tiles whose region holds the pixel. One work-item per (pixel, s). */
 __kernel void cost_volume_backward_src_gather(__global const real_t *partial, const uint b,
                                               const int h, const int w, const uint c_out,
                                               const uint tiles_x, const uint tiles_y,
                                               __global real_t *grad_src) {
-    const uint gid = get_global_id(0);
-    const uint hw = (uint)(h * w);
-    if (gid >= NUM_SOURCES * hw) return;
-    const uint s = gid / hw, p = gid % hw;
-    const int x = (int)(p % (uint)w), y = (int)(p / (uint)w);
+    /* 3D launch (x, y, source) */
+    const uint px = get_global_id(0), py = get_global_id(1), s = get_global_id(2);
+    if (px >= (uint)w || py >= (uint)h || s >= NUM_SOURCES) return;
+    const uint hw = (uint)(h * w), p = py * (uint)w + px;
+    const int x = (int)px, y = (int)py;
     REALV acc[NVEC];
 #pragma unroll
     for (int k = 0; k < NVEC; ++k) acc[k] = (REALV)(REAL_C(0.0));

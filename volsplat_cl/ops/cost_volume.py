@@ -243,8 +243,10 @@ def _local_size(rt, kernel) -> int:
     return rt.work_group_size(kernel, 16 if rt.limits.is_cpu else 128)
 
 
-def _launch_1d(rt, kernel, items: int, *args):
-    rt.launch(kernel, (items,), (_local_size(rt, kernel),), *args)
+def _launch(rt, kernel, shape, *args):
+    """1D-3D launch; the groups run along dimension 0 (the kernels bound-check every id)."""
+    local = (_local_size(rt, kernel),) + (1,) * (len(shape) - 1)
+    rt.launch(kernel, tuple(shape), local, *args)
 
 
 def _pack(rt, feats: torch.Tensor, images: int, c: int, hw: int, rows: int, cp: int, defines):
@@ -252,8 +254,7 @@ def _pack(rt, feats: torch.Tensor, images: int, c: int, hw: int, rows: int, cp: 
     packed = rt.scratch((images, rows, cp), feats.dtype)
     k = rt.kernel(_PROGRAM, "cost_volume_pack", defines)
     vec = int(defines["VEC"])
-    blocks = images * (-(-rows // vec)) * (cp // vec)
-    _launch_1d(rt, k, blocks, rt.upload(feats).buf, np.uint32(images), np.uint32(c),
+    _launch(rt, k, (cp // vec, -(-rows // vec), images), rt.upload(feats).buf, np.uint32(images), np.uint32(c),
                np.uint32(hw), np.uint32(rows), packed.buf)
     return packed
 
@@ -271,7 +272,7 @@ def _forward_opencl(ref_feats, src_feats, cams, depths, dims, defines, cp):
     valid = rt.empty((B, S, hw), torch.int32)
     empty = rt.empty((B, hw), torch.int32)
     k = rt.kernel(_PROGRAM, "cost_volume_forward", defines)
-    _launch_1d(rt, k, B * hw, ref_cl.buf, src_cl.buf, rt.upload(cams).buf, rt.upload(depths).buf,
+    _launch(rt, k, (w, h, B), ref_cl.buf, src_cl.buf, rt.upload(cams).buf, rt.upload(depths).buf,
                np.uint32(depths.dim() == 4), np.uint32(B), np.uint32(D), np.int32(h),
                np.int32(w), real(1.0 / (S * math.sqrt(C))), cost.buf, valid.buf, empty.buf)
     return cost.torch(), valid.torch(), empty.torch(), ref_cl, src_cl
@@ -310,7 +311,7 @@ def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, dims, defin
         n = exclusive_scan(rt, rt.upload(valid[b].reshape(-1)), S * hw, out=offsets)
         keys = rt.scratch((max(n, 1),), torch.int64)
         samples = rt.scratch((max(n, 1),), torch.int32)
-        _launch_1d(rt, k_ref, hw, src_cl.buf, cams_buf, depths_buf, pixel_step, u(b), u(D),
+        _launch(rt, k_ref, (w, h), src_cl.buf, cams_buf, depths_buf, pixel_step, u(b), u(D),
                    np.int32(h), np.int32(w), u(C), scale, g_buf, valid_buf, offsets.buf,
                    u(tiles_x), u(tiles), x_bits, d_bits, np.int32(need_ref),
                    grad_ref.buf if need_ref else partial.buf, keys.buf, samples.buf, err.buf)
@@ -318,11 +319,11 @@ def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, dims, defin
             continue
         sorted_keys, sorted_samples = radix_sort_pairs(rt, keys, n, key_bits, values=samples)
         starts = rt.scratch((S * tiles + 1,), torch.int32)
-        _launch_1d(rt, k_starts, S * tiles + 1, sorted_keys.buf, u(n), u(S * tiles), starts.buf)
-        _launch_1d(rt, k_tiles, S * tiles, ref_cl.buf, cams_buf, depths_buf, pixel_step, u(b),
+        _launch(rt, k_starts, (S * tiles + 1,), sorted_keys.buf, u(n), u(S * tiles), starts.buf)
+        _launch(rt, k_tiles, (tiles_x, tiles_y, S), ref_cl.buf, cams_buf, depths_buf, pixel_step, u(b),
                    u(D), np.int32(h), np.int32(w), scale, g_buf, sorted_samples.buf, starts.buf,
                    u(tiles_x), u(tiles), x_bits, d_bits, partial.buf, err.buf)
-        _launch_1d(rt, k_gather, S * hw, partial.buf, u(b), np.int32(h), np.int32(w), u(C),
+        _launch(rt, k_gather, (w, h, S), partial.buf, u(b), np.int32(h), np.int32(w), u(C),
                    u(tiles_x), u(tiles_y), grad_src.buf)
     if int(err.torch()[0]):
         raise RuntimeError("cost_volume backward: the recomputed samples disagree with the "
