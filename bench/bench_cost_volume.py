@@ -197,6 +197,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     rows = run(quick=parser.parse_args().quick)
+    from volsplat_cl.runtime import get_runtime
+    print(f"OpenCL device: {get_runtime().device_name}; torch threads: {torch.get_num_threads()}\n")
     cols = [("setting", "{}"), ("shape", "{}"), ("mode", "{}"), ("opencl_ms", "{:.1f}"),
             ("reference_ms", "{:.1f}"), ("speedup", "{:.2f}x"), ("opencl_peak_mib", "{:.0f}"),
             ("reference_peak_mib", "{:.0f}"), ("memory_ratio", "{:.1f}x"),
