@@ -1,0 +1,344 @@
+/* Sparse 3D convolution (DESIGN.md, kernel family 3): kernel map + gather-GEMM-scatter.
+ *
+ * Kernel map. Coordinates (b, i, j, k) are packed mixed-radix, relative to the box of the
+ * searched set, into ulong keys whose order is (b, i, j, k) order; the searched set is sorted
+ * once (radix_sort_pairs in scan_sort.cl). For every output row and every (dx, dy) of the
+ * kernel one binary search finds the first z of the run; the other z of that run are
+ * consecutive keys, so they are found by stepping forward. The result is a dense neighbour
+ * table nbr[k][o] (input row or -1) and a 0/1 flag per entry; an exclusive scan of the flags
+ * compacts it into (input row, output row) pairs grouped by offset and sorted by output row.
+ *
+ * Convolution. Within one offset every output row appears at most once, so processing the
+ * offsets in turn (one launch each, empty offsets skipped) accumulates without atomics. The GEMM
+ * gathers its input rows inside the tile: a work-group stages the offset's weight tile
+ * [TK][CT] in local memory, every work-item keeps R pairs x CT output channels in registers
+ * (CT / VW vectors per pair) and reads the gathered input scalars straight from their rows.
+ * The weight gradient is a tiled reduction over the pairs of each offset (optionally split
+ * into NSPLIT ranges reduced afterwards in a fixed order): deterministic on every device.
+ *
+ * -D specialisations: CIN, COUT, CT (output channels per tile), VW (vector width, divides CT
+ * and COUT), R (pairs per work-item), TK (input channels per local tile), RI (input channels
+ * per work-item in the weight gradient), GATHERED (input rows already gathered into a
+ * contiguous buffer: the unfused variant), REAL_IS_DOUBLE.
+ */
+#include "common.h"
+
+#define CAT_(a, b) a##b
+#define CAT(a, b) CAT_(a, b)
+
+#ifdef REAL_IS_DOUBLE
+#define REAL_TOKEN double
+/* fma keeps double results exact enough for gradcheck */
+#define FMA(a, b, c) fma(a, b, c)
+#else
+#define REAL_TOKEN float
+#define FMA(a, b, c) mad(a, b, c)
+#endif
+
+#ifndef VW
+#define VW 1
+#endif
+#if VW == 1
+typedef real_t vec_t;
+#define VLOAD(i, p) ((p)[i])
+#define VSTORE(v, i, p) ((p)[i] = (v))
+#else
+typedef CAT(REAL_TOKEN, VW) vec_t;
+#define VLOAD(i, p) CAT(vload, VW)(i, p)
+#define VSTORE(v, i, p) CAT(vstore, VW)(v, i, p)
+#endif
+
+/* ------------------------------------------------------------------------------------------ */
+/* Kernel map                                                                                 */
+
+inline int floor_div(int x, int s) { return x >= 0 ? x / s : -((-x + s - 1) / s); }
+
+inline ulong pack_key(int b, int x, int y, int z, int4 lo, ulong s1, ulong s2, ulong s3) {
+    return (((ulong)(b - lo.s0) * s1 + (ulong)(x - lo.s1)) * s2 + (ulong)(y - lo.s2)) * s3
+           + (ulong)(z - lo.s3);
+}
+
+/* keys[n] of (b, floor(i/div), floor(j/div), floor(k/div)) relative to lo. */
+__kernel void kmap_pack_keys(__global const int *coords, const uint n, const int4 lo,
+                             const ulong s1, const ulong s2, const ulong s3, const int div,
+                             __global ulong *keys) {
+    const uint r = get_global_id(0);
+    if (r >= n) return;
+    __global const int *c = coords + 4 * (size_t)r;
+    keys[r] = pack_key(c[0], floor_div(c[1], div), floor_div(c[2], div), floor_div(c[3], div),
+                       lo, s1, s2, s3);
+}
+
+/* heads[i] = 1 where a run of equal sorted keys starts. */
+__kernel void kmap_heads(__global const ulong *skeys, const uint n, __global uint *heads) {
+    const uint i = get_global_id(0);
+    if (i >= n) return;
+    heads[i] = (i == 0 || skeys[i] != skeys[i - 1]) ? 1u : 0u;
+}
+
+/* Decode the unique sorted keys into coordinates (the strided output sites). */
+__kernel void kmap_write_unique(__global const ulong *skeys, __global const uint *heads,
+                                __global const uint *rank, const uint n, const int4 lo,
+                                const ulong s1, const ulong s2, const ulong s3,
+                                __global int *out_coords) {
+    const uint i = get_global_id(0);
+    if (i >= n || !heads[i]) return;
+    ulong key = skeys[i];
+    const int z = (int)(key % s3) + lo.s3; key /= s3;
+    const int y = (int)(key % s2) + lo.s2; key /= s2;
+    const int x = (int)(key % s1) + lo.s1; key /= s1;
+    __global int *c = out_coords + 4 * (size_t)rank[i];
+    c[0] = (int)key + lo.s0;
+    c[1] = x;
+    c[2] = y;
+    c[3] = z;
+}
+
+/* First position in skeys[0, n) whose key is >= key. */
+inline uint lower_bound(__global const ulong *skeys, const uint n, const ulong key) {
+    uint lo = 0, hi = n;
+    while (lo < hi) {
+        const uint mid = lo + (hi - lo) / 2;
+        if (skeys[mid] < key) lo = mid + 1; else hi = mid;
+    }
+    return lo;
+}
+
+/* nbr[k * nq + q]: the row of the searched set at the input site of output q for offset k,
+ * or -1; flags[...] the same as 0/1 for the compaction scan. Global (nq, ks * ks): one work-
+ * item per output row and (dx, dy). Forward: input site s*q + delta. Transposed: the coarse
+ * site (q - delta) / s where that division is exact. lo/hi is the searched set's box. */
+__kernel void kmap_query(__global const int *qcoords, const uint nq,
+                         __global const ulong *skeys, __global const uint *sperm, const uint ns,
+                         const int4 lo, const int4 hi, const ulong s1, const ulong s2,
+                         const ulong s3, const int ks, const int stride, const int transposed,
+                         __global int *nbr, __global uint *flags) {
+    const uint q = get_global_id(0), dxy = get_global_id(1);
+    if (q >= nq || dxy >= (uint)(ks * ks)) return;
+    const int r = (ks - 1) / 2;
+    const int dx = (int)(dxy / (uint)ks) - r, dy = (int)(dxy % (uint)ks) - r;
+    __global const int *c = qcoords + 4 * (size_t)q;
+    const int b = c[0];
+    const size_t row0 = (size_t)dxy * (size_t)ks * nq + q; /* k = dxy * ks + (dz + r) */
+    if (!transposed) {
+        const long x = (long)stride * c[1] + dx, y = (long)stride * c[2] + dy;
+        const long z0 = (long)stride * c[3] - r;
+        const bool box = b >= lo.s0 && b <= hi.s0 && x >= lo.s1 && x <= hi.s1 &&
+                         y >= lo.s2 && y <= hi.s2 && z0 + ks - 1 >= lo.s3 && z0 <= hi.s3;
+        uint pos = 0;
+        ulong base = 0;
+        if (box) {
+            base = pack_key(b, (int)x, (int)y, lo.s3, lo, s1, s2, s3);
+            pos = lower_bound(skeys, ns, base + (ulong)(max(z0, (long)lo.s3) - lo.s3));
+        }
+        for (int t = 0; t < ks; ++t) {
+            const long z = z0 + t;
+            int found = -1;
+            if (box && z >= lo.s3 && z <= hi.s3) {
+                const ulong key = base + (ulong)(z - lo.s3);
+                while (pos < ns && skeys[pos] < key) ++pos;
+                if (pos < ns && skeys[pos] == key) found = (int)sperm[pos];
+            }
+            nbr[row0 + (size_t)t * nq] = found;
+            flags[row0 + (size_t)t * nq] = found >= 0 ? 1u : 0u;
+        }
+    } else {
+        const int nx = c[1] - dx, ny = c[2] - dy;
+        const bool exact_xy = (nx % stride) == 0 && (ny % stride) == 0;
+        const int x = floor_div(nx, stride), y = floor_div(ny, stride);
+        const bool box = exact_xy && b >= lo.s0 && b <= hi.s0 && x >= lo.s1 && x <= hi.s1 &&
+                         y >= lo.s2 && y <= hi.s2;
+        for (int t = 0; t < ks; ++t) {
+            const int nz = c[3] - (t - r);
+            const int z = floor_div(nz, stride);
+            int found = -1;
+            if (box && (nz % stride) == 0 && z >= lo.s3 && z <= hi.s3) {
+                const ulong key = pack_key(b, x, y, z, lo, s1, s2, s3);
+                const uint pos = lower_bound(skeys, ns, key);
+                if (pos < ns && skeys[pos] == key) found = (int)sperm[pos];
+            }
+            nbr[row0 + (size_t)t * nq] = found;
+            flags[row0 + (size_t)t * nq] = found >= 0 ? 1u : 0u;
+        }
+    }
+}
+
+/* Compact the neighbour table into pairs (scan = exclusive scan of the flags). */
+__kernel void kmap_compact(__global const int *nbr, __global const uint *scan, const uint total,
+                           __global int *pair_in, __global int *pair_out, const uint nq) {
+    const uint e = get_global_id(0);
+    if (e >= total) return;
+    const int src = nbr[e];
+    if (src < 0) return;
+    const uint p = scan[e];
+    pair_in[p] = src;
+    pair_out[p] = (int)(e % nq);
+}
+
+/* offsets[k] = first pair of offset k; offsets[kvol] = number of pairs. */
+__kernel void kmap_offsets(__global const uint *scan, __global const uint *flags, const uint nq,
+                           const uint kvol, __global uint *offsets) {
+    const uint k = get_global_id(0);
+    if (k > kvol) return;
+    if (k < kvol) {
+        offsets[k] = scan[(size_t)k * nq];
+    } else {
+        const size_t last = (size_t)kvol * nq - 1;
+        offsets[kvol] = scan[last] + flags[last];
+    }
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* Convolution                                                                                */
+
+#ifdef CIN
+
+#define CTV (CT / VW)
+
+#ifdef GATHERED
+#define SRC_ROW(p) ((int)(p))
+#else
+#define SRC_ROW(p) pair_in[p0 + (p)]
+#endif
+
+/* out[dst] (+)= x[src] . W_k (+ bias) for the pairs [p0, p0 + np) of one offset.
+ * Global (ceil(np / R), ceil(COUT / CT)); any local size along dim 0 (dim 1 is 1).
+ * accumulate = 0 stores instead of adding: allowed when this offset covers every output row
+ * exactly once (the centre offset of a submanifold map); the bias is added then. */
+__kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, const uint w_off,
+                         __global const int *pair_in, __global const int *pair_out,
+                         const uint p0, const uint np, __global real_t *out,
+                         const int accumulate, __global const real_t *bias, const int has_bias) {
+    __local real_t wl[TK * CT];
+    const uint lid = get_local_id(0), lsize = get_local_size(0);
+    const uint item = get_global_id(0);
+    const uint ct0 = get_group_id(1) * CT;
+    vec_t acc[R][CTV];
+#if TK < CIN
+    for (int r = 0; r < R; ++r)
+        for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
+    for (uint k0 = 0; k0 < CIN; k0 += TK) {
+        const uint kn = min((uint)TK, (uint)CIN - k0);
+        barrier(CLK_LOCAL_MEM_FENCE); /* the previous tile is consumed */
+#else
+    {
+        const uint k0 = 0, kn = CIN;
+#endif
+        for (uint e = lid; e < TK * CT; e += lsize) {
+            const uint c = e / CT, j = e % CT;
+            wl[e] = (c < kn && ct0 + j < COUT) ? w[w_off + (k0 + c) * COUT + ct0 + j]
+                                               : REAL_C(0.0);
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+#if TK >= CIN
+        /* single tile: everything below lives after the only barrier (stays in registers on
+         * CPU drivers, which spill values that live across barriers) */
+        for (int r = 0; r < R; ++r)
+            for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
+#endif
+        int src[R];
+        for (int r = 0; r < R; ++r) {
+            const uint p = item * R + r;
+            src[r] = p < np ? SRC_ROW(p) : -1;
+        }
+        for (uint c = 0; c < kn; ++c) {
+            real_t a[R];
+            for (int r = 0; r < R; ++r)
+                a[r] = src[r] >= 0 ? x[(size_t)src[r] * CIN + k0 + c] : REAL_C(0.0);
+            for (int v = 0; v < CTV; ++v) {
+                const vec_t bw = VLOAD(v, wl + c * CT);
+                for (int r = 0; r < R; ++r) acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
+            }
+        }
+    }
+    for (int r = 0; r < R; ++r) {
+        const uint p = item * R + r;
+        if (p >= np) break;
+        __global real_t *o = out + (size_t)pair_out[p0 + p] * COUT;
+        for (int v = 0; v < CTV; ++v) {
+            const uint col = ct0 + v * VW;
+            if (col >= COUT) break;
+            vec_t val = acc[r][v];
+            if (accumulate) val += VLOAD(0, o + col);
+            else if (has_bias) val += VLOAD(0, bias + col);
+            VSTORE(val, 0, o + col);
+        }
+    }
+}
+
+/* out[m, COUT] = bias (or 0): the start of an accumulation. */
+__kernel void sconv_fill_bias(__global real_t *out, const uint m, __global const real_t *bias,
+                              const int has_bias) {
+    const uint e = get_global_id(0);
+    if (e >= m * (uint)COUT) return;
+    out[e] = has_bias ? bias[e % COUT] : REAL_C(0.0);
+}
+
+/* xg[p] = x[pair_in[p0 + p]]: the gather of the unfused variant. */
+__kernel void sconv_gather_rows(__global const real_t *x, __global const int *pair_in,
+                                const uint p0, const uint np, __global real_t *xg) {
+    const uint p = get_global_id(1), c = get_global_id(0);
+    if (p >= np || c >= CIN) return;
+    xg[(size_t)p * CIN + c] = x[(size_t)pair_in[p0 + p] * CIN + c];
+}
+
+/* Weight gradient: part[k, split][ci, co] = sum over the split's pairs of x[in][ci] * g[out][co].
+ * Global (ceil(CIN / RI), ceil(COUT / CT), kvol * nsplit); each work-item RI x CT in registers. */
+__kernel void sconv_weight_grad(__global const real_t *x, __global const real_t *g,
+                                __global const int *pair_in, __global const int *pair_out,
+                                __global const uint *offsets, const uint kvol, const uint nsplit,
+                                __global real_t *part) {
+    const uint ci0 = get_global_id(0) * RI, ct0 = get_global_id(1) * CT;
+    const uint ks = get_global_id(2);
+    if (ci0 >= CIN || ct0 >= COUT || ks >= kvol * nsplit) return;
+    const uint k = ks / nsplit, split = ks % nsplit;
+    const uint begin = offsets[k], count = offsets[k + 1] - begin;
+    const uint chunk = (count + nsplit - 1) / nsplit;
+    const uint pb = begin + min(count, split * chunk), pe = begin + min(count, (split + 1) * chunk);
+    vec_t acc[RI][CTV];
+    for (int i = 0; i < RI; ++i)
+        for (int v = 0; v < CTV; ++v) acc[i][v] = (vec_t)(0);
+    for (uint p = pb; p < pe; ++p) {
+        __global const real_t *xr = x + (size_t)pair_in[p] * CIN + ci0;
+        __global const real_t *gr = g + (size_t)pair_out[p] * COUT + ct0;
+        real_t a[RI];
+        for (int i = 0; i < RI; ++i) a[i] = ci0 + i < CIN ? xr[i] : REAL_C(0.0);
+        for (int v = 0; v < CTV; ++v) {
+            if (ct0 + v * VW >= COUT) break;
+            const vec_t gv = VLOAD(v, gr);
+            for (int i = 0; i < RI; ++i) acc[i][v] = FMA((vec_t)(a[i]), gv, acc[i][v]);
+        }
+    }
+    __global real_t *dst = part + (size_t)ks * CIN * COUT;
+    for (int i = 0; i < RI; ++i) {
+        if (ci0 + i >= CIN) break;
+        for (int v = 0; v < CTV; ++v) {
+            const uint col = ct0 + v * VW;
+            if (col >= COUT) break;
+            VSTORE(acc[i][v], 0, dst + (size_t)(ci0 + i) * COUT + col);
+        }
+    }
+}
+
+/* grad_w[k] = sum over splits of part[k, split], in split order. */
+__kernel void sconv_reduce_splits(__global const real_t *part, const uint kvol, const uint nsplit,
+                                  __global real_t *grad_w) {
+    const uint e = get_global_id(0);
+    const uint per = (uint)CIN * COUT;
+    if (e >= kvol * per) return;
+    const uint k = e / per, j = e % per;
+    real_t s = REAL_C(0.0);
+    for (uint t = 0; t < nsplit; ++t) s += part[((size_t)k * nsplit + t) * per + j];
+    grad_w[e] = s;
+}
+
+/* grad_bias[co] = sum over rows of g[row][co], rows in order (deterministic). */
+__kernel void sconv_bias_grad(__global const real_t *g, const uint m, __global real_t *grad_b) {
+    const uint col = get_global_id(0) * VW;
+    if (col >= COUT) return;
+    vec_t s = (vec_t)(0);
+    for (uint row = 0; row < m; ++row) s += VLOAD(0, g + (size_t)row * COUT + col);
+    VSTORE(s, 0, grad_b + col);
+}
+
+#endif /* CIN */

@@ -1,0 +1,622 @@
+"""Sparse 3D convolution as gather-GEMM-scatter (DESIGN.md, kernel family 3).
+
+``sparse_conv3d`` builds (or reuses) a :class:`KernelMap` -- per kernel offset the (input row,
+output row) pairs -- and runs cl/sparse_conv.cl: one fused gather-GEMM-scatter launch per
+non-empty offset (no float atomics: within an offset an output row appears once), the same
+kernel on the swapped map for the input gradient, a tiled reduction over the pairs for the
+weight gradient. ``sparse_conv3d_reference`` (index_select + mm + index_add_ per offset) and
+``build_kernel_map_reference`` (torch.sort + searchsorted) are the torch backend and the tests'
+oracle; both backends produce identical maps (pairs grouped by offset, sorted by output row).
+
+Offsets: with r = (kernel_size - 1) // 2, delta in {-r, ..., kernel_size - 1 - r}^3, index k
+row-major over (dx, dy, dz); weight[k] is [Cin, Cout].
+* stride 1, not transposed: submanifold, outputs on the input sites.
+* stride s: outputs at unique(floor(coords / s)) sorted by (b, i, j, k) (or at ``out_coords``),
+  out[o] = sum_delta W[delta] x[s*o + delta].
+* transposed: onto ``out_coords`` (fine), out[f] = sum over (o, delta) with s*o + delta = f of
+  x[o] W[delta]: the strided map read backwards (reused from the cache when that map exists).
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import weakref
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+import torch
+
+from ..runtime import DeviceArray, get_runtime, resolve_backend
+from .checks import FLOAT_DTYPES, check_tensor
+from .primitives import bits_needed, exclusive_scan, radix_sort_pairs
+
+_PROGRAM = "sparse_conv"
+_KEY_LIMIT = 2 ** 63
+_COORD_LIMIT = 2 ** 30
+
+
+# --------------------------------------------------------------------------------------------
+# Kernel map
+
+
+@dataclasses.dataclass
+class KernelMap:
+    """Per offset k, the pairs pair_in[offsets[k]:offsets[k+1]] -> pair_out[...] (int32 rows).
+
+    ``out_coords`` are the output sites (the input coords object itself for a submanifold map).
+    ``dev_in`` / ``dev_out`` / ``dev_offsets`` are the same arrays on the OpenCL device.
+    """
+
+    kernel_size: int
+    stride: int
+    transposed: bool
+    n_in: int
+    n_out: int
+    out_coords: torch.Tensor
+    pair_in: torch.Tensor
+    pair_out: torch.Tensor
+    offsets: List[int]
+    dev_in: Optional[DeviceArray] = None
+    dev_out: Optional[DeviceArray] = None
+    dev_offsets: Optional[DeviceArray] = None
+
+    @property
+    def kernel_volume(self) -> int:
+        return self.kernel_size ** 3
+
+    @property
+    def num_pairs(self) -> int:
+        return self.offsets[-1]
+
+    def pairs_per_offset(self) -> List[int]:
+        return [b - a for a, b in zip(self.offsets[:-1], self.offsets[1:])]
+
+    def swapped(self) -> "KernelMap":
+        """The adjoint map (inputs and outputs exchanged), for input gradients and the
+        transposed convolution; the pairs of an offset are then sorted by input row."""
+        return KernelMap(self.kernel_size, self.stride, not self.transposed, self.n_out,
+                         self.n_in, self.out_coords, self.pair_out, self.pair_in, self.offsets,
+                         self.dev_out, self.dev_in, self.dev_offsets)
+
+    def device_arrays(self, rt) -> Tuple[DeviceArray, DeviceArray, DeviceArray]:
+        if self.dev_in is None:
+            self.dev_in = rt.upload(self.pair_in)
+            self.dev_out = rt.upload(self.pair_out)
+            self.dev_offsets = rt.upload(torch.tensor(self.offsets, dtype=torch.int32))
+        return self.dev_in, self.dev_out, self.dev_offsets
+
+
+def kernel_offsets(kernel_size: int) -> torch.Tensor:
+    """[k^3, 3] int64 offsets delta, row-major over (dx, dy, dz)."""
+    r = (kernel_size - 1) // 2
+    rng = torch.arange(kernel_size, dtype=torch.int64) - r
+    return torch.cartesian_prod(rng, rng, rng).reshape(-1, 3)
+
+
+def _box(coords: torch.Tensor) -> Tuple[List[int], List[int]]:
+    lo = coords.min(0).values.tolist()
+    hi = coords.max(0).values.tolist()
+    return lo, hi
+
+
+def _spans(lo, hi) -> List[int]:
+    spans = [int(h) - int(l) + 1 for l, h in zip(lo, hi)]
+    total = 1
+    for s in spans:
+        total *= s
+    if total > _KEY_LIMIT:
+        raise ValueError(f"coords span {spans} sites along (b, i, j, k): {total} keys do not fit "
+                         "in 63 bits")
+    return spans
+
+
+def _check_coords(name: str, coords) -> torch.Tensor:
+    check_tensor(name, coords, (None, 4), (torch.int32,))
+    if coords.numel() and int(coords.abs().max()) >= _COORD_LIMIT:
+        raise ValueError(f"{name} must lie within +-2^30, got max |value| "
+                         f"{int(coords.abs().max())}")
+    return coords.contiguous()
+
+
+def _duplicate_error(name: str) -> ValueError:
+    return ValueError(f"{name} must hold unique (b, i, j, k) rows, got duplicate coordinates")
+
+
+def _floor_coords(coords: torch.Tensor, stride: int) -> torch.Tensor:
+    out = coords.to(torch.int64).clone()
+    out[:, 1:] = torch.div(out[:, 1:], stride, rounding_mode="floor")
+    return out
+
+
+def _pack(c: torch.Tensor, lo, spans) -> torch.Tensor:
+    rel = c - torch.tensor(lo, dtype=torch.int64)
+    return ((rel[:, 0] * spans[1] + rel[:, 1]) * spans[2] + rel[:, 2]) * spans[3] + rel[:, 3]
+
+
+def build_kernel_map_reference(coords: torch.Tensor, kernel_size: int = 3, stride: int = 1,
+                               transposed: bool = False,
+                               out_coords: Optional[torch.Tensor] = None) -> KernelMap:
+    """The kernel map in torch ops (sort + searchsorted): the torch backend and the oracle."""
+    coords = _check_coords("coords", coords)
+    n_in = coords.shape[0]
+    src = coords.to(torch.int64)
+    if out_coords is None:
+        if transposed and stride > 1:
+            raise ValueError("out_coords is required for a transposed convolution with stride > 1")
+        if stride > 1:
+            out_coords = torch.unique(_floor_coords(coords, stride), dim=0).to(torch.int32) \
+                if n_in else coords.new_zeros(0, 4)
+        else:
+            out_coords = coords
+    else:
+        out_coords = _check_coords("out_coords", out_coords)
+    kvol = kernel_size ** 3
+    if n_in == 0 or out_coords.shape[0] == 0:
+        empty = torch.zeros(0, dtype=torch.int32)
+        return KernelMap(kernel_size, stride, transposed, n_in, out_coords.shape[0], out_coords,
+                         empty, empty.clone(), [0] * (kvol + 1))
+    lo, hi = _box(src)
+    spans = _spans(lo, hi)
+    keys = _pack(src, lo, spans)
+    skeys, perm = torch.sort(keys)
+    if bool((skeys[1:] == skeys[:-1]).any()):
+        raise _duplicate_error("coords")
+    q = out_coords.to(torch.int64)
+    lo_t, hi_t = torch.tensor(lo), torch.tensor(hi)
+    ins, outs, offsets = [], [], [0]
+    for delta in kernel_offsets(kernel_size):
+        full = torch.cat([torch.zeros(1, dtype=torch.int64), delta])
+        if transposed:
+            num = q - full
+            ok = (torch.remainder(num[:, 1:], stride) == 0).all(1)
+            target = torch.cat([num[:, :1], torch.div(num[:, 1:], stride, rounding_mode="floor")],
+                               1)
+        else:
+            target = torch.cat([q[:, :1], q[:, 1:] * stride], 1) + full
+            ok = torch.ones(q.shape[0], dtype=torch.bool)
+        ok &= ((target >= lo_t) & (target <= hi_t)).all(1)
+        key = _pack(torch.where(ok[:, None], target, lo_t), lo, spans)
+        pos = torch.searchsorted(skeys, key).clamp_(max=n_in - 1)
+        ok &= skeys[pos] == key
+        rows = torch.nonzero(ok).flatten()
+        ins.append(perm[pos[rows]].to(torch.int32))
+        outs.append(rows.to(torch.int32))
+        offsets.append(offsets[-1] + rows.numel())
+    return KernelMap(kernel_size, stride, transposed, n_in, out_coords.shape[0], out_coords,
+                     torch.cat(ins), torch.cat(outs), offsets)
+
+
+@dataclasses.dataclass
+class _SortedIndex:
+    """The searched set of a coords tensor on the device: box, spans, sorted keys, argsort."""
+
+    lo: List[int]
+    hi: List[int]
+    spans: List[int]
+    keys: DeviceArray
+    perm: DeviceArray
+    coords: DeviceArray
+
+
+def _int4(values):
+    from pyopencl import cltypes
+    return cltypes.make_int4(*[int(v) for v in values])
+
+
+def _sort_coords(rt, coords: torch.Tensor, div: int, dev_coords: DeviceArray = None):
+    """Sorted keys of (b, floor(c / div)) and their argsort, on the device."""
+    src = _floor_coords(coords, div) if div > 1 else coords
+    lo, hi = _box(src)
+    spans = _spans(lo, hi)
+    n = coords.shape[0]
+    dev = dev_coords if dev_coords is not None else rt.upload(coords)
+    keys = rt.scratch((n,), torch.int64)
+    u64 = np.uint64
+    rt.launch(rt.kernel(_PROGRAM, "kmap_pack_keys"), (n,), None, dev.buf, np.uint32(n), _int4(lo),
+              u64(spans[1]), u64(spans[2]), u64(spans[3]), np.int32(div), keys.buf)
+    key_bits = bits_needed(int(np.prod(spans, dtype=object)) - 1)
+    skeys, perm = radix_sort_pairs(rt, keys, n, key_bits)
+    return lo, hi, spans, skeys, perm, dev
+
+
+def _sorted_index_opencl(rt, coords: torch.Tensor) -> _SortedIndex:
+    lo, hi, spans, skeys, perm, dev = _sort_coords(rt, coords, 1)
+    n = coords.shape[0]
+    heads = rt.scratch((n,), torch.int32)
+    rt.launch(rt.kernel(_PROGRAM, "kmap_heads"), (n,), None, skeys.buf, np.uint32(n), heads.buf)
+    if exclusive_scan(rt, heads, n) != n:
+        raise _duplicate_error("coords")
+    return _SortedIndex(lo, hi, spans, skeys, perm, dev)
+
+
+def _strided_out_coords_opencl(rt, coords: torch.Tensor, stride: int,
+                               dev_coords: DeviceArray) -> torch.Tensor:
+    """unique(floor(coords / stride)) sorted by (b, i, j, k), on the device."""
+    lo, _, spans, skeys, _, _ = _sort_coords(rt, coords, stride, dev_coords)
+    n = coords.shape[0]
+    heads = rt.scratch((n,), torch.int32)
+    rank = rt.scratch((n,), torch.int32)
+    rt.launch(rt.kernel(_PROGRAM, "kmap_heads"), (n,), None, skeys.buf, np.uint32(n), heads.buf)
+    m = exclusive_scan(rt, heads, n, out=rank)
+    out = rt.empty((m, 4), torch.int32)
+    u64 = np.uint64
+    rt.launch(rt.kernel(_PROGRAM, "kmap_write_unique"), (n,), None, skeys.buf, heads.buf, rank.buf,
+              np.uint32(n), _int4(lo), u64(spans[1]), u64(spans[2]), u64(spans[3]), out.buf)
+    return out.torch()
+
+
+def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: int = 1,
+                            transposed: bool = False, out_coords: Optional[torch.Tensor] = None,
+                            index: Optional[_SortedIndex] = None) -> KernelMap:
+    """The kernel map built on the OpenCL device (radix sort + binary search + scan)."""
+    coords = _check_coords("coords", coords)
+    rt = get_runtime()
+    n_in = coords.shape[0]
+    kvol = kernel_size ** 3
+    if out_coords is not None:
+        out_coords = _check_coords("out_coords", out_coords)
+    elif transposed and stride > 1:
+        raise ValueError("out_coords is required for a transposed convolution with stride > 1")
+    if n_in == 0:
+        out_coords = coords.new_zeros(0, 4) if out_coords is None else out_coords
+        empty = torch.zeros(0, dtype=torch.int32)
+        return KernelMap(kernel_size, stride, transposed, 0, out_coords.shape[0], out_coords,
+                         empty, empty.clone(), [0] * (kvol + 1))
+    index = index or _sorted_index_opencl(rt, coords)
+    if out_coords is None:
+        out_coords = (_strided_out_coords_opencl(rt, coords, stride, index.coords)
+                      if stride > 1 else coords)
+        dev_q = index.coords if stride == 1 else rt.upload(out_coords)
+    else:
+        dev_q = rt.upload(out_coords)
+    nq = out_coords.shape[0]
+    total_entries = kvol * nq
+    if total_entries >= 2 ** 32:
+        raise ValueError(f"kernel map of {kvol} offsets x {nq} outputs exceeds 2^32 entries")
+    nbr = rt.scratch((total_entries,), torch.int32)
+    flags = rt.scratch((total_entries,), torch.int32)
+    u32, u64 = np.uint32, np.uint64
+    if nq:
+        rt.launch(rt.kernel(_PROGRAM, "kmap_query"), (nq, kernel_size * kernel_size), None,
+                  dev_q.buf, u32(nq), index.keys.buf, index.perm.buf, u32(n_in), _int4(index.lo),
+                  _int4(index.hi), u64(index.spans[1]), u64(index.spans[2]),
+                  u64(index.spans[3]), np.int32(kernel_size), np.int32(stride),
+                  np.int32(bool(transposed)), nbr.buf, flags.buf)
+    if nq == 0:
+        empty = torch.zeros(0, dtype=torch.int32)
+        return KernelMap(kernel_size, stride, transposed, n_in, 0, out_coords, empty,
+                         empty.clone(), [0] * (kvol + 1))
+    scan = rt.scratch((total_entries,), torch.int32)
+    npairs = exclusive_scan(rt, flags, total_entries, out=scan)
+    pair_in = rt.empty((npairs,), torch.int32)
+    pair_out = rt.empty((npairs,), torch.int32)
+    rt.launch(rt.kernel(_PROGRAM, "kmap_compact"), (total_entries,), None, nbr.buf, scan.buf,
+              u32(total_entries), pair_in.buf, pair_out.buf, u32(nq))
+    offsets = rt.empty((kvol + 1,), torch.int32)
+    rt.launch(rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), None, scan.buf, flags.buf, u32(nq),
+              u32(kvol), offsets.buf)
+    offs = offsets.torch().tolist()
+    return KernelMap(kernel_size, stride, transposed, n_in, nq, out_coords, pair_in.torch(),
+                     pair_out.torch(), offs, pair_in, pair_out, offsets)
+
+
+class KernelMapCache:
+    """Maps keyed by the identity (and version) of the coords tensors, so that every layer at one
+    resolution reuses them; entries die with their coords. Least recently used beyond ``size``."""
+
+    def __init__(self, size: int = 64):
+        self.size = size
+        self._maps: "collections.OrderedDict[tuple, tuple]" = collections.OrderedDict()
+        self._indexes: "collections.OrderedDict[tuple, tuple]" = collections.OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    @staticmethod
+    def _token(t: Optional[torch.Tensor]):
+        if t is None:
+            return None
+        return (id(t), t.data_ptr(), t._version, tuple(t.shape))
+
+    def _get(self, table, key, refs):
+        entry = table.get(key)
+        if entry is None:
+            return None
+        value, weak = entry
+        if any(w() is not r for w, r in zip(weak, refs)):
+            del table[key]
+            return None
+        table.move_to_end(key)
+        return value
+
+    def _put(self, table, key, refs, value):
+        table[key] = (value, tuple(weakref.ref(r) for r in refs))
+        while len(table) > self.size:
+            table.popitem(last=False)
+
+    def get_map(self, backend, coords, kernel_size, stride, transposed, out_coords):
+        refs = [t for t in (coords, out_coords) if t is not None]
+        key = (backend, self._token(coords), kernel_size, stride, transposed,
+               self._token(out_coords))
+        found = self._get(self._maps, key, refs)
+        if found is None and transposed and out_coords is not None:
+            # the adjoint of the strided map from out_coords onto coords
+            fwd_key = (backend, self._token(out_coords), kernel_size, stride, False, None)
+            fwd = self._get(self._maps, fwd_key, [out_coords])
+            if fwd is not None and fwd.out_coords is coords:
+                found = fwd.swapped()
+                found.out_coords = out_coords
+        if found is not None:
+            self.hits += 1
+            return found
+        self.misses += 1
+        if backend == "opencl":
+            index = None
+            if coords.shape[0]:
+                ikey = self._token(coords)
+                index = self._get(self._indexes, ikey, [coords])
+                if index is None:
+                    index = _sorted_index_opencl(get_runtime(), _check_coords("coords", coords))
+                    self._put(self._indexes, ikey, [coords], index)
+            kmap = build_kernel_map_opencl(coords, kernel_size, stride, transposed, out_coords,
+                                           index)
+        else:
+            kmap = build_kernel_map_reference(coords, kernel_size, stride, transposed, out_coords)
+        self._put(self._maps, key, refs, kmap)
+        return kmap
+
+    def clear(self) -> None:
+        self._maps.clear()
+        self._indexes.clear()
+
+
+kernel_map_cache = KernelMapCache()
+
+
+def build_kernel_map(coords: torch.Tensor, kernel_size: int = 3, stride: int = 1,
+                     transposed: bool = False, out_coords: Optional[torch.Tensor] = None,
+                     backend: Optional[str] = None, use_cache: bool = True) -> KernelMap:
+    """The kernel map of a convolution (from the cache when the same coords were seen)."""
+    _check_geometry(kernel_size, stride)
+    which = resolve_backend(backend, tensors=[t for t in (coords, out_coords)
+                                              if isinstance(t, torch.Tensor)])
+    coords = _check_coords("coords", coords)
+    if out_coords is not None:
+        out_coords = _check_coords("out_coords", out_coords)
+    if use_cache:
+        return kernel_map_cache.get_map(which, coords, kernel_size, stride, bool(transposed),
+                                        out_coords)
+    if which == "opencl":
+        return build_kernel_map_opencl(coords, kernel_size, stride, transposed, out_coords)
+    return build_kernel_map_reference(coords, kernel_size, stride, transposed, out_coords)
+
+
+def _check_geometry(kernel_size, stride) -> None:
+    if not isinstance(kernel_size, int) or kernel_size < 1:
+        raise ValueError(f"kernel_size must be a positive int, got {kernel_size!r}")
+    if not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"stride must be a positive int, got {stride!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# torch reference
+
+
+def sparse_conv3d_reference(feats: torch.Tensor, kmap: KernelMap, weight: torch.Tensor,
+                            bias: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """index_select + mm + index_add_ per offset (differentiable through torch)."""
+    out = feats.new_zeros(kmap.n_out, weight.shape[2])
+    if bias is not None:
+        out = out + bias
+    for k, (a, b) in enumerate(zip(kmap.offsets[:-1], kmap.offsets[1:])):
+        if b == a:
+            continue
+        src = kmap.pair_in[a:b].long()
+        dst = kmap.pair_out[a:b].long()
+        out = out.index_add(0, dst, feats.index_select(0, src) @ weight[k])
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# OpenCL
+
+
+@dataclasses.dataclass(frozen=True)
+class GemmConfig:
+    """Launch shape of the GEMM kernels (see cl/sparse_conv.cl)."""
+
+    ct: int        # output channels per tile
+    vw: int        # vector width (divides ct and cout)
+    rows: int      # pairs per work-item
+    tk: int        # input channels per local-memory tile
+    local: int     # work-items per group
+    ri: int        # input channels per work-item in the weight gradient
+    fused: bool    # gather inside the GEMM tile (else gather into a buffer first)
+
+
+# Chosen by measurement (bench/bench_sparse_conv.py): gathering inside the tile is faster than a
+# gathered copy on PoCL; see the closing note of issue 4.
+FUSED_GATHER = True
+
+
+def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[bool] = None
+                ) -> GemmConfig:
+    elem = 8 if dtype == torch.float64 else 4
+    if rt.limits.is_cpu:
+        # a 512-bit register file: R pairs x CT channels of accumulators stay in registers
+        ct_max, vw_max, rows, local, ri = 64, 16, (2 if elem == 8 else 4), 8, 4
+    else:
+        ct_max, vw_max, rows, local, ri = 32, 4, 4, 64, 4
+    ct = min(ct_max, cout)
+    vw = 1
+    while vw * 2 <= vw_max and ct % (vw * 2) == 0 and cout % (vw * 2) == 0:
+        vw *= 2
+    budget = rt.limits.local_mem_size // 2
+    tk = cin if cin * ct * elem <= budget else max(1, budget // (ct * elem))
+    local = max(1, min(local, rt.limits.max_work_group_size))
+    return GemmConfig(ct, vw, rows, tk, local, ri, FUSED_GATHER if fused is None else fused)
+
+
+def _defines(rt, dtype, cin, cout, cfg: GemmConfig, gathered: bool = False) -> Dict[str, object]:
+    d = dict(rt.real_defines(dtype), CIN=cin, COUT=cout, CT=cfg.ct, VW=cfg.vw, R=cfg.rows,
+             TK=cfg.tk, RI=cfg.ri)
+    if gathered:
+        d["GATHERED"] = 1
+    return d
+
+
+def _real(dtype):
+    return np.float64 if dtype == torch.float64 else np.float32
+
+
+def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],
+                 kmap: KernelMap, fused: Optional[bool] = None) -> torch.Tensor:
+    """out[n_out, Cout] = bias + sum_k scatter(gather(x, pair_in_k) . W_k, pair_out_k)."""
+    rt = get_runtime()
+    dtype = x.dtype
+    cin, cout = weight.shape[1], weight.shape[2]
+    n_out = kmap.n_out
+    out = rt.empty((n_out, cout), dtype)
+    if n_out == 0 or cout == 0:
+        return out.torch()
+    cfg = gemm_config(rt, cin, cout, dtype, fused)
+    d_in, d_out, _ = kmap.device_arrays(rt)
+    dx = rt.upload(x)
+    dw = rt.upload(weight)
+    has_bias = np.int32(bias is not None)
+    dbias = rt.upload(bias) if bias is not None else dw
+    counts = kmap.pairs_per_offset()
+    # An offset that covers every output row exactly once (the centre of a submanifold map) is
+    # processed first and stores (with the bias) instead of accumulating: no fill pass needed.
+    first = next((k for k, c in enumerate(counts) if c == n_out), None)
+    if first is None or cin == 0:
+        fill = rt.kernel(_PROGRAM, "sconv_fill_bias", _defines(rt, dtype, cin, cout, cfg))
+        rt.launch(fill, (n_out * cout,), None, out.buf, np.uint32(n_out), dbias.buf, has_bias)
+    if cin == 0:
+        return out.torch()
+    order = ([first] if first is not None else []) + [k for k in range(len(counts))
+                                                      if k != first and counts[k]]
+    gemm = rt.kernel(_PROGRAM, "sconv_gemm", _defines(rt, dtype, cin, cout, cfg, not cfg.fused))
+    local = min(cfg.local, rt.work_group_size(gemm, cfg.local))
+    tiles = -(-cout // cfg.ct)
+    u32 = np.uint32
+    if not cfg.fused:
+        gather = rt.kernel(_PROGRAM, "sconv_gather_rows", _defines(rt, dtype, cin, cout, cfg))
+        xg = rt.scratch((max(counts), cin), dtype)
+    for k in order:
+        p0, np_k = kmap.offsets[k], counts[k]
+        accumulate = np.int32(k != first)
+        if cfg.fused:
+            src = dx
+            base = u32(p0)
+        else:
+            rt.launch(gather, (cin, np_k), None, dx.buf, d_in.buf, u32(p0), u32(np_k), xg.buf)
+            src = xg
+            base = u32(p0)
+        rt.launch(gemm, (-(-np_k // cfg.rows), tiles), (local, 1), src.buf, dw.buf,
+                  u32(k * cin * cout), d_in.buf, d_out.buf, base, u32(np_k), out.buf,
+                  accumulate, dbias.buf, has_bias)
+    return out.torch()
+
+
+def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
+    rt = get_runtime()
+    dtype = x.dtype
+    cin, cout = x.shape[1], grad_out.shape[1]
+    kvol = kmap.kernel_volume
+    grad_w = rt.empty((kvol, cin, cout), dtype)
+    if kmap.num_pairs == 0 or cin == 0 or cout == 0:
+        return grad_w.torch().zero_()
+    cfg = gemm_config(rt, cin, cout, dtype)
+    defines = _defines(rt, dtype, cin, cout, cfg)
+    kern = rt.kernel(_PROGRAM, "sconv_weight_grad", defines)
+    tiles = (-(-cin // cfg.ri)) * (-(-cout // cfg.ct))
+    # Split the pairs of each offset so that the device has enough work-items; the partial sums
+    # are reduced in a fixed order, so the result does not depend on the split.
+    want = (8 * rt.limits.compute_units) if rt.limits.is_cpu else 64 * rt.limits.compute_units * 4
+    per_offset = max(1, max(kmap.pairs_per_offset()))
+    nsplit = int(max(1, min(-(-want // (kvol * tiles)), per_offset // 256 or 1)))
+    d_in, d_out, d_offs = kmap.device_arrays(rt)
+    dx = rt.upload(x)
+    dg = rt.upload(grad_out)
+    u32 = np.uint32
+    part = grad_w if nsplit == 1 else rt.scratch((kvol * nsplit, cin, cout), dtype)
+    rt.launch(kern, (-(-cin // cfg.ri), -(-cout // cfg.ct), kvol * nsplit), None, dx.buf, dg.buf,
+              d_in.buf, d_out.buf, d_offs.buf, u32(kvol), u32(nsplit), part.buf)
+    if nsplit > 1:
+        rt.launch(rt.kernel(_PROGRAM, "sconv_reduce_splits", defines), (kvol * cin * cout,), None,
+                  part.buf, u32(kvol), u32(nsplit), grad_w.buf)
+    return grad_w.torch()
+
+
+def _bias_grad_opencl(grad_out: torch.Tensor) -> torch.Tensor:
+    rt = get_runtime()
+    m, cout = grad_out.shape
+    out = rt.empty((cout,), grad_out.dtype)
+    if m == 0 or cout == 0:
+        return out.torch().zero_()
+    cfg = gemm_config(rt, 1, cout, grad_out.dtype)
+    kern = rt.kernel(_PROGRAM, "sconv_bias_grad", _defines(rt, grad_out.dtype, 1, cout, cfg))
+    rt.launch(kern, (-(-cout // cfg.vw),), None, rt.upload(grad_out).buf, np.uint32(m), out.buf)
+    return out.torch()
+
+
+class _SparseConv3dOpenCL(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, feats, weight, bias, kmap):
+        ctx.kmap = kmap
+        ctx.has_bias = bias is not None
+        ctx.save_for_backward(feats, weight)
+        return _conv_opencl(feats.contiguous(), weight.contiguous(),
+                            None if bias is None else bias.contiguous(), kmap)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        feats, weight = ctx.saved_tensors
+        kmap = ctx.kmap
+        grad_out = grad_out.contiguous()
+        grad_feats = grad_weight = grad_bias = None
+        if ctx.needs_input_grad[0]:
+            grad_feats = _conv_opencl(grad_out, weight.transpose(1, 2).contiguous(), None,
+                                      kmap.swapped())
+        if ctx.needs_input_grad[1]:
+            grad_weight = _weight_grad_opencl(feats.contiguous(), grad_out, kmap)
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_bias = _bias_grad_opencl(grad_out)
+        return grad_feats, grad_weight, grad_bias, None
+
+
+def sparse_conv3d(feats: torch.Tensor, coords: torch.Tensor, weight: torch.Tensor,
+                  bias: Optional[torch.Tensor] = None, kernel_size: int = 3, stride: int = 1,
+                  transposed: bool = False, out_coords: Optional[torch.Tensor] = None,
+                  backend: Optional[str] = None, kernel_map: Optional[KernelMap] = None
+                  ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Sparse 3D convolution; returns (out_feats [N, Cout], out_coords [N, 4] int32).
+
+    feats [M, Cin] float32/float64, coords [M, 4] int32 (b, i, j, k) unique, weight
+    [kernel_size^3, Cin, Cout] (same dtype), bias [Cout]. See the module docstring for the
+    offsets and the three modes. The kernel map comes from ``kernel_map`` or the cache.
+    """
+    _check_geometry(kernel_size, stride)
+    sizes = {}
+    check_tensor("feats", feats, ("M", "Cin"), FLOAT_DTYPES, sizes)
+    check_tensor("coords", coords, ("M", 4), (torch.int32,), sizes)
+    kvol = kernel_size ** 3
+    check_tensor("weight", weight, (kvol, "Cin", "Cout"), (feats.dtype,), sizes)
+    if bias is not None:
+        check_tensor("bias", bias, ("Cout",), (feats.dtype,), sizes)
+    if out_coords is not None:
+        check_tensor("out_coords", out_coords, (None, 4), (torch.int32,))
+    tensors = [t for t in (feats, coords, weight, bias, out_coords) if t is not None]
+    which = resolve_backend(backend, dtype=feats.dtype, tensors=tensors)
+    if kernel_map is None:
+        kernel_map = build_kernel_map(coords, kernel_size, stride, transposed, out_coords,
+                                      backend=which)
+    elif (kernel_map.kernel_size, kernel_map.stride, kernel_map.transposed, kernel_map.n_in) != \
+            (kernel_size, stride, bool(transposed), coords.shape[0]):
+        raise ValueError("kernel_map was built for another kernel_size/stride/transposed/coords")
+    if which == "torch":
+        out = sparse_conv3d_reference(feats, kernel_map, weight, bias)
+    else:
+        out = _SparseConv3dOpenCL.apply(feats, weight, bias, kernel_map)
+    return out, kernel_map.out_coords
