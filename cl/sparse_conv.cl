@@ -202,27 +202,32 @@ __kernel void kmap_offsets(__global const uint *scan, __global const uint *flags
 #endif
 
 /* out[dst] (+)= x[src] . W_k (+ bias) for the pairs [p0, p0 + np) of one offset.
- * Global (ceil(np / R), ceil(COUT / CT)); any local size along dim 0 (dim 1 is 1).
+ * Global (ceil(np / (R * blocks)), ceil(COUT / CT)); any local size along dim 0 (dim 1 is 1).
+ * Each work-item takes `blocks` consecutive blocks of R pairs: CPU drivers amortise the local
+ * weight tile over many rows per work-item, GPUs use blocks = 1 and many work-items.
  * accumulate = 0 stores instead of adding: allowed when this offset covers every output row
  * exactly once (the centre offset of a submanifold map); the bias is added then. */
 __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, const uint w_off,
                          __global const int *pair_in, __global const int *pair_out,
-                         const uint p0, const uint np, __global real_t *out,
+                         const uint p0, const uint np, const uint blocks, __global real_t *out,
                          const int accumulate, __global const real_t *bias, const int has_bias) {
     __local real_t wl[TK * CT];
     const uint lid = get_local_id(0), lsize = get_local_size(0);
     const uint item = get_global_id(0);
     const uint ct0 = get_group_id(1) * CT;
-    vec_t acc[R][CTV];
 #if TK < CIN
+    /* Input channels in several local tiles: the accumulators of all blocks cannot stay in
+     * registers across the tiles, so this path takes one block per work-item. */
+    vec_t acc[R][CTV];
     for (int r = 0; r < R; ++r)
         for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
+    const uint pb = item * R;
     for (uint k0 = 0; k0 < CIN; k0 += TK) {
         const uint kn = min((uint)TK, (uint)CIN - k0);
         barrier(CLK_LOCAL_MEM_FENCE); /* the previous tile is consumed */
 #else
+    const uint k0 = 0, kn = CIN;
     {
-        const uint k0 = 0, kn = CIN;
 #endif
         for (uint e = lid; e < TK * CT; e += lsize) {
             const uint c = e / CT, j = e % CT;
@@ -231,16 +236,18 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
         }
         barrier(CLK_LOCAL_MEM_FENCE);
 #if TK >= CIN
-        /* single tile: everything below lives after the only barrier (stays in registers on
-         * CPU drivers, which spill values that live across barriers) */
+    }
+    /* Single tile: everything below lives after the only barrier, so it stays in registers on
+     * CPU drivers (which spill values that live across barriers). */
+    for (uint blk = 0; blk < blocks; ++blk) {
+        const uint pb = (item * blocks + blk) * R;
+        if (pb >= np) break;
+        vec_t acc[R][CTV];
         for (int r = 0; r < R; ++r)
             for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
 #endif
         int src[R];
-        for (int r = 0; r < R; ++r) {
-            const uint p = item * R + r;
-            src[r] = p < np ? SRC_ROW(p) : -1;
-        }
+        for (int r = 0; r < R; ++r) src[r] = pb + r < np ? SRC_ROW(pb + r) : -1;
         for (uint c = 0; c < kn; ++c) {
             real_t a[R];
             for (int r = 0; r < R; ++r)
@@ -250,18 +257,22 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
                 for (int r = 0; r < R; ++r) acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
             }
         }
+#if TK < CIN
     }
-    for (int r = 0; r < R; ++r) {
-        const uint p = item * R + r;
-        if (p >= np) break;
-        __global real_t *o = out + (size_t)pair_out[p0 + p] * COUT;
-        for (int v = 0; v < CTV; ++v) {
-            const uint col = ct0 + v * VW;
-            if (col >= COUT) break;
-            vec_t val = acc[r][v];
-            if (accumulate) val += VLOAD(0, o + col);
-            else if (has_bias) val += VLOAD(0, bias + col);
-            VSTORE(val, 0, o + col);
+    {
+#endif
+        for (int r = 0; r < R; ++r) {
+            const uint p = pb + r;
+            if (p >= np) break;
+            __global real_t *o = out + (size_t)pair_out[p0 + p] * COUT;
+            for (int v = 0; v < CTV; ++v) {
+                const uint col = ct0 + v * VW;
+                if (col >= COUT) break;
+                vec_t val = acc[r][v];
+                if (accumulate) val += VLOAD(0, o + col);
+                else if (has_bias) val += VLOAD(0, bias + col);
+                VSTORE(val, 0, o + col);
+            }
         }
     }
 }

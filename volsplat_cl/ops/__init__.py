@@ -1,4 +1,8 @@
 """The kernel families. Each public op takes ``backend="auto" | "opencl" | "torch"``."""
+from .sparse_conv import (KernelMap, build_kernel_map, build_kernel_map_reference,
+                          kernel_map_cache, sparse_conv3d, sparse_conv3d_reference)
 from .voxel import VoxelGrid, voxel_scatter_mean, voxel_scatter_mean_reference
 
-__all__ = ["VoxelGrid", "voxel_scatter_mean", "voxel_scatter_mean_reference"]
+__all__ = ["KernelMap", "VoxelGrid", "build_kernel_map", "build_kernel_map_reference",
+           "kernel_map_cache", "sparse_conv3d", "sparse_conv3d_reference", "voxel_scatter_mean",
+           "voxel_scatter_mean_reference"]

@@ -426,7 +426,8 @@ class GemmConfig:
 
     ct: int        # output channels per tile
     vw: int        # vector width (divides ct and cout)
-    rows: int      # pairs per work-item
+    rows: int      # pairs per register block
+    blocks: int    # register blocks per work-item (when the input channels fit one tile)
     tk: int        # input channels per local-memory tile
     local: int     # work-items per group
     ri: int        # input channels per work-item in the weight gradient
@@ -443,9 +444,9 @@ def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[boo
     elem = 8 if dtype == torch.float64 else 4
     if rt.limits.is_cpu:
         # a 512-bit register file: R pairs x CT channels of accumulators stay in registers
-        ct_max, vw_max, rows, local, ri = 64, 16, (2 if elem == 8 else 4), 8, 4
+        ct_max, vw_max, rows, blocks, local, ri = 64, 16, (2 if elem == 8 else 4), 16, 8, 4
     else:
-        ct_max, vw_max, rows, local, ri = 32, 4, 4, 64, 4
+        ct_max, vw_max, rows, blocks, local, ri = 32, 4, 4, 1, 64, 4
     ct = min(ct_max, cout)
     vw = 1
     while vw * 2 <= vw_max and ct % (vw * 2) == 0 and cout % (vw * 2) == 0:
@@ -453,7 +454,10 @@ def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[boo
     budget = rt.limits.local_mem_size // 2
     tk = cin if cin * ct * elem <= budget else max(1, budget // (ct * elem))
     local = max(1, min(local, rt.limits.max_work_group_size))
-    return GemmConfig(ct, vw, rows, tk, local, ri, FUSED_GATHER if fused is None else fused)
+    if tk < cin:
+        blocks = 1
+    return GemmConfig(ct, vw, rows, blocks, tk, local, ri,
+                      FUSED_GATHER if fused is None else fused)
 
 
 def _defines(rt, dtype, cin, cout, cfg: GemmConfig, gathered: bool = False) -> Dict[str, object]:
@@ -469,7 +473,8 @@ def _real(dtype):
 
 
 def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],
-                 kmap: KernelMap, fused: Optional[bool] = None) -> torch.Tensor:
+                 kmap: KernelMap, fused: Optional[bool] = None,
+                 cfg: Optional[GemmConfig] = None) -> torch.Tensor:
     """out[n_out, Cout] = bias + sum_k scatter(gather(x, pair_in_k) . W_k, pair_out_k)."""
     rt = get_runtime()
     dtype = x.dtype
@@ -478,7 +483,7 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
     out = rt.empty((n_out, cout), dtype)
     if n_out == 0 or cout == 0:
         return out.torch()
-    cfg = gemm_config(rt, cin, cout, dtype, fused)
+    cfg = cfg or gemm_config(rt, cin, cout, dtype, fused)
     d_in, d_out, _ = kmap.device_arrays(rt)
     dx = rt.upload(x)
     dw = rt.upload(weight)
@@ -512,8 +517,10 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
             rt.launch(gather, (cin, np_k), None, dx.buf, d_in.buf, u32(p0), u32(np_k), xg.buf)
             src = xg
             base = u32(p0)
-        rt.launch(gemm, (-(-np_k // cfg.rows), tiles), (local, 1), src.buf, dw.buf,
-                  u32(k * cin * cout), d_in.buf, d_out.buf, base, u32(np_k), out.buf,
+        per_item = cfg.rows * cfg.blocks
+        rt.launch(gemm, (-(-np_k // per_item), tiles), (local, 1), src.buf, dw.buf,
+                  u32(k * cin * cout), d_in.buf, d_out.buf, base, u32(np_k), u32(cfg.blocks),
+                  out.buf,
                   accumulate, dbias.buf, has_bias)
     return out.torch()
 

@@ -1,0 +1,192 @@
+"""Benchmark of sparse_conv3d (run by hand): OpenCL vs the torch reference vs dense conv3d.
+
+A surface-like set of active sites (a sphere, a floor and a box surface voxelised into a 128^3
+grid, 50k sites at full size), 3x3x3 submanifold 64->64 and 164->64, and a stride-2 layer.
+Every row: median milliseconds over repeats after warm-up, forward with a cached kernel map and
+forward+backward, the ratio to the torch reference (index_select + mm + index_add_ per offset)
+and to dense torch conv3d on the full grid, max abs / rel error against the reference, achieved
+GFLOP/s (2 * pairs * Cin * Cout per GEMM) against torch matmul GFLOP/s measured in the same run,
+and the kernel-map build time (device vs torch).
+
+    PYTHONPATH=. python bench/bench_sparse_conv.py [--quick]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+from typing import Callable, Dict, List
+
+import torch
+import torch.nn.functional as F
+
+from volsplat_cl.ops.sparse_conv import (build_kernel_map, build_kernel_map_opencl,
+                                         build_kernel_map_reference, sparse_conv3d,
+                                         sparse_conv3d_reference)
+from volsplat_cl.runtime import get_runtime, opencl_available
+
+
+def surface_coords(n_sites: int, grid: int = 128, seed: int = 0) -> torch.Tensor:
+    """[n_sites, 4] int32 unique sites on surfaces (sphere, floor patch, box) in a grid^3."""
+    g = torch.Generator().manual_seed(seed)
+    pts = []
+    m = 6 * n_sites
+    d = torch.randn(m, 3, generator=g)
+    pts.append(grid * (0.5 + 0.33 * d / d.norm(dim=1, keepdim=True)))      # sphere
+    u = torch.rand(m, 2, generator=g)
+    pts.append(torch.stack([grid * (0.05 + 0.9 * u[:, 0]), grid * (0.05 + 0.9 * u[:, 1]),
+                            torch.full((m,), 0.08 * grid)], 1))            # floor
+    f = torch.randint(0, 6, (m,), generator=g)
+    u = torch.rand(m, 2, generator=g)
+    box = torch.empty(m, 3)
+    axis, side = f // 2, (f % 2).float()
+    for a in range(3):
+        box[:, a] = torch.where(axis == a, side, u[:, (a + 1) % 2 if a != 2 else 0])
+    pts.append(grid * (0.15 + 0.25 * box))                                 # box surface
+    ijk = torch.cat(pts).round().long().clamp_(0, grid - 1)
+    ijk = torch.unique(ijk, dim=0)
+    ijk = ijk[torch.randperm(ijk.shape[0], generator=g)[:n_sites]]
+    ijk = torch.unique(ijk, dim=0)  # sorted (b, i, j, k) like voxel_scatter_mean's output
+    return torch.cat([torch.zeros(ijk.shape[0], 1, dtype=torch.long), ijk], 1).to(torch.int32)
+
+
+def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def matmul_gflops(repeats: int = 5) -> float:
+    a = torch.randn(1024, 1024)
+    b = torch.randn(1024, 1024)
+    ms = _median_ms(lambda: a @ b, repeats)
+    return 2 * 1024 ** 3 / (ms * 1e6)
+
+
+def _dense(feats, coords, weight, ks, stride, grid):
+    cin = feats.shape[1]
+    dense = torch.zeros(1, cin, grid, grid, grid)
+    c = coords.long()
+    dense[0, :, c[:, 1], c[:, 2], c[:, 3]] = feats.t()
+    w = weight.reshape(ks, ks, ks, cin, -1).permute(4, 3, 0, 1, 2).contiguous()
+    return F.conv3d(dense, w, stride=stride, padding=(ks - 1) // 2)
+
+
+def _errors(out, ref):
+    abs_err = float((out - ref).abs().max()) if out.numel() else 0.0
+    rel = abs_err / max(float(ref.abs().max()), 1e-30) if out.numel() else 0.0
+    return abs_err, rel
+
+
+def run(quick: bool = False) -> List[Dict[str, object]]:
+    if not opencl_available():
+        raise RuntimeError("the benchmark needs an OpenCL device")
+    n_sites = 12000 if quick else 50000
+    grid = 128
+    repeats = 3 if quick else 5
+    coords = surface_coords(n_sites, grid)
+    rt = get_runtime()
+    peak = matmul_gflops()
+    rows = []
+    cases = [("64->64 3^3 subm", 64, 64, 3, 1), ("164->64 3^3 subm", 164, 64, 3, 1),
+             ("64->64 2^3 stride 2", 64, 64, 2, 2)]
+    if quick:
+        cases = cases[:1] + cases[2:]
+    for name, cin, cout, ks, stride in cases:
+        torch.manual_seed(0)
+        feats = torch.randn(coords.shape[0], cin)
+        weight = torch.randn(ks ** 3, cin, cout) / math.sqrt(cin * ks ** 3)
+        bias = torch.randn(cout)
+        build_ms = _median_ms(lambda: build_kernel_map_opencl(coords, ks, stride), repeats)
+        build_ref_ms = _median_ms(lambda: build_kernel_map_reference(coords, ks, stride),
+                                  repeats)
+        kmap = build_kernel_map(coords, ks, stride, backend="opencl")
+        flops = 2.0 * kmap.num_pairs * cin * cout
+
+        def fwd_cl():
+            return sparse_conv3d(feats, coords, weight, bias, ks, stride, backend="opencl")[0]
+
+        def fwd_ref():
+            return sparse_conv3d_reference(feats, kmap, weight, bias)
+
+        fr = feats.clone().requires_grad_()
+        wr = weight.clone().requires_grad_()
+        br = bias.clone().requires_grad_()
+
+        def fb_cl():
+            out = sparse_conv3d(fr, coords, wr, br, ks, stride, backend="opencl")[0]
+            out.backward(torch.ones_like(out))
+            return out
+
+        def fb_ref():
+            out = sparse_conv3d_reference(fr, kmap, wr, br)
+            out.backward(torch.ones_like(out))
+            return out
+
+        ms_cl = _median_ms(fwd_cl, repeats)
+        ms_ref = _median_ms(fwd_ref, repeats)
+        ms_fb_cl = _median_ms(fb_cl, repeats)
+        ms_fb_ref = _median_ms(fb_ref, repeats)
+        # the bare GEMMs of the reference, no gather/scatter (a pair count never exceeds M)
+        gemm_ms = _median_ms(lambda: [feats[:b - a] @ weight[k] for k, (a, b) in
+                                      enumerate(zip(kmap.offsets[:-1], kmap.offsets[1:]))
+                                      if b > a], repeats)
+        dense_ms = float("nan")
+        if not quick:
+            with torch.no_grad():
+                dense_ms = _median_ms(lambda: _dense(feats, coords, weight, ks, stride, grid), 1,
+                                      warmup=0)
+        out_cl = fwd_cl()
+        ref = fwd_ref()
+        abs_err, rel_err = _errors(out_cl, ref)
+        # gradient errors
+        fr.grad = wr.grad = br.grad = None
+        fb_cl()
+        g_cl = (fr.grad.clone(), wr.grad.clone(), br.grad.clone())
+        fr.grad = wr.grad = br.grad = None
+        fb_ref()
+        g_err = max(_errors(a, b)[1] for a, b in zip(g_cl, (fr.grad, wr.grad, br.grad)))
+        rows.append({
+            "case": name, "sites": coords.shape[0], "pairs": kmap.num_pairs,
+            "fwd_ms": ms_cl, "ref_fwd_ms": ms_ref, "fwd_speedup": ms_ref / ms_cl,
+            "gemm_only_ms": gemm_ms,
+            "fwdbwd_ms": ms_fb_cl, "ref_fwdbwd_ms": ms_fb_ref,
+            "fwdbwd_speedup": ms_fb_ref / ms_fb_cl,
+            "dense_fwd_ms": dense_ms, "vs_dense": dense_ms / ms_cl,
+            "fwd_gflops": flops / (ms_cl * 1e6), "fwdbwd_gflops": 3 * flops / (ms_fb_cl * 1e6),
+            "matmul_gflops": peak, "fwd_peak_frac": flops / (ms_cl * 1e6) / peak,
+            "max_abs_err": abs_err, "max_rel_err": rel_err, "grad_max_rel_err": g_err,
+            "map_build_ms": build_ms, "ref_map_build_ms": build_ref_ms,
+            "device": rt.device_name,
+        })
+    return rows
+
+
+def _table(rows) -> str:
+    cols = ["case", "pairs", "fwd_ms", "ref_fwd_ms", "fwd_speedup", "gemm_only_ms", "fwdbwd_ms",
+            "ref_fwdbwd_ms", "fwdbwd_speedup", "dense_fwd_ms", "vs_dense", "fwd_gflops",
+            "fwdbwd_gflops", "matmul_gflops", "max_rel_err", "grad_max_rel_err", "map_build_ms",
+            "ref_map_build_ms"]
+    fmt = lambda v: f"{v:.3g}" if isinstance(v, float) else str(v)  # noqa: E731
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="12k sites, fewer repeats")
+    args = parser.parse_args(argv)
+    rows = run(quick=args.quick)
+    print(f"device: {rows[0]['device']}, sites {rows[0]['sites']}")
+    print(_table(rows))
+
+
+if __name__ == "__main__":
+    main()
