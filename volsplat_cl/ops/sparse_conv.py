@@ -503,6 +503,7 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
     gemm = rt.kernel(_PROGRAM, "sconv_gemm", _defines(rt, dtype, cin, cout, cfg, not cfg.fused))
     local = min(cfg.local, rt.work_group_size(gemm, cfg.local))
     tiles = -(-cout // cfg.ct)
+    blocks = cfg.blocks if cfg.tk >= cin else 1  # the kernel's multi-tile path takes one block
     u32 = np.uint32
     if not cfg.fused:
         gather = rt.kernel(_PROGRAM, "sconv_gather_rows", _defines(rt, dtype, cin, cout, cfg))
@@ -517,9 +518,9 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
             rt.launch(gather, (cin, np_k), None, dx.buf, d_in.buf, u32(p0), u32(np_k), xg.buf)
             src = xg
             base = u32(p0)
-        per_item = cfg.rows * cfg.blocks
+        per_item = cfg.rows * blocks
         rt.launch(gemm, (-(-np_k // per_item), tiles), (local, 1), src.buf, dw.buf,
-                  u32(k * cin * cout), d_in.buf, d_out.buf, base, u32(np_k), u32(cfg.blocks),
+                  u32(k * cin * cout), d_in.buf, d_out.buf, base, u32(np_k), u32(blocks),
                   out.buf,
                   accumulate, dbias.buf, has_bias)
     return out.torch()

@@ -1,0 +1,305 @@
+"""sparse_conv3d against a dense torch conv3d / conv_transpose3d oracle, OpenCL against the torch
+reference, gradcheck in fp64 on the OpenCL path, kernel-map equality and caching, bad inputs."""
+import os
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from volsplat_cl.ops import sparse_conv as sc
+from volsplat_cl.ops.sparse_conv import (build_kernel_map, build_kernel_map_opencl,
+                                         build_kernel_map_reference, kernel_map_cache,
+                                         sparse_conv3d, sparse_conv3d_reference)
+from volsplat_cl.runtime import get_runtime, opencl_available
+
+requires_opencl = pytest.mark.skipif(
+    os.environ.get("VOLSPLAT_BACKEND", "").lower() == "torch" or not opencl_available(),
+    reason="no OpenCL device (or VOLSPLAT_BACKEND=torch)")
+
+BACKENDS = ["torch", pytest.param("opencl", marks=requires_opencl)]
+
+# fp32 tolerances: each output sums at most k^3 * Cin (<= 27 * 8) products of O(1) values, so
+# the rounding error of any summation order stays below ~1e-5; 1e-4 leaves room.
+ATOL, RTOL = 1e-4, 1e-4
+
+
+def random_coords(n, extent=6, batches=2, negative=True, seed=0, shuffle=True):
+    g = torch.Generator().manual_seed(seed)
+    lo = -extent if negative else 0
+    c = torch.randint(lo, extent, (n, 3), generator=g)
+    b = torch.randint(0, batches, (n, 1), generator=g)
+    c = torch.unique(torch.cat([b, c], 1), dim=0)
+    if shuffle:
+        c = c[torch.randperm(c.shape[0], generator=g)]
+    return c.to(torch.int32).contiguous()
+
+
+def _dense_grid(feats, coords, origin, size, batches):
+    grid = feats.new_zeros(batches, feats.shape[1], *size)
+    c = coords.long() - origin
+    grid[c[:, 0], :, c[:, 1], c[:, 2], c[:, 3]] = feats
+    return grid
+
+
+def dense_conv_oracle(feats, coords, weight, bias, ks, stride, out_coords):
+    """conv3d(stride, padding=r) on the scattered grid, read at out_coords (coarse sites)."""
+    r = (ks - 1) // 2
+    cin, cout = weight.shape[1:]
+    c = coords.long()
+    bmin = int(torch.cat([c[:, 0], out_coords[:, 0].long()]).min())
+    lo = torch.div(torch.minimum(c[:, 1:].min(0).values, out_coords[:, 1:].long().min(0).values
+                                 * stride), stride, rounding_mode="floor") * stride
+    hi = torch.maximum(c[:, 1:].max(0).values, out_coords[:, 1:].long().max(0).values * stride)
+    size = (hi - lo + 1 + ks + stride).tolist()
+    origin = torch.cat([torch.tensor([bmin]), lo])
+    batches = int(max(c[:, 0].max(), out_coords[:, 0].max())) - bmin + 1
+    grid = _dense_grid(feats, coords, origin, size, batches)
+    w = weight.reshape(ks, ks, ks, cin, cout).permute(4, 3, 0, 1, 2)
+    out = F.conv3d(grid, w, bias, stride=stride, padding=r)
+    q = out_coords.long()
+    qo = torch.cat([q[:, :1] - bmin, q[:, 1:] - lo // stride], 1)
+    return out[qo[:, 0], :, qo[:, 1], qo[:, 2], qo[:, 3]]
+
+
+def dense_transposed_oracle(feats, coords, weight, bias, ks, stride, out_coords):
+    """conv_transpose3d(stride, padding=0) on the coarse grid, read at the fine out_coords."""
+    r = (ks - 1) // 2
+    cin, cout = weight.shape[1:]
+    c = coords.long()
+    q = out_coords.long()
+    bmin = int(torch.cat([c[:, 0], q[:, 0]]).min())
+    lo = c[:, 1:].min(0).values
+    size = (c[:, 1:].max(0).values - lo + 1).tolist()
+    batches = int(max(c[:, 0].max(), q[:, 0].max())) - bmin + 1
+    grid = _dense_grid(feats, coords, torch.cat([torch.tensor([bmin]), lo]), size, batches)
+    w = weight.reshape(ks, ks, ks, cin, cout).permute(3, 4, 0, 1, 2)
+    out = F.conv_transpose3d(grid, w, None, stride=stride)
+    g = torch.cat([q[:, :1] - bmin, q[:, 1:] - stride * lo + r], 1)
+    inside = ((g[:, 1:] >= 0) & (g[:, 1:] < torch.tensor(out.shape[2:]))).all(1)
+    res = feats.new_zeros(q.shape[0], cout)
+    gi = g[inside]
+    res[inside] = out[gi[:, 0], :, gi[:, 1], gi[:, 2], gi[:, 3]]
+    return res + (bias if bias is not None else 0)
+
+
+def _data(coords, cin=5, cout=7, ks=3, dtype=torch.float32, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    feats = torch.randn(coords.shape[0], cin, generator=g, dtype=dtype)
+    weight = torch.randn(ks ** 3, cin, cout, generator=g, dtype=dtype)
+    bias = torch.randn(cout, generator=g, dtype=dtype)
+    return feats, weight, bias
+
+
+def _line(n=20):
+    t = torch.arange(n, dtype=torch.int32)
+    return torch.stack([torch.zeros_like(t), t - 7, 2 * torch.ones_like(t), -t], 1)
+
+
+def _block(n=5):
+    r = torch.arange(n)
+    ijk = torch.cartesian_prod(r, r, r) - 2
+    return torch.cat([torch.zeros(ijk.shape[0], 1, dtype=torch.long), ijk], 1).to(torch.int32)
+
+
+COORD_SETS = {
+    "random": lambda: random_coords(150),
+    "three_batches_positive": lambda: random_coords(120, extent=5, batches=3, negative=False),
+    "single": lambda: torch.tensor([[0, -3, 4, -1]], dtype=torch.int32),
+    "line": _line,
+    "dense_block": _block,
+}
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name", list(COORD_SETS))
+@pytest.mark.parametrize("ks,stride", [(3, 1), (1, 1), (2, 1), (2, 2), (3, 2)])
+def test_forward_matches_dense_conv(backend, name, ks, stride):
+    coords = COORD_SETS[name]()
+    feats, weight, bias = _data(coords, ks=ks)
+    out, out_coords = sparse_conv3d(feats, coords, weight, bias, ks, stride, backend=backend)
+    if stride == 1:
+        assert out_coords is coords
+    else:
+        expect = coords.long().clone()
+        expect[:, 1:] = torch.div(expect[:, 1:], stride, rounding_mode="floor")
+        assert torch.equal(out_coords, torch.unique(expect, dim=0).int())
+    ref = dense_conv_oracle(feats, coords, weight, bias, ks, stride, out_coords)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=RTOL)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name", ["random", "line", "dense_block", "single"])
+@pytest.mark.parametrize("ks,stride", [(2, 2), (3, 2), (3, 1)])
+def test_transposed_matches_dense_conv_transpose(backend, name, ks, stride):
+    fine = COORD_SETS[name]()
+    coarse = fine.long().clone()
+    coarse[:, 1:] = torch.div(coarse[:, 1:], stride, rounding_mode="floor")
+    coarse = torch.unique(coarse, dim=0).int()
+    feats, weight, bias = _data(coarse, ks=ks)
+    out, oc = sparse_conv3d(feats, coarse, weight, bias, ks, stride, transposed=True,
+                            out_coords=fine, backend=backend)
+    assert oc is fine
+    ref = dense_transposed_oracle(feats, coarse, weight, bias, ks, stride, fine)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=RTOL)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_transposed_onto_unrelated_fine_sites(backend):
+    coarse = random_coords(60, extent=3)
+    fine = random_coords(200, extent=7, seed=5)
+    feats, weight, bias = _data(coarse, ks=3)
+    out, _ = sparse_conv3d(feats, coarse, weight, bias, 3, 2, transposed=True, out_coords=fine,
+                           backend=backend)
+    ref = dense_transposed_oracle(feats, coarse, weight, bias, 3, 2, fine)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=RTOL)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_empty_input(backend):
+    coords = torch.zeros(0, 4, dtype=torch.int32)
+    feats, weight, bias = _data(coords)
+    out, oc = sparse_conv3d(feats, coords, weight, bias, backend=backend)
+    assert out.shape == (0, 7) and oc.shape == (0, 4)
+    out, oc = sparse_conv3d(feats, coords, weight, bias, 3, 2, backend=backend)
+    assert out.shape == (0, 7) and oc.shape == (0, 4)
+    # transposed from no coarse sites: the fine sites get the bias only
+    fine = random_coords(10)
+    out, _ = sparse_conv3d(feats, coords, weight, bias, 3, 2, transposed=True, out_coords=fine,
+                           backend=backend)
+    torch.testing.assert_close(out, bias.expand(fine.shape[0], -1))
+
+
+@requires_opencl
+@pytest.mark.parametrize("ks,stride,transposed", [(3, 1, False), (2, 2, False), (3, 2, False),
+                                                   (3, 2, True), (2, 2, True)])
+def test_device_map_equals_reference_map(ks, stride, transposed):
+    fine = random_coords(300, extent=8, batches=3, seed=3)
+    if transposed:
+        coarse = build_kernel_map_reference(fine, ks, stride).out_coords
+        a = build_kernel_map_reference(coarse, ks, stride, True, fine)
+        b = build_kernel_map_opencl(coarse, ks, stride, True, fine)
+    else:
+        a = build_kernel_map_reference(fine, ks, stride)
+        b = build_kernel_map_opencl(fine, ks, stride)
+        assert torch.equal(a.out_coords, b.out_coords)
+    assert a.offsets == b.offsets
+    assert torch.equal(a.pair_in, b.pair_in) and torch.equal(a.pair_out, b.pair_out)
+
+
+@requires_opencl
+@pytest.mark.parametrize("ks,stride,transposed", [(3, 1, False), (3, 2, False), (2, 2, True)])
+def test_opencl_forward_backward_match_reference(ks, stride, transposed):
+    fine = random_coords(400, extent=8, batches=2, seed=4)
+    coords = fine
+    out_coords = None
+    if transposed:
+        coords = build_kernel_map_reference(fine, ks, stride).out_coords
+        out_coords = fine
+    feats, weight, bias = _data(coords, cin=24, cout=40, ks=ks)
+    kmap = build_kernel_map_reference(coords, ks, stride, transposed, out_coords)
+    grads = []
+    for backend in ("opencl", "torch"):
+        f, w, b = (t.clone().requires_grad_() for t in (feats, weight, bias))
+        out, _ = sparse_conv3d(f, coords, w, b, ks, stride, transposed, out_coords,
+                               backend=backend)
+        probe = torch.randn(out.shape, generator=torch.Generator().manual_seed(9))
+        (out * probe).sum().backward()
+        grads.append((out.detach(), f.grad, w.grad, b.grad))
+    # sums of up to ~400 products of O(1) values (weight gradient): fp32 error ~1e-4 relative
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, atol=2e-4, rtol=2e-4)
+    assert kmap.num_pairs > 0
+
+
+@requires_opencl
+@pytest.mark.parametrize("cfg", [
+    sc.GemmConfig(ct=16, vw=4, rows=3, blocks=2, tk=8, local=4, ri=3, fused=True),   # Cin tiles
+    sc.GemmConfig(ct=8, vw=8, rows=1, blocks=5, tk=24, local=1, ri=1, fused=True),
+    sc.GemmConfig(ct=40, vw=1, rows=4, blocks=1, tk=24, local=16, ri=4, fused=False),
+    sc.GemmConfig(ct=32, vw=8, rows=4, blocks=3, tk=24, local=8, ri=4, fused=False),
+])
+def test_gemm_launch_shapes(cfg):
+    """The GEMM kernel is correct for every tile shape (GPU-like, chunked input channels,
+    column tails, unfused gather), not only the one this device picks."""
+    coords = random_coords(300, extent=7, seed=6)
+    feats, weight, bias = _data(coords, cin=24, cout=40, ks=3)
+    kmap = build_kernel_map(coords, 3, 1, backend="opencl")
+    out = sc._conv_opencl(feats, weight, bias, kmap, cfg=cfg)
+    torch.testing.assert_close(out, sparse_conv3d_reference(feats, kmap, weight, bias),
+                               atol=ATOL, rtol=RTOL)
+
+
+@requires_opencl
+@pytest.mark.parametrize("ks,stride,transposed", [(3, 1, False), (3, 2, False), (2, 2, True),
+                                                   (3, 2, True)])
+def test_gradcheck_fp64_opencl(ks, stride, transposed):
+    if not get_runtime().limits.fp64:
+        pytest.skip("the OpenCL device has no fp64 (cl_khr_fp64)")
+    fine = random_coords(40, extent=3, batches=2, seed=7)
+    coords, out_coords = fine, None
+    if transposed:
+        coords = build_kernel_map_reference(fine, ks, stride).out_coords
+        out_coords = fine
+    feats, weight, bias = _data(coords, cin=3, cout=2, ks=ks, dtype=torch.float64)
+    feats.requires_grad_()
+    weight.requires_grad_()
+    bias.requires_grad_()
+
+    def fn(f, w, b):
+        return sparse_conv3d(f, coords, w, b, ks, stride, transposed, out_coords,
+                             backend="opencl")[0]
+
+    assert torch.autograd.gradcheck(fn, (feats, weight, bias), eps=1e-6, atol=1e-8)
+
+
+@requires_opencl
+def test_kernel_map_cache_reuse():
+    kernel_map_cache.clear()
+    coords = random_coords(200, seed=8)
+    feats, weight, bias = _data(coords, ks=2)
+    _, coarse = sparse_conv3d(feats, coords, weight, bias, 2, 2, backend="opencl")
+    misses = kernel_map_cache.misses
+    _, coarse2 = sparse_conv3d(feats, coords, weight, bias, 2, 2, backend="opencl")
+    assert coarse2 is coarse and kernel_map_cache.misses == misses
+    # the transposed map back onto the fine sites is the adjoint of the cached strided map
+    up_w = torch.randn(8, 7, 5)
+    sparse_conv3d(torch.randn(coarse.shape[0], 7), coarse, up_w, None, 2, 2, True, coords,
+                  backend="opencl")
+    assert kernel_map_cache.misses == misses
+    # another tensor with the same values is another key, and so is a tensor modified in place
+    coords2 = coords.clone()
+    sparse_conv3d(feats, coords2, weight, bias, 2, 2, backend="opencl")
+    assert kernel_map_cache.misses == misses + 1
+    coords2[:, 1] += 1
+    sparse_conv3d(feats, coords2, weight, bias, 2, 2, backend="opencl")
+    assert kernel_map_cache.misses == misses + 2
+
+
+def test_empty_offsets_have_no_pairs():
+    coords = _line(10)  # a line along (i, -k): only 3 of the 27 offsets have neighbours
+    kmap = build_kernel_map_reference(coords, 3, 1)
+    counts = kmap.pairs_per_offset()
+    assert sum(c > 0 for c in counts) == 3 and kmap.num_pairs == 10 + 2 * 9
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_bad_inputs(backend):
+    coords = random_coords(30)
+    feats, weight, bias = _data(coords)
+    dup = torch.cat([coords, coords[:1]])
+    with pytest.raises(ValueError, match="duplicate"):
+        sparse_conv3d(torch.randn(dup.shape[0], 5), dup, weight, bias, backend=backend)
+    with pytest.raises(ValueError, match="weight"):
+        sparse_conv3d(feats, coords, weight[:, :4], bias, backend=backend)
+    with pytest.raises(ValueError, match="weight"):
+        sparse_conv3d(feats, coords, weight[:8], bias, backend=backend)
+    with pytest.raises(ValueError, match="coords"):
+        sparse_conv3d(feats, coords.long(), weight, bias, backend=backend)
+    with pytest.raises(ValueError, match="coords"):
+        sparse_conv3d(feats, coords[:-1], weight, bias, backend=backend)
+    with pytest.raises(ValueError, match="bias"):
+        sparse_conv3d(feats, coords, weight, bias[:3], backend=backend)
+    with pytest.raises(ValueError, match="out_coords"):
+        sparse_conv3d(feats, coords, weight, bias, 3, 2, transposed=True, backend=backend)
+    with pytest.raises(ValueError, match="stride"):
+        sparse_conv3d(feats, coords, weight, bias, 3, 0, backend=backend)
