@@ -1,0 +1,108 @@
+"""The sparse U-Net: shapes, residual semantics, Conv3d-like init, OpenCL backend vs the torch
+backend on the same weights (forward and every gradient)."""
+import math
+import os
+
+import pytest
+import torch
+from torch import nn
+
+from volsplat_cl.model.unet import (SparseConv, SparseConvTranspose, SparseGroupNorm, SparseUNet,
+                                    SparseUNetConfig)
+from volsplat_cl.runtime import opencl_available
+
+requires_opencl = pytest.mark.skipif(
+    os.environ.get("VOLSPLAT_BACKEND", "").lower() == "torch" or not opencl_available(),
+    reason="no OpenCL device (or VOLSPLAT_BACKEND=torch)")
+
+
+def _scene(n=700, extent=12, batches=2, channels=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    # two batch elements, sites on a sphere shell and a plane (surface-like, as lifted depth)
+    d = torch.randn(n, 3, generator=g)
+    shell = (extent / 2 + extent / 3 * d / d.norm(dim=1, keepdim=True)).round().long()
+    plane = torch.randint(0, extent, (n, 3), generator=g)
+    plane[:, 2] = 1
+    ijk = torch.cat([shell, plane])
+    b = torch.randint(0, batches, (ijk.shape[0], 1), generator=g)
+    coords = torch.unique(torch.cat([b, ijk - extent // 3], 1), dim=0).to(torch.int32)
+    feats = torch.randn(coords.shape[0], channels, generator=g)
+    return feats, coords
+
+
+def _set_backend(net, backend):
+    for m in net.modules():
+        if isinstance(m, SparseConv):
+            m.backend = backend
+
+
+def test_unet_residual_shape_and_refine():
+    feats, coords = _scene()
+    net = SparseUNet(in_channels=8, channels=[8, 16, 16, 24], backend="torch")
+    assert net.config.levels == 4
+    r = net(feats, coords)
+    assert r.shape == feats.shape and torch.isfinite(r).all()
+    torch.testing.assert_close(net.refine(feats, coords), feats + r)
+
+
+def test_config_checks_and_paper_widths():
+    with pytest.raises(ValueError, match="channels"):
+        SparseUNetConfig(channels=(8, 16), levels=3)
+    cfg = SparseUNetConfig.paper(in_channels=32)
+    assert cfg.channels == (64, 128, 256, 512) and cfg.kernel_size == 3
+    with pytest.raises(ValueError, match="feats"):
+        SparseUNet(in_channels=8, channels=[8, 8], backend="torch")(*_scene(channels=4))
+
+
+def test_init_like_torch_conv3d():
+    torch.manual_seed(3)
+    conv = nn.Conv3d(5, 7, 3)
+    torch.manual_seed(3)
+    sparse = SparseConv(5, 7, 3)
+    w = conv.weight.detach().permute(2, 3, 4, 1, 0).reshape(27, 5, 7)
+    torch.testing.assert_close(sparse.weight.detach(), w)
+    torch.testing.assert_close(sparse.bias.detach(), conv.bias.detach())
+    torch.manual_seed(4)
+    convt = nn.ConvTranspose3d(5, 7, 2, stride=2)
+    torch.manual_seed(4)
+    sparset = SparseConvTranspose(5, 7, 2, 2)
+    torch.testing.assert_close(sparset.weight.detach(),
+                               convt.weight.detach().permute(2, 3, 4, 0, 1).reshape(8, 5, 7))
+    torch.testing.assert_close(sparset.bias.detach(), convt.bias.detach())
+    assert abs(sparse.weight.abs().max().item()) <= 1 / math.sqrt(5 * 27)
+
+
+def test_group_norm_is_per_batch_element():
+    feats, coords = _scene(channels=8)
+    norm = SparseGroupNorm(8, 2)
+    y = norm(feats, coords)
+    for b in coords[:, 0].unique():
+        rows = y[coords[:, 0] == b].reshape(-1, 2, 4)
+        torch.testing.assert_close(rows.mean((0, 2)), torch.zeros(2), atol=1e-5, rtol=0)
+        torch.testing.assert_close(rows.var((0, 2), unbiased=False), torch.ones(2), atol=1e-3,
+                                   rtol=0)
+
+
+@requires_opencl
+@pytest.mark.parametrize("norm", ["batch", "group"])
+def test_unet_opencl_matches_torch_backend(norm):
+    feats, coords = _scene()
+    torch.manual_seed(0)
+    net = SparseUNet(in_channels=8, channels=[8, 16, 16, 24], norm=norm, groups=4)
+    results = []
+    for backend in ("opencl", "torch"):
+        _set_backend(net, backend)
+        net.zero_grad()
+        v = feats.clone().requires_grad_()
+        r = net(v, coords)
+        probe = torch.randn(r.shape, generator=torch.Generator().manual_seed(1))
+        (r * probe).sum().backward()
+        results.append((r.detach(), v.grad.clone(),
+                        {n: p.grad.clone() for n, p in net.named_parameters()}))
+    (r_cl, g_cl, p_cl), (r_t, g_t, p_t) = results
+    # fp32 through ~12 layers with normalisation: differences of summation order (~1e-6
+    # relative per layer) are amplified by the norms' 1/std; 1e-3 is still far below any bug
+    torch.testing.assert_close(r_cl, r_t, atol=1e-3, rtol=1e-3)
+    torch.testing.assert_close(g_cl, g_t, atol=1e-3, rtol=1e-3)
+    for name in p_t:
+        torch.testing.assert_close(p_cl[name], p_t[name], atol=2e-3, rtol=2e-3, msg=name)
