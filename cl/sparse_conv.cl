@@ -19,7 +19,8 @@
  * -D specialisations: CIN, COUT, CT (output channels per tile), VW (vector width, divides CT
  * and COUT), R (pairs per work-item), TK (input channels per local tile), RI (input channels
  * per work-item in the weight gradient), GATHERED (input rows already gathered into a
- * contiguous buffer: the unfused variant), REAL_IS_DOUBLE.
+ * contiguous buffer: the unfused variant), PCH (pairs per local chunk of the weight gradient),
+ * REAL_IS_DOUBLE.
  */
 #include "common.h"
 
@@ -28,12 +29,16 @@
 
 #ifdef REAL_IS_DOUBLE
 #define REAL_TOKEN double
-/* fma keeps double results exact enough for gradcheck */
-#define FMA(a, b, c) fma(a, b, c)
 #else
 #define REAL_TOKEN float
-#define FMA(a, b, c) mad(a, b, c)
 #endif
+/* fma, not mad: PoCL lowers mad to a multiply and an add; fma is one instruction on CPUs with
+ * FMA units and on GPUs */
+#define FMA(a, b, c) fma(a, b, c)
+
+/* Register blocks are arrays indexed by fully unrolled loops; without the unrolling PoCL keeps
+ * them in memory (a load and a store per multiply-add). */
+#define UNROLL _Pragma("unroll")
 
 #ifndef VW
 #define VW 1
@@ -67,6 +72,12 @@ __kernel void kmap_pack_keys(__global const int *coords, const uint n, const int
     __global const int *c = coords + 4 * (size_t)r;
     keys[r] = pack_key(c[0], floor_div(c[1], div), floor_div(c[2], div), floor_div(c[3], div),
                        lo, s1, s2, s3);
+}
+
+/* rows[i] = i: the values sorted with the keys (their argsort). */
+__kernel void kmap_iota(__global uint *rows, const uint n) {
+    const uint i = get_global_id(0);
+    if (i < n) rows[i] = i;
 }
 
 /* heads[i] = 1 where a run of equal sorted keys starts. */
@@ -163,6 +174,74 @@ __kernel void kmap_query(__global const int *qcoords, const uint nq,
     }
 }
 
+/* First position >= pos whose key is >= key, by galloping forward from pos (keys sorted). */
+inline uint gallop(__global const ulong *skeys, const uint n, uint pos, const ulong key) {
+    if (pos >= n || skeys[pos] >= key) return pos;
+    uint step = 1; /* invariant: skeys[pos] < key */
+    while (pos + step < n && skeys[pos + step] < key) {
+        pos += step;
+        step *= 2;
+    }
+    uint lo = pos + 1, hi = min(pos + step, n);
+    while (lo < hi) {
+        const uint mid = lo + (hi - lo) / 2;
+        if (skeys[mid] < key) lo = mid + 1; else hi = mid;
+    }
+    return lo;
+}
+
+/* kmap_query for a forward map whose queries are visited in (b, i, j, k) order: qorder[t] is
+ * the t-th query in that order (or t itself when qorder_identity). For a fixed (dx, dy) the
+ * input sites s*q + delta then increase with t, so one work-item walks a chunk of queries and
+ * the sorted keys together (a merge join with galloping) instead of a binary search per query.
+ * Global (ceil(nq / chunk), ks * ks). */
+__kernel void kmap_query_sorted(__global const int *qcoords, __global const uint *qorder,
+                                const int qorder_identity, const uint nq, const uint chunk,
+                                __global const ulong *skeys, __global const uint *sperm,
+                                const uint ns, const int4 lo, const int4 hi, const ulong s1,
+                                const ulong s2, const ulong s3, const int ks, const int stride,
+                                __global int *nbr, __global uint *flags) {
+    const uint part = get_global_id(0), dxy = get_global_id(1);
+    if (dxy >= (uint)(ks * ks)) return;
+    const uint t0 = part * chunk;
+    if (t0 >= nq) return;
+    const uint t1 = min(nq, t0 + chunk);
+    const int r = (ks - 1) / 2;
+    const int dx = (int)(dxy / (uint)ks) - r, dy = (int)(dxy % (uint)ks) - r;
+    const size_t plane = (size_t)dxy * (size_t)ks * nq;
+    uint pos = 0;
+    bool started = false;
+    for (uint t = t0; t < t1; ++t) {
+        const uint q = qorder_identity ? t : qorder[t];
+        __global const int *c = qcoords + 4 * (size_t)q;
+        const int b = c[0];
+        const long x = (long)stride * c[1] + dx, y = (long)stride * c[2] + dy;
+        const long z0 = (long)stride * c[3] - r;
+        const bool box = b >= lo.s0 && b <= hi.s0 && x >= lo.s1 && x <= hi.s1 &&
+                         y >= lo.s2 && y <= hi.s2 && z0 + ks - 1 >= lo.s3 && z0 <= hi.s3;
+        ulong base = 0;
+        uint p = 0;
+        if (box) {
+            base = pack_key(b, (int)x, (int)y, lo.s3, lo, s1, s2, s3);
+            const ulong first = base + (ulong)(max(z0, (long)lo.s3) - lo.s3);
+            pos = started ? gallop(skeys, ns, pos, first) : lower_bound(skeys, ns, first);
+            started = true;
+            p = pos;
+        }
+        for (int tz = 0; tz < ks; ++tz) {
+            const long z = z0 + tz;
+            int found = -1;
+            if (box && z >= lo.s3 && z <= hi.s3) {
+                const ulong key = base + (ulong)(z - lo.s3);
+                while (p < ns && skeys[p] < key) ++p;
+                if (p < ns && skeys[p] == key) found = (int)sperm[p];
+            }
+            nbr[plane + (size_t)tz * nq + q] = found;
+            flags[plane + (size_t)tz * nq + q] = found >= 0 ? 1u : 0u;
+        }
+    }
+}
+
 /* Compact the neighbour table into pairs (scan = exclusive scan of the flags). */
 __kernel void kmap_compact(__global const int *nbr, __global const uint *scan, const uint total,
                            __global int *pair_in, __global int *pair_out, const uint nq) {
@@ -219,8 +298,8 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
     /* Input channels in several local tiles: the accumulators of all blocks cannot stay in
      * registers across the tiles, so this path takes one block per work-item. */
     vec_t acc[R][CTV];
-    for (int r = 0; r < R; ++r)
-        for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
+    UNROLL for (int r = 0; r < R; ++r)
+        UNROLL for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
     const uint pb = item * R;
     for (uint k0 = 0; k0 < CIN; k0 += TK) {
         const uint kn = min((uint)TK, (uint)CIN - k0);
@@ -229,10 +308,11 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
     const uint k0 = 0, kn = CIN;
     {
 #endif
-        for (uint e = lid; e < TK * CT; e += lsize) {
-            const uint c = e / CT, j = e % CT;
-            wl[e] = (c < kn && ct0 + j < COUT) ? w[w_off + (k0 + c) * COUT + ct0 + j]
-                                               : REAL_C(0.0);
+        for (uint e = lid; e < TK * CTV; e += lsize) {
+            const uint c = e / CTV, col = ct0 + (e % CTV) * VW;
+            const vec_t val = (c < kn && col < COUT) ? VLOAD(0, w + w_off + (k0 + c) * COUT + col)
+                                                     : (vec_t)(0);
+            VSTORE(val, e, wl);
         }
         barrier(CLK_LOCAL_MEM_FENCE);
 #if TK >= CIN
@@ -243,29 +323,29 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
         const uint pb = (item * blocks + blk) * R;
         if (pb >= np) break;
         vec_t acc[R][CTV];
-        for (int r = 0; r < R; ++r)
-            for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
+        UNROLL for (int r = 0; r < R; ++r)
+            UNROLL for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
 #endif
         int src[R];
-        for (int r = 0; r < R; ++r) src[r] = pb + r < np ? SRC_ROW(pb + r) : -1;
+        UNROLL for (int r = 0; r < R; ++r) src[r] = pb + r < np ? SRC_ROW(pb + r) : -1;
         for (uint c = 0; c < kn; ++c) {
             real_t a[R];
-            for (int r = 0; r < R; ++r)
+            UNROLL for (int r = 0; r < R; ++r)
                 a[r] = src[r] >= 0 ? x[(size_t)src[r] * CIN + k0 + c] : REAL_C(0.0);
-            for (int v = 0; v < CTV; ++v) {
+            UNROLL for (int v = 0; v < CTV; ++v) {
                 const vec_t bw = VLOAD(v, wl + c * CT);
-                for (int r = 0; r < R; ++r) acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
+                UNROLL for (int r = 0; r < R; ++r) acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
             }
         }
 #if TK < CIN
     }
     {
 #endif
-        for (int r = 0; r < R; ++r) {
+        UNROLL for (int r = 0; r < R; ++r) {
             const uint p = pb + r;
             if (p >= np) break;
             __global real_t *o = out + (size_t)pair_out[p0 + p] * COUT;
-            for (int v = 0; v < CTV; ++v) {
+            UNROLL for (int v = 0; v < CTV; ++v) {
                 const uint col = ct0 + v * VW;
                 if (col >= COUT) break;
                 vec_t val = acc[r][v];
@@ -294,36 +374,54 @@ __kernel void sconv_gather_rows(__global const real_t *x, __global const int *pa
 }
 
 /* Weight gradient: part[k, split][ci, co] = sum over the split's pairs of x[in][ci] * g[out][co].
- * Global (ceil(CIN / RI), ceil(COUT / CT), kvol * nsplit); each work-item RI x CT in registers. */
+ * Global (ceil(CIN / RI) rounded up to the local size, ceil(COUT / CT), kvol * nsplit), local
+ * (L, 1, 1): a work-group shares one (offset, split, column tile); it stages the gradient rows of
+ * PCH pairs at a time in local memory (read once for all input-channel tiles), each work-item
+ * keeps RI x CT sums in registers. */
 __kernel void sconv_weight_grad(__global const real_t *x, __global const real_t *g,
                                 __global const int *pair_in, __global const int *pair_out,
                                 __global const uint *offsets, const uint kvol, const uint nsplit,
                                 __global real_t *part) {
-    const uint ci0 = get_global_id(0) * RI, ct0 = get_global_id(1) * CT;
-    const uint ks = get_global_id(2);
-    if (ci0 >= CIN || ct0 >= COUT || ks >= kvol * nsplit) return;
+    __local real_t gl[PCH * CT];
+    const uint lid = get_local_id(0), lsize = get_local_size(0);
+    const uint ci0 = get_global_id(0) * RI, ct0 = get_group_id(1) * CT;
+    const uint ks = get_group_id(2);
+    const bool active = ci0 < CIN;
     const uint k = ks / nsplit, split = ks % nsplit;
     const uint begin = offsets[k], count = offsets[k + 1] - begin;
     const uint chunk = (count + nsplit - 1) / nsplit;
     const uint pb = begin + min(count, split * chunk), pe = begin + min(count, (split + 1) * chunk);
     vec_t acc[RI][CTV];
-    for (int i = 0; i < RI; ++i)
-        for (int v = 0; v < CTV; ++v) acc[i][v] = (vec_t)(0);
-    for (uint p = pb; p < pe; ++p) {
-        __global const real_t *xr = x + (size_t)pair_in[p] * CIN + ci0;
-        __global const real_t *gr = g + (size_t)pair_out[p] * COUT + ct0;
-        real_t a[RI];
-        for (int i = 0; i < RI; ++i) a[i] = ci0 + i < CIN ? xr[i] : REAL_C(0.0);
-        for (int v = 0; v < CTV; ++v) {
-            if (ct0 + v * VW >= COUT) break;
-            const vec_t gv = VLOAD(v, gr);
-            for (int i = 0; i < RI; ++i) acc[i][v] = FMA((vec_t)(a[i]), gv, acc[i][v]);
+    UNROLL for (int i = 0; i < RI; ++i)
+        UNROLL for (int v = 0; v < CTV; ++v) acc[i][v] = (vec_t)(0);
+    for (uint cb = pb; cb < pe; cb += PCH) {
+        const uint n = min((uint)PCH, pe - cb);
+        barrier(CLK_LOCAL_MEM_FENCE); /* the previous chunk is consumed */
+        for (uint e = lid; e < PCH * CTV; e += lsize) {
+            const uint pp = e / CTV, v = e % CTV;
+            const uint col = ct0 + v * VW; /* VW divides COUT: a vector is wholly in or out */
+            const vec_t val = (pp < n && col < COUT)
+                ? VLOAD(0, g + (size_t)pair_out[cb + pp] * COUT + col) : (vec_t)(0);
+            VSTORE(val, e, gl);
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+        if (active) {
+            for (uint pp = 0; pp < n; ++pp) {
+                __global const real_t *xr = x + (size_t)pair_in[cb + pp] * CIN + ci0;
+                real_t a[RI];
+                UNROLL for (int i = 0; i < RI; ++i) a[i] = ci0 + i < CIN ? xr[i] : REAL_C(0.0);
+                UNROLL for (int v = 0; v < CTV; ++v) {
+                    const vec_t gv = VLOAD(v, gl + pp * CT);
+                    UNROLL for (int i = 0; i < RI; ++i) acc[i][v] = FMA((vec_t)(a[i]), gv, acc[i][v]);
+                }
+            }
         }
     }
+    if (!active) return;
     __global real_t *dst = part + (size_t)ks * CIN * COUT;
-    for (int i = 0; i < RI; ++i) {
+    UNROLL for (int i = 0; i < RI; ++i) {
         if (ci0 + i >= CIN) break;
-        for (int v = 0; v < CTV; ++v) {
+        UNROLL for (int v = 0; v < CTV; ++v) {
             const uint col = ct0 + v * VW;
             if (col >= COUT) break;
             VSTORE(acc[i][v], 0, dst + (size_t)(ci0 + i) * COUT + col);

@@ -213,20 +213,27 @@ def test_opencl_forward_backward_match_reference(ks, stride, transposed):
 
 @requires_opencl
 @pytest.mark.parametrize("cfg", [
-    sc.GemmConfig(ct=16, vw=4, rows=3, blocks=2, tk=8, local=4, ri=3, fused=True),   # Cin tiles
-    sc.GemmConfig(ct=8, vw=8, rows=1, blocks=5, tk=24, local=1, ri=1, fused=True),
-    sc.GemmConfig(ct=40, vw=1, rows=4, blocks=1, tk=24, local=16, ri=4, fused=False),
-    sc.GemmConfig(ct=32, vw=8, rows=4, blocks=3, tk=24, local=8, ri=4, fused=False),
+    sc.GemmConfig(ct=16, vw=4, rows=3, blocks=2, tk=8, local=4, ri=3, pch=5, fused=True),
+    sc.GemmConfig(ct=8, vw=8, rows=1, blocks=5, tk=24, local=1, ri=1, pch=64, fused=True),
+    sc.GemmConfig(ct=40, vw=1, rows=4, blocks=1, tk=24, local=16, ri=5, pch=3, fused=False),
+    sc.GemmConfig(ct=32, vw=8, rows=4, blocks=3, tk=24, local=8, ri=4, pch=16, fused=False),
 ])
 def test_gemm_launch_shapes(cfg):
-    """The GEMM kernel is correct for every tile shape (GPU-like, chunked input channels,
-    column tails, unfused gather), not only the one this device picks."""
+    """The GEMM and weight-gradient kernels are correct for every tile shape (GPU-like,
+    chunked input channels, column tails, unfused gather, pair chunks), not only the one this
+    device picks."""
     coords = random_coords(300, extent=7, seed=6)
     feats, weight, bias = _data(coords, cin=24, cout=40, ks=3)
     kmap = build_kernel_map(coords, 3, 1, backend="opencl")
     out = sc._conv_opencl(feats, weight, bias, kmap, cfg=cfg)
     torch.testing.assert_close(out, sparse_conv3d_reference(feats, kmap, weight, bias),
                                atol=ATOL, rtol=RTOL)
+    grad_out = torch.randn(out.shape)
+    w = weight.clone().requires_grad_()
+    (sparse_conv3d_reference(feats, kmap, w) * grad_out).sum().backward()
+    # sums over up to ~300 pairs of O(1) products
+    torch.testing.assert_close(sc._weight_grad_opencl(feats, grad_out, kmap, cfg=cfg), w.grad,
+                               atol=5e-4, rtol=1e-4)
 
 
 @requires_opencl

@@ -31,6 +31,8 @@ from .checks import FLOAT_DTYPES, check_tensor
 from .primitives import bits_needed, exclusive_scan, radix_sort_pairs
 
 _PROGRAM = "sparse_conv"
+# Queries per work-item of the merge-join map query (one binary search, then galloping).
+_QUERY_CHUNK = 128
 _KEY_LIMIT = 2 ** 63
 _COORD_LIMIT = 2 ** 30
 
@@ -198,6 +200,14 @@ class _SortedIndex:
     coords: DeviceArray
 
 
+def _launch(rt, kernel, global_size, *args) -> None:
+    """Launch with a fixed local size: PoCL compiles a kernel once per local size, so letting the
+    driver choose one per global size would recompile for every new number of sites."""
+    local = [1] * len(global_size)
+    local[0] = rt.work_group_size(kernel, 64 if rt.limits.is_cpu else 128)
+    rt.launch(kernel, global_size, local, *args)
+
+
 def _int4(values):
     from pyopencl import cltypes
     return cltypes.make_int4(*[int(v) for v in values])
@@ -212,10 +222,12 @@ def _sort_coords(rt, coords: torch.Tensor, div: int, dev_coords: DeviceArray = N
     dev = dev_coords if dev_coords is not None else rt.upload(coords)
     keys = rt.scratch((n,), torch.int64)
     u64 = np.uint64
-    rt.launch(rt.kernel(_PROGRAM, "kmap_pack_keys"), (n,), None, dev.buf, np.uint32(n), _int4(lo),
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_pack_keys"), (n,), dev.buf, np.uint32(n), _int4(lo),
               u64(spans[1]), u64(spans[2]), u64(spans[3]), np.int32(div), keys.buf)
     key_bits = bits_needed(int(np.prod(spans, dtype=object)) - 1)
-    skeys, perm = radix_sort_pairs(rt, keys, n, key_bits)
+    rows = rt.scratch((n,), torch.int32)  # our own identity values: a fixed-local-size launch
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_iota"), (n,), rows.buf, np.uint32(n))
+    skeys, perm = radix_sort_pairs(rt, keys, n, key_bits, rows)
     return lo, hi, spans, skeys, perm, dev
 
 
@@ -223,7 +235,7 @@ def _sorted_index_opencl(rt, coords: torch.Tensor) -> _SortedIndex:
     lo, hi, spans, skeys, perm, dev = _sort_coords(rt, coords, 1)
     n = coords.shape[0]
     heads = rt.scratch((n,), torch.int32)
-    rt.launch(rt.kernel(_PROGRAM, "kmap_heads"), (n,), None, skeys.buf, np.uint32(n), heads.buf)
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_heads"), (n,), skeys.buf, np.uint32(n), heads.buf)
     if exclusive_scan(rt, heads, n) != n:
         raise _duplicate_error("coords")
     return _SortedIndex(lo, hi, spans, skeys, perm, dev)
@@ -236,11 +248,11 @@ def _strided_out_coords_opencl(rt, coords: torch.Tensor, stride: int,
     n = coords.shape[0]
     heads = rt.scratch((n,), torch.int32)
     rank = rt.scratch((n,), torch.int32)
-    rt.launch(rt.kernel(_PROGRAM, "kmap_heads"), (n,), None, skeys.buf, np.uint32(n), heads.buf)
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_heads"), (n,), skeys.buf, np.uint32(n), heads.buf)
     m = exclusive_scan(rt, heads, n, out=rank)
     out = rt.empty((m, 4), torch.int32)
     u64 = np.uint64
-    rt.launch(rt.kernel(_PROGRAM, "kmap_write_unique"), (n,), None, skeys.buf, heads.buf, rank.buf,
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_write_unique"), (n,), skeys.buf, heads.buf, rank.buf,
               np.uint32(n), _int4(lo), u64(spans[1]), u64(spans[2]), u64(spans[3]), out.buf)
     return out.torch()
 
@@ -263,10 +275,20 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
         return KernelMap(kernel_size, stride, transposed, 0, out_coords.shape[0], out_coords,
                          empty, empty.clone(), [0] * (kvol + 1))
     index = index or _sorted_index_opencl(rt, coords)
+    # Queries visited in (b, i, j, k) order allow the merge-join query: the submanifold outputs
+    # are the inputs (their order is the sort's permutation), strided outputs come out sorted.
+    qorder = None
     if out_coords is None:
-        out_coords = (_strided_out_coords_opencl(rt, coords, stride, index.coords)
-                      if stride > 1 else coords)
-        dev_q = index.coords if stride == 1 else rt.upload(out_coords)
+        if stride > 1:
+            out_coords = _strided_out_coords_opencl(rt, coords, stride, index.coords)
+            dev_q = rt.upload(out_coords)
+            qorder = dev_q  # unused buffer argument: identity order
+            qorder_identity = 1
+        else:
+            out_coords = coords
+            dev_q = index.coords
+            qorder = index.perm
+            qorder_identity = 0
     else:
         dev_q = rt.upload(out_coords)
     nq = out_coords.shape[0]
@@ -276,12 +298,18 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
     nbr = rt.scratch((total_entries,), torch.int32)
     flags = rt.scratch((total_entries,), torch.int32)
     u32, u64 = np.uint32, np.uint64
-    if nq:
-        rt.launch(rt.kernel(_PROGRAM, "kmap_query"), (nq, kernel_size * kernel_size), None,
-                  dev_q.buf, u32(nq), index.keys.buf, index.perm.buf, u32(n_in), _int4(index.lo),
-                  _int4(index.hi), u64(index.spans[1]), u64(index.spans[2]),
-                  u64(index.spans[3]), np.int32(kernel_size), np.int32(stride),
-                  np.int32(bool(transposed)), nbr.buf, flags.buf)
+    box = (_int4(index.lo), _int4(index.hi), u64(index.spans[1]), u64(index.spans[2]),
+           u64(index.spans[3]), np.int32(kernel_size), np.int32(stride))
+    if nq and qorder is not None and not transposed:
+        chunk = _QUERY_CHUNK
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_query_sorted"),
+                (-(-nq // chunk), kernel_size * kernel_size), dev_q.buf, qorder.buf,
+                np.int32(qorder_identity), u32(nq), u32(chunk), index.keys.buf, index.perm.buf,
+                u32(n_in), *box, nbr.buf, flags.buf)
+    elif nq:
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_query"), (nq, kernel_size * kernel_size),
+                dev_q.buf, u32(nq), index.keys.buf, index.perm.buf, u32(n_in), *box,
+                np.int32(bool(transposed)), nbr.buf, flags.buf)
     if nq == 0:
         empty = torch.zeros(0, dtype=torch.int32)
         return KernelMap(kernel_size, stride, transposed, n_in, 0, out_coords, empty,
@@ -290,10 +318,10 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
     npairs = exclusive_scan(rt, flags, total_entries, out=scan)
     pair_in = rt.empty((npairs,), torch.int32)
     pair_out = rt.empty((npairs,), torch.int32)
-    rt.launch(rt.kernel(_PROGRAM, "kmap_compact"), (total_entries,), None, nbr.buf, scan.buf,
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_compact"), (total_entries,), nbr.buf, scan.buf,
               u32(total_entries), pair_in.buf, pair_out.buf, u32(nq))
     offsets = rt.empty((kvol + 1,), torch.int32)
-    rt.launch(rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), None, scan.buf, flags.buf, u32(nq),
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), scan.buf, flags.buf, u32(nq),
               u32(kvol), offsets.buf)
     offs = offsets.torch().tolist()
     return KernelMap(kernel_size, stride, transposed, n_in, nq, out_coords, pair_in.torch(),
@@ -431,6 +459,7 @@ class GemmConfig:
     tk: int        # input channels per local-memory tile
     local: int     # work-items per group
     ri: int        # input channels per work-item in the weight gradient
+    pch: int       # pairs per local-memory chunk in the weight gradient
     fused: bool    # gather inside the GEMM tile (else gather into a buffer first)
 
 
@@ -456,13 +485,14 @@ def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[boo
     local = max(1, min(local, rt.limits.max_work_group_size))
     if tk < cin:
         blocks = 1
-    return GemmConfig(ct, vw, rows, blocks, tk, local, ri,
+    pch = max(1, min(64, budget // (ct * elem)))
+    return GemmConfig(ct, vw, rows, blocks, tk, local, ri, pch,
                       FUSED_GATHER if fused is None else fused)
 
 
 def _defines(rt, dtype, cin, cout, cfg: GemmConfig, gathered: bool = False) -> Dict[str, object]:
     d = dict(rt.real_defines(dtype), CIN=cin, COUT=cout, CT=cfg.ct, VW=cfg.vw, R=cfg.rows,
-             TK=cfg.tk, RI=cfg.ri)
+             TK=cfg.tk, RI=cfg.ri, PCH=cfg.pch)
     if gathered:
         d["GATHERED"] = 1
     return d
@@ -495,7 +525,7 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
     first = next((k for k, c in enumerate(counts) if c == n_out), None)
     if first is None or cin == 0:
         fill = rt.kernel(_PROGRAM, "sconv_fill_bias", _defines(rt, dtype, cin, cout, cfg))
-        rt.launch(fill, (n_out * cout,), None, out.buf, np.uint32(n_out), dbias.buf, has_bias)
+        _launch(rt, fill, (n_out * cout,), out.buf, np.uint32(n_out), dbias.buf, has_bias)
     if cin == 0:
         return out.torch()
     order = ([first] if first is not None else []) + [k for k in range(len(counts))
@@ -515,7 +545,7 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
             src = dx
             base = u32(p0)
         else:
-            rt.launch(gather, (cin, np_k), None, dx.buf, d_in.buf, u32(p0), u32(np_k), xg.buf)
+            _launch(rt, gather, (cin, np_k), dx.buf, d_in.buf, u32(p0), u32(np_k), xg.buf)
             src = xg
             base = u32(p0)
         per_item = cfg.rows * blocks
@@ -526,7 +556,8 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
     return out.torch()
 
 
-def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
+def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap,
+                        cfg: Optional[GemmConfig] = None) -> torch.Tensor:
     rt = get_runtime()
     dtype = x.dtype
     cin, cout = x.shape[1], grad_out.shape[1]
@@ -534,7 +565,7 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
     grad_w = rt.empty((kvol, cin, cout), dtype)
     if kmap.num_pairs == 0 or cin == 0 or cout == 0:
         return grad_w.torch().zero_()
-    cfg = gemm_config(rt, cin, cout, dtype)
+    cfg = cfg or gemm_config(rt, cin, cout, dtype)
     defines = _defines(rt, dtype, cin, cout, cfg)
     kern = rt.kernel(_PROGRAM, "sconv_weight_grad", defines)
     tiles = (-(-cin // cfg.ri)) * (-(-cout // cfg.ct))
@@ -548,10 +579,12 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
     dg = rt.upload(grad_out)
     u32 = np.uint32
     part = grad_w if nsplit == 1 else rt.scratch((kvol * nsplit, cin, cout), dtype)
-    rt.launch(kern, (-(-cin // cfg.ri), -(-cout // cfg.ct), kvol * nsplit), None, dx.buf, dg.buf,
+    ci_tiles = -(-cin // cfg.ri)
+    local = (min(rt.work_group_size(kern, 256), 1 << (ci_tiles - 1).bit_length()), 1, 1)
+    rt.launch(kern, (ci_tiles, -(-cout // cfg.ct), kvol * nsplit), local, dx.buf, dg.buf,
               d_in.buf, d_out.buf, d_offs.buf, u32(kvol), u32(nsplit), part.buf)
     if nsplit > 1:
-        rt.launch(rt.kernel(_PROGRAM, "sconv_reduce_splits", defines), (kvol * cin * cout,), None,
+        _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits", defines), (kvol * cin * cout,),
                   part.buf, u32(kvol), u32(nsplit), grad_w.buf)
     return grad_w.torch()
 
@@ -564,7 +597,7 @@ def _bias_grad_opencl(grad_out: torch.Tensor) -> torch.Tensor:
         return out.torch().zero_()
     cfg = gemm_config(rt, 1, cout, grad_out.dtype)
     kern = rt.kernel(_PROGRAM, "sconv_bias_grad", _defines(rt, grad_out.dtype, 1, cout, cfg))
-    rt.launch(kern, (-(-cout // cfg.vw),), None, rt.upload(grad_out).buf, np.uint32(m), out.buf)
+    _launch(rt, kern, (-(-cout // cfg.vw),), rt.upload(grad_out).buf, np.uint32(m), out.buf)
     return out.torch()
 
 
