@@ -33,7 +33,7 @@ def surface_coords(n_sites: int, grid: int = 128, seed: int = 0) -> torch.Tensor
     pts = []
     m = 6 * n_sites
     d = torch.randn(m, 3, generator=g)
-    pts.append(grid * (0.5 + 0.33 * d / d.norm(dim=1, keepdim=True)))      # sphere
+    pts.append(grid * (0.5 + 0.36 * d / d.norm(dim=1, keepdim=True)))      # sphere
     u = torch.rand(m, 2, generator=g)
     pts.append(torch.stack([grid * (0.05 + 0.9 * u[:, 0]), grid * (0.05 + 0.9 * u[:, 1]),
                             torch.full((m,), 0.08 * grid)], 1))            # floor
@@ -43,7 +43,7 @@ def surface_coords(n_sites: int, grid: int = 128, seed: int = 0) -> torch.Tensor
     axis, side = f // 2, (f % 2).float()
     for a in range(3):
         box[:, a] = torch.where(axis == a, side, u[:, (a + 1) % 2 if a != 2 else 0])
-    pts.append(grid * (0.15 + 0.25 * box))                                 # box surface
+    pts.append(grid * (0.12 + 0.3 * box))                                  # box surface
     ijk = torch.cat(pts).round().long().clamp_(0, grid - 1)
     ijk = torch.unique(ijk, dim=0)
     ijk = ijk[torch.randperm(ijk.shape[0], generator=g)[:n_sites]]

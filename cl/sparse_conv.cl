@@ -2,11 +2,14 @@
  *
  * Kernel map. Coordinates (b, i, j, k) are packed mixed-radix, relative to the box of the
  * searched set, into ulong keys whose order is (b, i, j, k) order; the searched set is sorted
- * once (radix_sort_pairs in scan_sort.cl). For every output row and every (dx, dy) of the
- * kernel one binary search finds the first z of the run; the other z of that run are
- * consecutive keys, so they are found by stepping forward. The result is a dense neighbour
- * table nbr[k][o] (input row or -1) and a 0/1 flag per entry; an exclusive scan of the flags
- * compacts it into (input row, output row) pairs grouped by offset and sorted by output row.
+ * once (radix_sort_pairs in scan_sort.cl). Forward maps visit their queries in that order
+ * (kmap_query_sorted): for a fixed (dx, dy) the input sites then increase along the queries, so
+ * a work-item walks a chunk of queries and the sorted keys together (galloping), and the z of
+ * one run are consecutive keys. It writes a dense neighbour table nbr[k][o] (input row or -1)
+ * and a count per (offset, chunk); the scanned counts place the pairs (kmap_emit_sorted).
+ * Transposed maps (whose coarse sites do not increase along the fine queries) binary-search
+ * every entry and compact 0/1 flags by a scan (kmap_query, kmap_compact). Pairs come grouped by
+ * offset.
  *
  * Convolution. Within one offset every output row appears at most once, so processing the
  * offsets in turn (one launch each, empty offsets skipped) accumulates without atomics. The GEMM
@@ -55,6 +58,9 @@ typedef CAT(REAL_TOKEN, VW) vec_t;
 
 /* ------------------------------------------------------------------------------------------ */
 /* Kernel map                                                                                 */
+
+/* Largest kernel size of the merge-join query (per-z counters in registers). */
+#define MAX_KS 8
 
 inline int floor_div(int x, int s) { return x >= 0 ? x / s : -((-x + s - 1) / s); }
 
@@ -200,7 +206,7 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
                                 __global const ulong *skeys, __global const uint *sperm,
                                 const uint ns, const int4 lo, const int4 hi, const ulong s1,
                                 const ulong s2, const ulong s3, const int ks, const int stride,
-                                __global int *nbr, __global uint *flags) {
+                                __global int *nbr, __global uint *counts) {
     const uint part = get_global_id(0), dxy = get_global_id(1);
     if (dxy >= (uint)(ks * ks)) return;
     const uint t0 = part * chunk;
@@ -209,8 +215,11 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
     const int r = (ks - 1) / 2;
     const int dx = (int)(dxy / (uint)ks) - r, dy = (int)(dxy % (uint)ks) - r;
     const size_t plane = (size_t)dxy * (size_t)ks * nq;
+    const uint nparts = (nq + chunk - 1) / chunk;
     uint pos = 0;
     bool started = false;
+    uint found_per_z[MAX_KS];
+    for (int tz = 0; tz < ks; ++tz) found_per_z[tz] = 0;
     for (uint t = t0; t < t1; ++t) {
         const uint q = qorder_identity ? t : qorder[t];
         __global const int *c = qcoords + 4 * (size_t)q;
@@ -237,7 +246,37 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
                 if (p < ns && skeys[p] == key) found = (int)sperm[p];
             }
             nbr[plane + (size_t)tz * nq + q] = found;
-            flags[plane + (size_t)tz * nq + q] = found >= 0 ? 1u : 0u;
+            found_per_z[tz] += found >= 0 ? 1u : 0u;
+        }
+    }
+    for (int tz = 0; tz < ks; ++tz) counts[(size_t)(dxy * ks + tz) * nparts + part] = found_per_z[tz];
+}
+
+/* Pairs of the merge-join map: each (part, dxy) work-item writes its found entries in query
+ * order from its slot of the scanned counts (pairs of an offset are then in (b, i, j, k) order
+ * of the outputs, which is row order when the coords are sorted). */
+__kernel void kmap_emit_sorted(__global const int *nbr, __global const uint *qorder,
+                               const int qorder_identity, const uint nq, const uint chunk,
+                               const int ks, __global const uint *slots, __global int *pair_in,
+                               __global int *pair_out) {
+    const uint part = get_global_id(0), dxy = get_global_id(1);
+    if (dxy >= (uint)(ks * ks)) return;
+    const uint t0 = part * chunk;
+    if (t0 >= nq) return;
+    const uint t1 = min(nq, t0 + chunk);
+    const uint nparts = (nq + chunk - 1) / chunk;
+    for (int tz = 0; tz < ks; ++tz) {
+        const uint k = dxy * ks + tz;
+        __global const int *row = nbr + (size_t)k * nq;
+        uint p = slots[(size_t)k * nparts + part];
+        for (uint t = t0; t < t1; ++t) {
+            const uint q = qorder_identity ? t : qorder[t];
+            const int src = row[q];
+            if (src >= 0) {
+                pair_in[p] = src;
+                pair_out[p] = (int)q;
+                ++p;
+            }
         }
     }
 }

@@ -183,6 +183,19 @@ def test_device_map_equals_reference_map(ks, stride, transposed):
         b = build_kernel_map_opencl(fine, ks, stride)
         assert torch.equal(a.out_coords, b.out_coords)
     assert a.offsets == b.offsets
+    # the same pairs per offset; their order within an offset is free (every output row
+    # appears once per offset), so compare them sorted by output row
+    for lo, hi in zip(a.offsets[:-1], a.offsets[1:]):
+        oa, ia = a.pair_out[lo:hi], a.pair_in[lo:hi]
+        ob, order = torch.sort(b.pair_out[lo:hi])
+        assert torch.equal(oa, ob) and torch.equal(ia, b.pair_in[lo:hi][order])
+
+
+@requires_opencl
+def test_device_map_of_sorted_coords_is_in_row_order():
+    coords = random_coords(300, extent=8, batches=2, seed=3, shuffle=False)
+    a = build_kernel_map_reference(coords, 3, 1)
+    b = build_kernel_map_opencl(coords, 3, 1)
     assert torch.equal(a.pair_in, b.pair_in) and torch.equal(a.pair_out, b.pair_out)
 
 

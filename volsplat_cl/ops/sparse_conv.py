@@ -33,6 +33,7 @@ from .primitives import bits_needed, exclusive_scan, radix_sort_pairs
 _PROGRAM = "sparse_conv"
 # Queries per work-item of the merge-join map query (one binary search, then galloping).
 _QUERY_CHUNK = 128
+_MAX_SORTED_KS = 8  # MAX_KS in cl/sparse_conv.cl
 _KEY_LIMIT = 2 ** 63
 _COORD_LIMIT = 2 ** 30
 
@@ -296,33 +297,45 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
     if total_entries >= 2 ** 32:
         raise ValueError(f"kernel map of {kvol} offsets x {nq} outputs exceeds 2^32 entries")
     nbr = rt.scratch((total_entries,), torch.int32)
-    flags = rt.scratch((total_entries,), torch.int32)
     u32, u64 = np.uint32, np.uint64
     box = (_int4(index.lo), _int4(index.hi), u64(index.spans[1]), u64(index.spans[2]),
            u64(index.spans[3]), np.int32(kernel_size), np.int32(stride))
-    if nq and qorder is not None and not transposed:
-        chunk = _QUERY_CHUNK
-        _launch(rt, rt.kernel(_PROGRAM, "kmap_query_sorted"),
-                (-(-nq // chunk), kernel_size * kernel_size), dev_q.buf, qorder.buf,
-                np.int32(qorder_identity), u32(nq), u32(chunk), index.keys.buf, index.perm.buf,
-                u32(n_in), *box, nbr.buf, flags.buf)
-    elif nq:
-        _launch(rt, rt.kernel(_PROGRAM, "kmap_query"), (nq, kernel_size * kernel_size),
-                dev_q.buf, u32(nq), index.keys.buf, index.perm.buf, u32(n_in), *box,
-                np.int32(bool(transposed)), nbr.buf, flags.buf)
     if nq == 0:
         empty = torch.zeros(0, dtype=torch.int32)
         return KernelMap(kernel_size, stride, transposed, n_in, 0, out_coords, empty,
                          empty.clone(), [0] * (kvol + 1))
-    scan = rt.scratch((total_entries,), torch.int32)
-    npairs = exclusive_scan(rt, flags, total_entries, out=scan)
-    pair_in = rt.empty((npairs,), torch.int32)
-    pair_out = rt.empty((npairs,), torch.int32)
-    _launch(rt, rt.kernel(_PROGRAM, "kmap_compact"), (total_entries,), nbr.buf, scan.buf,
-              u32(total_entries), pair_in.buf, pair_out.buf, u32(nq))
     offsets = rt.empty((kvol + 1,), torch.int32)
-    _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), scan.buf, flags.buf, u32(nq),
-              u32(kvol), offsets.buf)
+    if qorder is not None and not transposed and kernel_size <= _MAX_SORTED_KS:
+        # merge join: per (offset, chunk of queries) counts -> scan -> pairs written in place
+        chunk = _QUERY_CHUNK
+        nparts = -(-nq // chunk)
+        counts = rt.scratch((kvol * nparts,), torch.int32)
+        slots = rt.scratch((kvol * nparts,), torch.int32)
+        order = (dev_q.buf, qorder.buf, np.int32(qorder_identity), u32(nq), u32(chunk))
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_query_sorted"), (nparts, kernel_size ** 2),
+                *order, index.keys.buf, index.perm.buf, u32(n_in), *box, nbr.buf, counts.buf)
+        npairs = exclusive_scan(rt, counts, kvol * nparts, out=slots)
+        pair_in = rt.empty((npairs,), torch.int32)
+        pair_out = rt.empty((npairs,), torch.int32)
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_emit_sorted"), (nparts, kernel_size ** 2),
+                nbr.buf, *order[1:], np.int32(kernel_size), slots.buf, pair_in.buf,
+                pair_out.buf)
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), slots.buf, counts.buf,
+                u32(nparts), u32(kvol), offsets.buf)
+    else:
+        # binary search per query, 0/1 flags -> scan -> compaction (pairs by output row)
+        flags = rt.scratch((total_entries,), torch.int32)
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_query"), (nq, kernel_size * kernel_size),
+                dev_q.buf, u32(nq), index.keys.buf, index.perm.buf, u32(n_in), *box,
+                np.int32(bool(transposed)), nbr.buf, flags.buf)
+        scan = rt.scratch((total_entries,), torch.int32)
+        npairs = exclusive_scan(rt, flags, total_entries, out=scan)
+        pair_in = rt.empty((npairs,), torch.int32)
+        pair_out = rt.empty((npairs,), torch.int32)
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_compact"), (total_entries,), nbr.buf, scan.buf,
+                u32(total_entries), pair_in.buf, pair_out.buf, u32(nq))
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), scan.buf, flags.buf,
+                u32(nq), u32(kvol), offsets.buf)
     offs = offsets.torch().tolist()
     return KernelMap(kernel_size, stride, transposed, n_in, nq, out_coords, pair_in.torch(),
                      pair_out.torch(), offs, pair_in, pair_out, offsets)
@@ -397,7 +410,7 @@ class KernelMapCache:
         self._indexes.clear()
 
 
-kernel_map_cache = KernelMapCache()
+kernel_map_cache = KernelMapCache(size=32)
 
 
 def build_kernel_map(coords: torch.Tensor, kernel_size: int = 3, stride: int = 1,
@@ -473,7 +486,8 @@ def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[boo
     elem = 8 if dtype == torch.float64 else 4
     if rt.limits.is_cpu:
         # a 512-bit register file: R pairs x CT channels of accumulators stay in registers
-        ct_max, vw_max, rows, blocks, local, ri = 64, 16, (2 if elem == 8 else 4), 16, 8, 4
+        # (double: 8-wide vectors, still 16 accumulator registers)
+        ct_max, vw_max, rows, blocks, local, ri = 64, 64 // elem, 4, 16, 8, 4
     else:
         ct_max, vw_max, rows, blocks, local, ri = 32, 4, 4, 1, 64, 4
     ct = min(ct_max, cout)
@@ -540,19 +554,13 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
         xg = rt.scratch((max(counts), cin), dtype)
     for k in order:
         p0, np_k = kmap.offsets[k], counts[k]
-        accumulate = np.int32(k != first)
-        if cfg.fused:
-            src = dx
-            base = u32(p0)
-        else:
+        src = dx
+        if not cfg.fused:
             _launch(rt, gather, (cin, np_k), dx.buf, d_in.buf, u32(p0), u32(np_k), xg.buf)
             src = xg
-            base = u32(p0)
-        per_item = cfg.rows * blocks
-        rt.launch(gemm, (-(-np_k // per_item), tiles), (local, 1), src.buf, dw.buf,
-                  u32(k * cin * cout), d_in.buf, d_out.buf, base, u32(np_k), u32(blocks),
-                  out.buf,
-                  accumulate, dbias.buf, has_bias)
+        rt.launch(gemm, (-(-np_k // (cfg.rows * blocks)), tiles), (local, 1), src.buf, dw.buf,
+                  u32(k * cin * cout), d_in.buf, d_out.buf, u32(p0), u32(np_k), u32(blocks),
+                  out.buf, np.int32(k != first), dbias.buf, has_bias)
     return out.torch()
 
 
