@@ -1,7 +1,8 @@
 """Benchmark of sparse_conv3d (run by hand): OpenCL vs the torch reference vs dense conv3d.
 
 A surface-like set of active sites (a sphere, a floor and a box surface voxelised into a 128^3
-grid, 50k sites at full size), 3x3x3 submanifold 64->64 and 164->64, and a stride-2 layer.
+grid, 50k sites; --quick: 12.5k sites in 64^3), 3x3x3 submanifold 64->64 and 164->64, and a
+stride-2 layer.
 Every row: median milliseconds over repeats after warm-up, forward with a cached kernel map and
 forward+backward, the ratio to the torch reference (index_select + mm + index_add_ per offset)
 and to dense torch conv3d on the full grid, max abs / rel error against the reference, achieved
@@ -21,9 +22,9 @@ from typing import Callable, Dict, List
 import torch
 import torch.nn.functional as F
 
-from volsplat_cl.ops.sparse_conv import (build_kernel_map, build_kernel_map_opencl,
-                                         build_kernel_map_reference, sparse_conv3d,
-                                         sparse_conv3d_reference)
+from volsplat_cl.ops.sparse_conv import (_conv_opencl, build_kernel_map,
+                                         build_kernel_map_opencl, build_kernel_map_reference,
+                                         sparse_conv3d, sparse_conv3d_reference)
 from volsplat_cl.runtime import get_runtime, opencl_available
 
 
@@ -87,8 +88,8 @@ def _errors(out, ref):
 def run(quick: bool = False) -> List[Dict[str, object]]:
     if not opencl_available():
         raise RuntimeError("the benchmark needs an OpenCL device")
-    n_sites = 12000 if quick else 50000
-    grid = 128
+    # quick: a quarter of the sites in a 64^3 grid (the same surface density)
+    n_sites, grid = (12500, 64) if quick else (50000, 128)
     repeats = 3 if quick else 5
     coords = surface_coords(n_sites, grid)
     rt = get_runtime()
@@ -130,6 +131,9 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
             return out
 
         ms_cl = _median_ms(fwd_cl, repeats)
+        # the unfused variant (gathered copy of the input rows, then the same GEMM)
+        ms_unfused = _median_ms(lambda: _conv_opencl(feats, weight, bias, kmap, fused=False),
+                                repeats)
         ms_ref = _median_ms(fwd_ref, repeats)
         ms_fb_cl = _median_ms(fb_cl, repeats)
         ms_fb_ref = _median_ms(fb_ref, repeats)
@@ -138,7 +142,7 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
                                       enumerate(zip(kmap.offsets[:-1], kmap.offsets[1:]))
                                       if b > a], repeats)
         dense_ms = float("nan")
-        if not quick:
+        if cin <= 64:  # the dense 164-channel grid alone would take 1.4 GB
             with torch.no_grad():
                 dense_ms = _median_ms(lambda: _dense(feats, coords, weight, ks, stride, grid), 1,
                                       warmup=0)
@@ -154,7 +158,7 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
         g_err = max(_errors(a, b)[1] for a, b in zip(g_cl, (fr.grad, wr.grad, br.grad)))
         rows.append({
             "case": name, "sites": coords.shape[0], "pairs": kmap.num_pairs,
-            "fwd_ms": ms_cl, "ref_fwd_ms": ms_ref, "fwd_speedup": ms_ref / ms_cl,
+            "fwd_ms": ms_cl, "unfused_fwd_ms": ms_unfused, "ref_fwd_ms": ms_ref, "fwd_speedup": ms_ref / ms_cl,
             "gemm_only_ms": gemm_ms,
             "fwdbwd_ms": ms_fb_cl, "ref_fwdbwd_ms": ms_fb_ref,
             "fwdbwd_speedup": ms_fb_ref / ms_fb_cl,
@@ -169,7 +173,7 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
 
 
 def _table(rows) -> str:
-    cols = ["case", "pairs", "fwd_ms", "ref_fwd_ms", "fwd_speedup", "gemm_only_ms", "fwdbwd_ms",
+    cols = ["case", "pairs", "fwd_ms", "unfused_fwd_ms", "ref_fwd_ms", "fwd_speedup", "gemm_only_ms", "fwdbwd_ms",
             "ref_fwdbwd_ms", "fwdbwd_speedup", "dense_fwd_ms", "vs_dense", "fwd_gflops",
             "fwdbwd_gflops", "matmul_gflops", "max_rel_err", "grad_max_rel_err", "map_build_ms",
             "ref_map_build_ms"]
@@ -181,7 +185,7 @@ def _table(rows) -> str:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="12k sites, fewer repeats")
+    parser.add_argument("--quick", action="store_true", help="12.5k sites in 64^3, fewer repeats")
     args = parser.parse_args(argv)
     rows = run(quick=args.quick)
     print(f"device: {rows[0]['device']}, sites {rows[0]['sites']}")

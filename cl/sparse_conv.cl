@@ -16,8 +16,10 @@
  * gathers its input rows inside the tile: a work-group stages the offset's weight tile
  * [TK][CT] in local memory, every work-item keeps R pairs x CT output channels in registers
  * (CT / VW vectors per pair) and reads the gathered input scalars straight from their rows.
- * The weight gradient is a tiled reduction over the pairs of each offset (optionally split
- * into NSPLIT ranges reduced afterwards in a fixed order): deterministic on every device.
+ * The weight gradient is a tiled reduction over the pairs of each offset: a work-group stages
+ * the gradient rows of PCH pairs in local memory for all its input-channel tiles; the pairs may
+ * be split into ranges whose partial sums are reduced afterwards in a fixed order. Every sum
+ * runs in a fixed order: deterministic on every device and thread count.
  *
  * -D specialisations: CIN, COUT, CT (output channels per tile), VW (vector width, divides CT
  * and COUT), R (pairs per work-item), TK (input channels per local tile), RI (input channels

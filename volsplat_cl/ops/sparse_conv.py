@@ -96,9 +96,12 @@ def kernel_offsets(kernel_size: int) -> torch.Tensor:
     return torch.cartesian_prod(rng, rng, rng).reshape(-1, 3)
 
 
-def _box(coords: torch.Tensor) -> Tuple[List[int], List[int]]:
+def _box(coords: torch.Tensor, name: str = "coords") -> Tuple[List[int], List[int]]:
+    """Per-column minima and maxima; refuses sites beyond +-2^30 (offsets must not overflow)."""
     lo = coords.min(0).values.tolist()
     hi = coords.max(0).values.tolist()
+    if min(lo) <= -_COORD_LIMIT or max(hi) >= _COORD_LIMIT:
+        raise ValueError(f"{name} must lie within +-2^30, got range [{min(lo)}, {max(hi)}]")
     return lo, hi
 
 
@@ -114,10 +117,8 @@ def _spans(lo, hi) -> List[int]:
 
 
 def _check_coords(name: str, coords) -> torch.Tensor:
+    """Shape and dtype (cheap, on every call); the range is checked where a map is built."""
     check_tensor(name, coords, (None, 4), (torch.int32,))
-    if coords.numel() and int(coords.abs().max()) >= _COORD_LIMIT:
-        raise ValueError(f"{name} must lie within +-2^30, got max |value| "
-                         f"{int(coords.abs().max())}")
     return coords.contiguous()
 
 
