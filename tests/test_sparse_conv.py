@@ -323,3 +323,7 @@ def test_bad_inputs(backend):
         sparse_conv3d(feats, coords, weight, bias, 3, 2, transposed=True, backend=backend)
     with pytest.raises(ValueError, match="stride"):
         sparse_conv3d(feats, coords, weight, bias, 3, 0, backend=backend)
+    far = coords.clone()
+    far[0, 1] = 2 ** 30
+    with pytest.raises(ValueError, match="2\\^30"):
+        sparse_conv3d(feats, far, weight, bias, backend=backend)
