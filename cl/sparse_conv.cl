@@ -88,6 +88,14 @@ __kernel void kmap_iota(__global uint *rows, const uint n) {
     if (i < n) rows[i] = i;
 }
 
+/* err[0] = 1 when two sorted keys are equal (duplicate coordinates). Several work-items may
+ * store the same 1: the host only tests for non-zero. */
+__kernel void kmap_check_unique(__global const ulong *skeys, const uint n, __global int *err) {
+    const uint i = get_global_id(0);
+    if (i == 0 || i >= n) return;
+    if (skeys[i] == skeys[i - 1]) err[0] = 1;
+}
+
 /* heads[i] = 1 where a run of equal sorted keys starts. */
 __kernel void kmap_heads(__global const ulong *skeys, const uint n, __global uint *heads) {
     const uint i = get_global_id(0);

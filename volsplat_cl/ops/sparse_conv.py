@@ -200,6 +200,13 @@ class _SortedIndex:
     keys: DeviceArray
     perm: DeviceArray
     coords: DeviceArray
+    duplicates: DeviceArray  # [1] int32, non-zero when coords has duplicate rows
+
+    def check_unique(self) -> None:
+        if self.duplicates is not None:
+            if int(self.duplicates.torch()[0]):
+                raise _duplicate_error("coords")
+            self.duplicates = None  # checked once
 
 
 def _launch(rt, kernel, global_size, *args) -> None:
@@ -236,11 +243,11 @@ def _sort_coords(rt, coords: torch.Tensor, div: int, dev_coords: DeviceArray = N
 def _sorted_index_opencl(rt, coords: torch.Tensor) -> _SortedIndex:
     lo, hi, spans, skeys, perm, dev = _sort_coords(rt, coords, 1)
     n = coords.shape[0]
-    heads = rt.scratch((n,), torch.int32)
-    _launch(rt, rt.kernel(_PROGRAM, "kmap_heads"), (n,), skeys.buf, np.uint32(n), heads.buf)
-    if exclusive_scan(rt, heads, n) != n:
-        raise _duplicate_error("coords")
-    return _SortedIndex(lo, hi, spans, skeys, perm, dev)
+    err = rt.zeros((1,), torch.int32)
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_check_unique"), (n,), skeys.buf, np.uint32(n),
+            err.buf)
+    # read with the map's offsets (no extra synchronisation here); checked before any use
+    return _SortedIndex(lo, hi, spans, skeys, perm, dev, err)
 
 
 def _strided_out_coords_opencl(rt, coords: torch.Tensor, stride: int,
@@ -302,6 +309,7 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
     box = (_int4(index.lo), _int4(index.hi), u64(index.spans[1]), u64(index.spans[2]),
            u64(index.spans[3]), np.int32(kernel_size), np.int32(stride))
     if nq == 0:
+        index.check_unique()
         empty = torch.zeros(0, dtype=torch.int32)
         return KernelMap(kernel_size, stride, transposed, n_in, 0, out_coords, empty,
                          empty.clone(), [0] * (kvol + 1))
@@ -338,6 +346,7 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
         _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), scan.buf, flags.buf,
                 u32(nq), u32(kvol), offsets.buf)
     offs = offsets.torch().tolist()
+    index.check_unique()
     return KernelMap(kernel_size, stride, transposed, n_in, nq, out_coords, pair_in.torch(),
                      pair_out.torch(), offs, pair_in, pair_out, offsets)
 
