@@ -526,11 +526,28 @@ def _real(dtype):
     return np.float64 if dtype == torch.float64 else np.float32
 
 
+def _padded_channels(rt, channels: int, dtype: torch.dtype) -> int:
+    """Output channels rounded up so that whole native vectors cover them (164 -> 176 rather
+    than 4-wide vectors for all of them); small counts go to the next power of two."""
+    cap = (64 // (8 if dtype == torch.float64 else 4)) if rt.limits.is_cpu else 4
+    if channels == 0 or channels % cap == 0:
+        return channels
+    if channels >= cap:
+        return -(-channels // cap) * cap
+    return 1 << (channels - 1).bit_length()
+
+
 def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],
                  kmap: KernelMap, fused: Optional[bool] = None,
                  cfg: Optional[GemmConfig] = None) -> torch.Tensor:
     """out[n_out, Cout] = bias + sum_k scatter(gather(x, pair_in_k) . W_k, pair_out_k)."""
     rt = get_runtime()
+    cout = weight.shape[2]
+    padded = _padded_channels(rt, cout, x.dtype) if cfg is None else cout
+    if padded != cout:
+        weight = torch.nn.functional.pad(weight, (0, padded - cout))
+        bias = None if bias is None else torch.nn.functional.pad(bias, (0, padded - cout))
+        return _conv_opencl(x, weight, bias, kmap, fused)[:, :cout].contiguous()
     dtype = x.dtype
     cin, cout = weight.shape[1], weight.shape[2]
     n_out = kmap.n_out
@@ -579,6 +596,10 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
     rt = get_runtime()
     dtype = x.dtype
     cin, cout = x.shape[1], grad_out.shape[1]
+    padded = _padded_channels(rt, cout, dtype) if cfg is None else cout
+    if padded != cout:
+        grad_out = torch.nn.functional.pad(grad_out, (0, padded - cout))
+        return _weight_grad_opencl(x, grad_out, kmap)[:, :, :cout].contiguous()
     kvol = kmap.kernel_volume
     grad_w = rt.empty((kvol, cin, cout), dtype)
     if kmap.num_pairs == 0 or cin == 0 or cout == 0:
