@@ -6,7 +6,12 @@ non-empty offset (no float atomics: within an offset an output row appears once)
 kernel on the swapped map for the input gradient, a tiled reduction over the pairs for the
 weight gradient. ``sparse_conv3d_reference`` (index_select + mm + index_add_ per offset) and
 ``build_kernel_map_reference`` (torch.sort + searchsorted) are the torch backend and the tests'
-oracle; both backends produce identical maps (pairs grouped by offset, sorted by output row).
+oracle. Both backends give the same pairs per offset (grouped by offset; the reference sorts
+them by output row, the device map by the outputs' (b, i, j, k) order -- the same order when the
+coords are sorted, as voxel_scatter_mean returns them). Maps are cached per coords object
+(:data:`kernel_map_cache`), so every layer at one resolution reuses one map and the transposed
+decoder reuses the encoder's strided maps. Output channels are padded internally to whole
+native vectors (e.g. 164 -> 176) and sliced back.
 
 Offsets: with r = (kernel_size - 1) // 2, delta in {-r, ..., kernel_size - 1 - r}^3, index k
 row-major over (dx, dy, dz); weight[k] is [Cin, Cout].
@@ -352,8 +357,9 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
 
 
 class KernelMapCache:
-    """Maps keyed by the identity (and version) of the coords tensors, so that every layer at one
-    resolution reuses them; entries die with their coords. Least recently used beyond ``size``."""
+    """Maps keyed by the identity and version of the coords tensors, so that every layer at one
+    resolution reuses them. A tensor modified in place (new version) or freed (its id reused)
+    never matches an old entry; least recently used entries beyond ``size`` are dropped."""
 
     def __init__(self, size: int = 64):
         self.size = size
@@ -493,6 +499,8 @@ FUSED_GATHER = True
 
 def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[bool] = None
                 ) -> GemmConfig:
+    """Tile shapes from the device's limits: CPU drivers get wide vectors and many pairs per
+    work-item, GPUs narrow vectors and many work-items; local tiles fit half the local memory."""
     elem = 8 if dtype == torch.float64 else 4
     if rt.limits.is_cpu:
         # a 512-bit register file: R pairs x CT channels of accumulators stay in registers
@@ -509,7 +517,7 @@ def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[boo
     local = max(1, min(local, rt.limits.max_work_group_size))
     if tk < cin:
         blocks = 1
-    pch = max(1, min(64, budget // (ct * elem)))
+    pch = max(1, min(128 if rt.limits.is_cpu else 64, budget // (ct * elem)))
     return GemmConfig(ct, vw, rows, blocks, tk, local, ri, pch,
                       FUSED_GATHER if fused is None else fused)
 
