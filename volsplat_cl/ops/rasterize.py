@@ -1,0 +1,714 @@
+"""Differentiable tiled Gaussian rasterization (DESIGN.md, kernel family 4; gsplat 1.5 semantics).
+
+``rasterization`` projects 3D Gaussians into C cameras (EWA with gsplat's Jacobian clamp and eps2d,
+SH colours of degree 0-3 for the camera direction), sorts (camera, tile, depth) keys on the
+device and composites each tile front to back in cl/rasterize.cl:
+
+    alpha = min(0.999, o * exp(-sigma)),   skipped when alpha < 1/255,
+    stop before a Gaussian that would bring T * (1 - alpha) <= 1e-4,
+    colour = sum c * alpha * T + T_final * background.
+
+The backward walks each pixel back to front and writes one partial gradient per (tile, Gaussian)
+pair; a fixed-order per-Gaussian sum replaces float atomics, so results are deterministic.
+
+A Gaussian reaches a pixel iff its alpha there is >= 1/255, which does not depend on tiles; every
+cull (depth, opacity, frustum, the alpha ellipse's box, the ellipse-vs-tile test, per-pixel box,
+early termination) is conservative, so the image is the same without it. ``meta`` says what each
+one skipped.
+
+Torch references beside the kernels:
+* :func:`rasterization_reference` - projection + a dense compositing loop over the Gaussians in
+  depth order, vectorised over pixels only: the readable oracle for small scenes;
+* :func:`rasterization_torch` - the same function with tile lists and cumprod compositing,
+  vectorised (the CPU fallback of ``backend="torch"`` and the benchmark baseline).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Dict, Optional, Tuple
+
+import numpy as np
+import torch
+import torch.utils.checkpoint
+
+from ..runtime import get_runtime, resolve_backend
+from .checks import FLOAT_DTYPES, check_positive, check_tensor
+from .primitives import bits_needed, exclusive_scan, radix_sort_pairs
+
+_PROGRAM = "rasterize"
+RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.999
+T_MIN = 1e-4
+# culling slack, the same numbers as cl/rasterize.cl (CULL_REL_SLACK, CULL_ABS_SLACK)
+_CULL_REL_SLACK = 1e-3
+_CULL_ABS_SLACK = 1e-2
+STATUS_NAMES = ("visible", "depth", "degenerate", "opacity", "offscreen")
+SH_C0 = 0.28209479177387814
+SH_C1 = 0.4886025119029199
+SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
+         0.5462742152460626)
+SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
+         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+MAX_TILE_SIZE = 32
+_TRIU = (0, 1, 2, 4, 5, 8)  # xx, xy, xz, yy, yz, zz of a row-major 3x3
+
+
+@dataclasses.dataclass(frozen=True)
+class RasterConfig:
+    """Everything about a call that is not a tensor."""
+
+    width: int
+    height: int
+    near_plane: float = 0.01
+    far_plane: float = 1e10
+    eps2d: float = 0.3
+    tile_size: int = 16
+    render_mode: str = "RGB"
+    sh_degree: Optional[int] = None
+    ellipse_test: bool = True  # exact ellipse-vs-tile test (False: the ellipse's bounding box)
+
+    @property
+    def tiles_x(self) -> int:
+        return -(-self.width // self.tile_size)
+
+    @property
+    def tiles_y(self) -> int:
+        return -(-self.height // self.tile_size)
+
+    @property
+    def with_color(self) -> bool:
+        return self.render_mode in ("RGB", "RGB+D", "RGB+ED")
+
+    @property
+    def with_depth(self) -> bool:
+        return self.render_mode != "RGB"
+
+
+# --------------------------------------------------------------------------------------------
+# input checks
+
+
+def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, covars,
+                  sh_degree, backgrounds, render_mode, near_plane, far_plane, eps2d, tile_size):
+    sizes: Dict[str, int] = {}
+    check_tensor("means", means, ("N", 3), FLOAT_DTYPES, sizes, finite=True)
+    dtype = means.dtype
+    if covars is None:
+        if quats is None or scales is None:
+            raise ValueError("pass either covars or both quats and scales, got "
+                             f"quats={'None' if quats is None else 'tensor'}, "
+                             f"scales={'None' if scales is None else 'tensor'}, covars=None")
+        check_tensor("quats", quats, ("N", 4), (dtype,), sizes, finite=True)
+        check_tensor("scales", scales, ("N", 3), (dtype,), sizes, finite=True)
+    else:
+        if quats is not None or scales is not None:
+            raise ValueError("pass either covars or quats+scales, not both")
+        if covars.dim() == 3:
+            check_tensor("covars", covars, ("N", 3, 3), (dtype,), sizes, finite=True)
+        else:
+            check_tensor("covars", covars, ("N", 6), (dtype,), sizes, finite=True)
+    check_tensor("opacities", opacities, ("N",), (dtype,), sizes, finite=True)
+    if sh_degree is None:
+        check_tensor("colors", colors, ("N", None), (dtype,), sizes, finite=True)
+        color_dim = colors.shape[1]
+    else:
+        if not isinstance(sh_degree, int) or not 0 <= sh_degree <= 3:
+            raise ValueError(f"sh_degree must be an int in [0, 3] or None, got {sh_degree!r}")
+        check_tensor("colors", colors, ("N", None, 3), (dtype,), sizes, finite=True)
+        need = (sh_degree + 1) ** 2
+        if colors.shape[1] < need:
+            raise ValueError(f"colors (SH coefficients) must have shape [N, K>={need}, 3] for "
+                             f"sh_degree={sh_degree}, got {list(colors.shape)}")
+        color_dim = 3
+    check_tensor("viewmats", viewmats, ("C", 4, 4), (dtype,), sizes, finite=True)
+    check_tensor("Ks", Ks, ("C", 3, 3), (dtype,), sizes, finite=True)
+    for name, v in (("width", width), ("height", height)):
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v <= 0:
+            raise ValueError(f"{name} must be a positive int, got {v!r}")
+    if render_mode not in RENDER_MODES:
+        raise ValueError(f"render_mode must be one of {RENDER_MODES}, got {render_mode!r}")
+    near = check_positive("near_plane", near_plane)
+    far = check_positive("far_plane", far_plane)
+    if not far > near:
+        raise ValueError(f"far_plane must exceed near_plane, got near={near}, far={far}")
+    if not (isinstance(eps2d, (int, float)) and math.isfinite(eps2d) and eps2d >= 0):
+        raise ValueError(f"eps2d must be a finite number >= 0, got {eps2d!r}")
+    if (not isinstance(tile_size, (int, np.integer)) or isinstance(tile_size, bool)
+            or not 1 <= tile_size <= MAX_TILE_SIZE):
+        raise ValueError(f"tile_size must be an int in [1, {MAX_TILE_SIZE}], got {tile_size!r}")
+    if backgrounds is not None:
+        dim = color_dim if render_mode in ("RGB", "RGB+D", "RGB+ED") else None
+        check_tensor("backgrounds", backgrounds, ("C", dim), (dtype,), sizes, finite=True)
+    fx, fy = Ks[:, 0, 0], Ks[:, 1, 1]
+    if Ks.numel() and not bool(((fx > 0) & (fy > 0)).all()):
+        raise ValueError("Ks must have positive focal lengths fx = K[0,0] and fy = K[1,1]")
+    return color_dim, near, far
+
+
+def _covars6(covars: torch.Tensor) -> torch.Tensor:
+    """[N,3,3] -> the upper triangle [N,6] (gsplat reads only that part); [N,6] unchanged."""
+    if covars.dim() == 3:
+        return covars.reshape(-1, 9)[:, list(_TRIU)]
+    return covars
+
+
+# --------------------------------------------------------------------------------------------
+# torch reference: projection
+
+
+def quat_scale_to_covar(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
+    """Sigma = R diag(s)^2 R^T with R the rotation of the normalised quaternion (w, x, y, z)."""
+    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(quats.dtype).tiny)
+    w, x, y, z = q.unbind(-1)
+    R = torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
+    M = R * scales[:, None, :]
+    return M @ M.transpose(1, 2)
+
+
+def sh_basis(degree: int, dirs: torch.Tensor) -> torch.Tensor:
+    """Real SH basis (3DGS / gsplat convention) of unit directions [..., 3] -> [..., (d+1)^2]."""
+    x, y, z = dirs.unbind(-1)
+    out = [torch.full_like(x, SH_C0)]
+    if degree >= 1:
+        out += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
+    if degree >= 2:
+        xx, yy, zz = x * x, y * y, z * z
+        out += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy),
+                SH_C2[3] * x * z, SH_C2[4] * (xx - yy)]
+    if degree >= 3:
+        out += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z,
+                SH_C3[2] * y * (4 * zz - xx - yy), SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+                SH_C3[4] * x * (4 * zz - xx - yy), SH_C3[5] * z * (xx - yy),
+                SH_C3[6] * x * (xx - 3 * yy)]
+    return torch.stack(out, -1)
+
+
+@dataclasses.dataclass
+class Projection:
+    """Per (camera, Gaussian) results of the projection; feats = composited channels."""
+
+    means2d: torch.Tensor  # [C,N,2]
+    conics: torch.Tensor   # [C,N,3]
+    depths: torch.Tensor   # [C,N]
+    feats: torch.Tensor    # [C,N,CH]
+    extents: torch.Tensor  # [C,N,2] half-widths of the alpha >= 1/255 box (0 when culled)
+    valid: torch.Tensor    # [C,N] bool: in depth range, covariance positive definite, o >= 1/255
+
+
+def project_reference(means, quats, scales, covars6, opacities, colors, viewmats, Ks,
+                      cfg: RasterConfig) -> Projection:
+    """gsplat's projection in torch ops (differentiable; culled entries carry no gradient)."""
+    R, t = viewmats[:, :3, :3], viewmats[:, :3, 3]
+    pc = torch.einsum("cij,nj->cni", R, means) + t[:, None, :]
+    if covars6 is None:
+        S = quat_scale_to_covar(quats, scales)
+    else:
+        S = covars6[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
+    Sc = torch.einsum("cij,njk,clk->cnil", R, S, R)
+    x, y, z = pc.unbind(-1)
+    in_range = (z > cfg.near_plane) & (z < cfg.far_plane)
+    zs = torch.where(in_range, z, torch.ones_like(z))
+    fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]
+    cx, cy = Ks[:, 0, 2, None], Ks[:, 1, 2, None]
+    W, H = cfg.width, cfg.height
+    tan_fovx, tan_fovy = 0.5 * W / fx, 0.5 * H / fy
+    lim_x_pos, lim_x_neg = (W - cx) / fx + 0.3 * tan_fovx, cx / fx + 0.3 * tan_fovx
+    lim_y_pos, lim_y_neg = (H - cy) / fy + 0.3 * tan_fovy, cy / fy + 0.3 * tan_fovy
+    tx = zs * torch.minimum(lim_x_pos, torch.maximum(-lim_x_neg, x / zs))
+    ty = zs * torch.minimum(lim_y_pos, torch.maximum(-lim_y_neg, y / zs))
+    zero = torch.zeros_like(zs)
+    J = torch.stack([fx / zs, zero, -fx * tx / zs ** 2,
+                     zero, fy / zs, -fy * ty / zs ** 2], -1).reshape(*zs.shape, 2, 3)
+    cov2d = J @ Sc @ J.transpose(-1, -2)
+    a = cov2d[..., 0, 0] + cfg.eps2d
+    b = cov2d[..., 0, 1]
+    c = cov2d[..., 1, 1] + cfg.eps2d
+    det = a * c - b * b
+    valid = in_range & (det > 0) & torch.isfinite(det)
+    dets = torch.where(valid, det, torch.ones_like(det))
+    conics = torch.stack([c / dets, -b / dets, a / dets], -1)
+    valid = valid & torch.isfinite(conics).all(-1) & (opacities >= ALPHA_MIN)[None, :]
+    conics = torch.where(valid[..., None], conics, torch.zeros_like(conics))
+    means2d = torch.stack([fx * x / zs + cx, fy * y / zs + cy], -1)
+    means2d = torch.where(valid[..., None], means2d, torch.zeros_like(means2d))
+    thresh = (2 * torch.log(255 * opacities.clamp_min(ALPHA_MIN))).clamp_min(0)
+    thresh = thresh * (1 + _CULL_REL_SLACK) + _CULL_ABS_SLACK
+    ex = torch.sqrt(thresh * torch.where(valid, a, torch.zeros_like(a)).detach()) + _CULL_ABS_SLACK
+    ey = torch.sqrt(thresh * torch.where(valid, c, torch.zeros_like(c)).detach()) + _CULL_ABS_SLACK
+    extents = torch.where(valid[..., None], torch.stack([ex, ey], -1), torch.zeros_like(means2d))
+
+    chans = []
+    if cfg.with_color:
+        if cfg.sh_degree is None:
+            chans.append(colors[None].expand(R.shape[0], -1, -1))
+        else:
+            campos = -torch.einsum("cji,cj->ci", R, t)
+            d = means[None] - campos[:, None, :]
+            d = d / d.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(d.dtype).tiny)
+            nb = (cfg.sh_degree + 1) ** 2
+            raw = torch.einsum("cnk,nkj->cnj", sh_basis(cfg.sh_degree, d), colors[:, :nb])
+            chans.append(torch.clamp_min(raw + 0.5, 0.0))
+    if cfg.with_depth:
+        chans.append(z[..., None])
+    feats = torch.cat(chans, -1)
+    return Projection(means2d, conics, z, feats, extents.detach(), valid)
+
+
+def _full_backgrounds(backgrounds, cfg: RasterConfig, n_cams: int, channels: int, dtype):
+    """[C, CH] backgrounds of the composited channels (depth channel: 0), or None."""
+    if backgrounds is None or not cfg.with_color:
+        return None
+    if cfg.with_depth:
+        return torch.cat([backgrounds, backgrounds.new_zeros(n_cams, 1)], -1)
+    return backgrounds
+
+
+def _finish(render: torch.Tensor, alphas: torch.Tensor, cfg: RasterConfig):
+    """Expected depth = accumulated depth / alpha (gsplat's "ED"), as the last channel."""
+    if cfg.render_mode in ("ED", "RGB+ED"):
+        depth = render[..., -1:] / alphas.clamp_min(1e-10)
+        render = torch.cat([render[..., :-1], depth], -1)
+    return render
+
+
+# --------------------------------------------------------------------------------------------
+# torch reference: compositing
+
+
+def _depth_order(proj: Projection, cam: int) -> torch.Tensor:
+    """Visible Gaussians of one camera, front to back; ties keep index order (as the kernel's
+    stable sort of float32 depth keys)."""
+    idx = torch.nonzero(proj.valid[cam], as_tuple=False).squeeze(1)
+    depth = proj.depths[cam, idx].detach().to(torch.float32)
+    return idx[torch.sort(depth, stable=True).indices]
+
+
+def composite_dense_reference(proj: Projection, opacities, bg, cfg: RasterConfig):
+    """Readable compositing: every visible Gaussian in depth order against every pixel."""
+    n_cams = proj.means2d.shape[0]
+    ys, xs = torch.meshgrid(torch.arange(cfg.height, dtype=proj.means2d.dtype) + 0.5,
+                            torch.arange(cfg.width, dtype=proj.means2d.dtype) + 0.5,
+                            indexing="ij")
+    renders, alphas = [], []
+    for cam in range(n_cams):
+        T = torch.ones_like(xs)
+        acc = torch.zeros(*xs.shape, proj.feats.shape[-1], dtype=xs.dtype)
+        done = torch.zeros_like(xs, dtype=torch.bool)
+        for g in _depth_order(proj, cam).tolist():
+            dx = proj.means2d[cam, g, 0] - xs
+            dy = proj.means2d[cam, g, 1] - ys
+            ca, cb, cc = proj.conics[cam, g].unbind(-1)
+            sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+            alpha = torch.clamp(opacities[g] * torch.exp(-sigma), max=ALPHA_MAX)
+            hit = ~done & (sigma >= 0) & (alpha >= ALPHA_MIN)
+            next_T = T * (1 - alpha)
+            stop = hit & (next_T <= T_MIN)        # this Gaussian is not composited
+            use = hit & ~stop
+            done = done | stop
+            acc = acc + torch.where(use, alpha * T, torch.zeros_like(T))[..., None] * proj.feats[cam, g]
+            T = torch.where(use, next_T, T)
+        if bg is not None:
+            acc = acc + T[..., None] * bg[cam]
+        renders.append(acc)
+        alphas.append(1 - T)
+    return torch.stack(renders), torch.stack(alphas)[..., None]
+
+
+def _tile_lists(proj: Projection, cam: int, cfg: RasterConfig):
+    """(tile id, Gaussian) pairs of one camera from the alpha boxes, sorted by tile then depth."""
+    order = _depth_order(proj, cam)
+    ts = cfg.tile_size
+    m = proj.means2d[cam, order].detach()
+    e = proj.extents[cam, order]
+    lo = torch.floor((m - e - 0.5) / ts).clamp(min=0)
+    hi = torch.floor((m + e - 0.5) / ts)
+    hi = torch.minimum(hi, torch.tensor([cfg.tiles_x - 1, cfg.tiles_y - 1], dtype=hi.dtype))
+    lo, hi = lo.to(torch.int64), hi.to(torch.int64)
+    nx, ny = (hi[:, 0] - lo[:, 0] + 1).clamp_min(0), (hi[:, 1] - lo[:, 1] + 1).clamp_min(0)
+    counts = nx * ny
+    rank = torch.repeat_interleave(torch.arange(order.numel()), counts)
+    first = torch.cumsum(counts, 0) - counts
+    local = torch.arange(int(counts.sum())) - torch.repeat_interleave(first, counts)
+    nxr = nx[rank].clamp_min(1)
+    tile = (lo[rank, 1] + local // nxr) * cfg.tiles_x + lo[rank, 0] + local % nxr
+    key = tile * max(1, order.numel()) + rank
+    key, perm = torch.sort(key)
+    return tile[perm], order[rank[perm]]
+
+
+def _composite_tiles(means2d, conics, opac, feats, tile_px, tile_py, valid):
+    """Cumprod compositing of [nt, L] padded, depth-ordered Gaussians over [nt, P] pixels."""
+    dx = means2d[:, None, :, 0] - tile_px[:, :, None]
+    dy = means2d[:, None, :, 1] - tile_py[:, :, None]
+    ca, cb, cc = (conics[:, None, :, k] for k in range(3))
+    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+    alpha = torch.clamp(opac[:, None, :] * torch.exp(-sigma), max=ALPHA_MAX)
+    hit = valid[:, None, :] & (sigma >= 0) & (alpha >= ALPHA_MIN)
+    a = torch.where(hit, alpha, torch.zeros_like(alpha))
+    t_incl = torch.cumprod(1 - a, -1)
+    keep = hit & (t_incl > T_MIN)       # T only falls: the first stop ends the pixel
+    t_before = torch.cat([torch.ones_like(t_incl[..., :1]), t_incl[..., :-1]], -1)
+    w = torch.where(keep, a * t_before, torch.zeros_like(a))
+    out = torch.einsum("tpl,tlc->tpc", w, feats)
+    t_final = torch.cumprod(torch.where(keep, 1 - a, torch.ones_like(a)), -1)[..., -1]
+    return out, t_final
+
+
+def composite_tiled_torch(proj: Projection, opacities, bg, cfg: RasterConfig,
+                          max_elems: int = 1 << 22):
+    """Vectorised compositing over tile lists (chunks of tiles, checkpointed under autograd)."""
+    n_cams, _, ch = proj.feats.shape
+    ts, W, H = cfg.tile_size, cfg.width, cfg.height
+    dtype = proj.means2d.dtype
+    oy, ox = torch.meshgrid(torch.arange(ts), torch.arange(ts), indexing="ij")
+    oy, ox = oy.reshape(-1), ox.reshape(-1)
+    renders, alphas = [], []
+    for cam in range(n_cams):
+        img = torch.zeros(H * W, ch, dtype=dtype)
+        T_img = torch.ones(H * W, dtype=dtype)
+        tiles, gauss = _tile_lists(proj, cam, cfg)
+        if tiles.numel():
+            uniq, counts = torch.unique_consecutive(tiles, return_counts=True)
+            starts = torch.cumsum(counts, 0) - counts
+            by_len = torch.argsort(counts, descending=True)
+            pos = 0
+            while pos < by_len.numel():
+                lmax = int(counts[by_len[pos]])
+                nt = max(1, min(by_len.numel() - pos, max_elems // (ts * ts * lmax)))
+                sel = by_len[pos:pos + nt]
+                pos += nt
+                j = torch.arange(lmax)
+                slot = starts[sel, None] + j[None, :]
+                pad = j[None, :] < counts[sel, None]
+                g = gauss[torch.where(pad, slot, starts[sel, None])]
+                tid = uniq[sel]
+                px = (tid % cfg.tiles_x)[:, None] * ts + ox[None, :]
+                py = (tid // cfg.tiles_x)[:, None] * ts + oy[None, :]
+                args = (proj.means2d[cam][g], proj.conics[cam][g], opacities[g],
+                        proj.feats[cam][g], px.to(dtype) + 0.5, py.to(dtype) + 0.5, pad)
+                if torch.is_grad_enabled() and any(a.requires_grad for a in args[:4]):
+                    out, t_final = torch.utils.checkpoint.checkpoint(
+                        _composite_tiles, *args, use_reentrant=False)
+                else:
+                    out, t_final = _composite_tiles(*args)
+                inside = (px < W) & (py < H)
+                pix = (py * W + px)[inside]
+                img = img.index_put((pix,), out[inside])
+                T_img = T_img.index_put((pix,), t_final[inside])
+        img = img.reshape(H, W, ch)
+        T_img = T_img.reshape(H, W)
+        if bg is not None:
+            img = img + T_img[..., None] * bg[cam]
+        renders.append(img)
+        alphas.append(1 - T_img)
+    return torch.stack(renders), torch.stack(alphas)[..., None]
+
+
+def _reference_pipeline(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                        covars, sh_degree, backgrounds, render_mode, near_plane, far_plane,
+                        eps2d, tile_size, dense: bool):
+    _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, covars,
+                  sh_degree, backgrounds, render_mode, near_plane, far_plane, eps2d, tile_size)
+    cfg = RasterConfig(int(width), int(height), float(near_plane), float(far_plane),
+                       float(eps2d), int(tile_size), render_mode, sh_degree)
+    proj = project_reference(means, quats, scales, None if covars is None else _covars6(covars),
+                             opacities, colors, viewmats, Ks, cfg)
+    bg = _full_backgrounds(backgrounds, cfg, viewmats.shape[0], proj.feats.shape[-1], means.dtype)
+    if dense:
+        render, alphas = composite_dense_reference(proj, opacities, bg, cfg)
+    else:
+        render, alphas = composite_tiled_torch(proj, opacities, bg, cfg)
+    meta = dict(means2d=proj.means2d, depths=proj.depths, conics=proj.conics, valid=proj.valid,
+                tile_size=cfg.tile_size, tile_width=cfg.tiles_x, tile_height=cfg.tiles_y,
+                width=cfg.width, height=cfg.height, n_cameras=int(viewmats.shape[0]),
+                backend="torch")
+    return _finish(render, alphas, cfg), alphas, meta
+
+
+def rasterization_reference(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                            *, covars=None, sh_degree=None, backgrounds=None, render_mode="RGB",
+                            near_plane=0.01, far_plane=1e10, eps2d=0.3, tile_size=16):
+    """Readable oracle: torch projection + dense per-Gaussian compositing (small scenes)."""
+    return _reference_pipeline(means, quats, scales, opacities, colors, viewmats, Ks, width,
+                               height, covars, sh_degree, backgrounds, render_mode, near_plane,
+                               far_plane, eps2d, tile_size, dense=True)
+
+
+def rasterization_torch(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                        *, covars=None, sh_degree=None, backgrounds=None, render_mode="RGB",
+                        near_plane=0.01, far_plane=1e10, eps2d=0.3, tile_size=16):
+    """Vectorised torch version of the same function (CPU fallback, benchmark baseline)."""
+    return _reference_pipeline(means, quats, scales, opacities, colors, viewmats, Ks, width,
+                               height, covars, sh_degree, backgrounds, render_mode, near_plane,
+                               far_plane, eps2d, tile_size, dense=False)
+
+
+# --------------------------------------------------------------------------------------------
+# OpenCL
+
+
+def _launch_shape(rt, cfg: RasterConfig, channels: int, dtype) -> Tuple[int, int]:
+    """(work-items per tile group, Gaussians staged per round).
+
+    CPU drivers run a work-group on one thread: one work-item walks the whole tile (and only
+    each Gaussian's box inside it). GPUs get up to one work-item per pixel, as many as the
+    device, the local memory and the tile's pixel count (a power of two dividing it) allow.
+    """
+    pixels = cfg.tile_size ** 2
+    if rt.limits.is_cpu:
+        return 1, 64
+    elt = 8 if dtype == torch.float64 else 4
+    local = 1
+    while (pixels % (local * 2) == 0 and local * 2 <= min(256, rt.limits.max_work_group_size)):
+        local *= 2
+    while local > 1:
+        batch = local
+        need = batch * (8 + channels) * elt + local * ((6 + channels) * elt + 4) + 256
+        if need <= rt.limits.local_mem_size:
+            break
+        local //= 2
+    return local, max(local, 1) if local > 1 else 64
+
+
+def _defines(rt, cfg: RasterConfig, channels: int, dtype, local: int, batch: int):
+    return dict(rt.real_defines(dtype), CHANNELS=channels, DEPTH_CHANNEL=int(cfg.with_depth),
+                TILE=cfg.tile_size, LOCAL=local, BATCH=batch)
+
+
+class _Forward:
+    """Device buffers of one forward call, kept for the backward."""
+
+
+def _forward_opencl(means, quats, scales, covars6, opacities, colors, viewmats, Ks, bg,
+                    cfg: RasterConfig, color_dim: int):
+    rt = get_runtime()
+    dtype = means.dtype
+    real = np.float64 if dtype == torch.float64 else np.float32
+    u, i32 = np.uint32, np.int32
+    n, n_cams = means.shape[0], viewmats.shape[0]
+    channels = (color_dim if cfg.with_color else 0) + int(cfg.with_depth)
+    local, batch = _launch_shape(rt, cfg, channels, dtype)
+    defines = _defines(rt, cfg, channels, dtype, local, batch)
+    kern = lambda name: rt.kernel(_PROGRAM, name, defines)  # noqa: E731
+    if local > 1:  # the kernel may allow fewer work-items than the device
+        allowed = rt.work_group_size(kern("rasterize_backward"), local)
+        allowed = min(allowed, rt.work_group_size(kern("rasterize_forward"), local))
+        if allowed < local:
+            local = allowed
+            batch = max(local, 1) if local > 1 else 64
+            defines = _defines(rt, cfg, channels, dtype, local, batch)
+    total = n * n_cams
+    if total >= 2 ** 32 or n_cams * cfg.tiles_x * cfg.tiles_y >= 2 ** 31:
+        raise ValueError(f"{n_cams} cameras x {n} Gaussians (or their tiles) exceed 2^32")
+
+    f = _Forward()
+    f.rt, f.cfg, f.defines, f.local, f.channels, f.n, f.n_cams = rt, cfg, defines, local, channels, n, n_cams
+    f.color_dim = color_dim
+    f.use_covars = covars6 is not None
+    f.sh_degree = -1 if cfg.sh_degree is None else cfg.sh_degree
+    f.sh_k = colors.shape[1] if cfg.sh_degree is not None else 0
+    # inputs (a None input gets any valid buffer; the kernels do not read it)
+    f.means = rt.upload(means)
+    f.quats = rt.upload(quats) if quats is not None else f.means
+    f.scales = rt.upload(scales) if scales is not None else f.means
+    f.covars6 = rt.upload(covars6) if covars6 is not None else f.means
+    f.opac = rt.upload(opacities)
+    f.colors = rt.upload(colors)
+    f.viewmats = rt.upload(viewmats)
+    f.Ks = rt.upload(Ks)
+    f.bg = rt.upload(bg) if bg is not None else f.means
+    f.has_bg = i32(bg is not None)
+
+    f.means2d = rt.empty((n_cams, n, 2), dtype)
+    f.conics = rt.empty((n_cams, n, 3), dtype)
+    f.depths = rt.empty((n_cams, n), dtype)
+    f.feats = rt.empty((n_cams, n, max(channels, 1)), dtype)
+    f.extents = rt.empty((n_cams, n, 2), dtype)
+    f.rect = rt.scratch((total, 4), torch.int32)
+    f.counts = rt.empty((total,), torch.int32)
+    bbox_counts = rt.empty((total,), torch.int32)
+    f.status = rt.empty((n_cams, n), torch.uint8)
+    common = (i32(cfg.width), i32(cfg.height), real(cfg.near_plane), real(cfg.far_plane),
+              real(cfg.eps2d))
+    rt.launch(kern("project_forward"), (total,), None,
+              f.means.buf, f.quats.buf, f.scales.buf, f.covars6.buf, i32(f.use_covars),
+              f.opac.buf, f.colors.buf, i32(f.sh_degree), i32(f.sh_k), f.viewmats.buf, f.Ks.buf,
+              u(n), u(n_cams), *common, i32(cfg.tiles_x), i32(cfg.tiles_y),
+              i32(cfg.ellipse_test), f.means2d.buf, f.conics.buf, f.depths.buf, f.feats.buf,
+              f.extents.buf, f.rect.buf, f.counts.buf, bbox_counts.buf, f.status.buf)
+    f.offsets = rt.scratch((max(total, 1),), torch.int32)
+    n_pairs = exclusive_scan(rt, f.counts, total, out=f.offsets) if total else 0
+    f.n_pairs = n_pairs
+    n_tiles = n_cams * cfg.tiles_x * cfg.tiles_y
+    f.tile_start = rt.zeros((n_tiles,), torch.int32)
+    f.tile_end = rt.zeros((n_tiles,), torch.int32)
+    if n_pairs:
+        keys = rt.scratch((n_pairs,), torch.int64)
+        pair_gid = rt.scratch((n_pairs,), torch.int32)
+        rt.launch(kern("emit_pairs"), (total,), None, f.means2d.buf, f.conics.buf, f.depths.buf,
+                  f.opac.buf, f.rect.buf, f.offsets.buf, f.counts.buf, u(n), u(n_cams),
+                  i32(cfg.width), i32(cfg.height), i32(cfg.tiles_x), i32(cfg.tiles_y),
+                  i32(cfg.ellipse_test), keys.buf, pair_gid.buf)
+        sorted_keys, f.order = radix_sort_pairs(rt, keys, n_pairs, 32 + bits_needed(n_tiles - 1))
+        f.sorted_gid = rt.scratch((n_pairs,), torch.int32)
+        rt.launch(kern("pairs_finalize"), (n_pairs,), None, sorted_keys.buf, f.order.buf,
+                  pair_gid.buf, u(n_pairs), f.sorted_gid.buf, f.tile_start.buf, f.tile_end.buf)
+    else:
+        f.order = f.sorted_gid = rt.scratch((1,), torch.int32)
+
+    H, W = cfg.height, cfg.width
+    out = rt.empty((n_cams, H, W, max(channels, 1)), dtype)
+    f.out_T = rt.empty((n_cams, H, W), dtype)
+    f.last = rt.empty((n_cams, H, W), torch.int32)
+    evals = rt.empty((n_cams, H, W), torch.int32)
+    stopped = rt.empty((n_cams, H, W), torch.uint8)
+    grid = (cfg.tiles_x * local, cfg.tiles_y, n_cams)
+    rt.launch(kern("rasterize_forward"), grid, (local, 1, 1), f.tile_start.buf, f.tile_end.buf,
+              f.sorted_gid.buf, f.means2d.buf, f.conics.buf, f.opac.buf, f.feats.buf,
+              f.extents.buf, f.bg.buf, f.has_bg, u(n), i32(W), i32(H), i32(cfg.tiles_x),
+              i32(cfg.tiles_y), out.buf, f.out_T.buf, f.last.buf, evals.buf, stopped.buf)
+
+    render = out.torch()[..., :channels]
+    T_final = f.out_T.torch()
+    status = f.status.torch()
+    stats = dict(
+        culled={name: int((status == k).sum()) for k, name in enumerate(STATUS_NAMES) if k},
+        n_pairs=int(n_pairs),
+        n_pairs_bbox=int(bbox_counts.torch().to(torch.int64).sum()),
+        pixels_stopped_early=int(stopped.torch().to(torch.int64).sum()),
+        gaussian_pixel_evals=int(evals.torch().to(torch.int64).sum()),
+        empty_tiles=int(((f.tile_end.torch() - f.tile_start.torch()) == 0).sum()),
+    )
+    stats["n_culled"] = sum(stats["culled"].values())
+    ext = f.extents.torch()
+    radii = torch.ceil(ext).to(torch.int32)
+    visible = status == 0
+    proj_meta = dict(means2d=f.means2d.torch().clone(), conics=f.conics.torch().clone(),
+                     depths=f.depths.torch().clone(), radii=radii * visible[..., None],
+                     valid=visible, status=status.clone())
+    f.render = render.clone()
+    f.alphas = (1 - T_final)[..., None]
+    return f, stats, proj_meta
+
+
+def _backward_opencl(f: _Forward, grad_render: torch.Tensor, grad_alpha: torch.Tensor):
+    rt, cfg = f.rt, f.cfg
+    dtype = grad_render.dtype
+    real = np.float64 if dtype == torch.float64 else np.float32
+    u, i32 = np.uint32, np.int32
+    kern = lambda name: rt.kernel(_PROGRAM, name, f.defines)  # noqa: E731
+    n, n_cams, ch = f.n, f.n_cams, f.channels
+    stride = 6 + ch
+    total = n * n_cams
+    g_render = torch.zeros(n_cams, cfg.height, cfg.width, max(ch, 1), dtype=dtype)
+    g_render[..., :ch] = grad_render
+    g_render_d = rt.upload(g_render)
+    g_alpha_d = rt.upload(grad_alpha.contiguous())
+    pair_grads = rt.zeros((max(f.n_pairs, 1), stride), dtype)
+    if f.n_pairs:
+        grid = (cfg.tiles_x * f.local, cfg.tiles_y, n_cams)
+        rt.launch(kern("rasterize_backward"), grid, (f.local, 1, 1), f.tile_start.buf,
+                  f.tile_end.buf, f.sorted_gid.buf, f.order.buf, f.means2d.buf, f.conics.buf,
+                  f.opac.buf, f.feats.buf, f.extents.buf, f.bg.buf, f.has_bg, u(n),
+                  i32(cfg.width), i32(cfg.height), i32(cfg.tiles_x), i32(cfg.tiles_y),
+                  f.out_T.buf, f.last.buf, g_render_d.buf, g_alpha_d.buf, pair_grads.buf)
+    grads = rt.empty((max(total, 1), stride), dtype)
+    rt.launch(kern("reduce_pair_grads"), (total,), None, pair_grads.buf, f.offsets.buf,
+              f.counts.buf, u(total), grads.buf)
+    v_means = rt.empty((n, 3), dtype)
+    v_quats = rt.empty((n, 4), dtype) if not f.use_covars else None
+    v_scales = rt.empty((n, 3), dtype) if not f.use_covars else None
+    v_cov = rt.empty((n, 6), dtype) if f.use_covars else None
+    v_opac = rt.empty((n,), dtype)
+    v_colors = rt.empty(tuple(f.colors.shape), dtype)
+    rt.launch(kern("project_backward"), (n,), None, f.means.buf, f.quats.buf, f.scales.buf,
+              f.covars6.buf, i32(f.use_covars), f.colors.buf, i32(f.sh_degree), i32(f.sh_k),
+              f.viewmats.buf, f.Ks.buf, u(n), u(n_cams), i32(cfg.width), i32(cfg.height),
+              real(cfg.near_plane), real(cfg.far_plane), real(cfg.eps2d), f.status.buf,
+              grads.buf, v_means.buf, (v_quats or v_means).buf, (v_scales or v_means).buf,
+              (v_cov or v_means).buf, v_opac.buf, v_colors.buf)
+    out = dict(means=v_means.torch(), opacities=v_opac.torch(), colors=v_colors.torch(),
+               quats=v_quats.torch() if v_quats is not None else None,
+               scales=v_scales.torch() if v_scales is not None else None,
+               covars6=v_cov.torch() if v_cov is not None else None)
+    if f.has_bg:
+        T_final = f.out_T.torch()
+        out["backgrounds"] = (T_final[..., None] * grad_render[..., :f.color_dim]).sum((1, 2))
+    return out
+
+
+class _RasterizeOpenCL(torch.autograd.Function):
+    """Autograd node of a forward already run by :func:`_forward_opencl` (``f`` holds it)."""
+
+    @staticmethod
+    def forward(ctx, f, means, quats, scales, covars6, opacities, colors, backgrounds):
+        ctx.f = f
+        ctx.has = (quats is not None, scales is not None, covars6 is not None,
+                   backgrounds is not None)
+        return f.render, f.alphas
+
+    @staticmethod
+    def backward(ctx, grad_render, grad_alphas):
+        f = ctx.f
+        # alpha = 1 - T_final: the kernel takes d loss / d alpha per pixel
+        g = _backward_opencl(f, grad_render.contiguous(), grad_alphas[..., 0].contiguous())
+        has_q, has_s, has_c, has_bg = ctx.has
+        return (None, g["means"], g["quats"] if has_q else None, g["scales"] if has_s else None,
+                g["covars6"] if has_c else None, g["opacities"], g["colors"],
+                g.get("backgrounds") if has_bg else None)
+
+
+def rasterization(means, quats=None, scales=None, opacities=None, colors=None, viewmats=None,
+                  Ks=None, width=None, height=None, *, covars=None, sh_degree=None,
+                  backgrounds=None, render_mode="RGB", near_plane=0.01, far_plane=1e10,
+                  eps2d=0.3, tile_size=16, backend=None, ellipse_test=True):
+    """Render N Gaussians into C cameras (gsplat 1.5 ``rasterization`` semantics).
+
+    means [N,3]; quats [N,4] (w, x, y, z, normalised here) and scales [N,3], or covars [N,3,3]
+    (upper triangle read) / [N,6] (xx, xy, xz, yy, yz, zz); opacities [N]; colors [N,D]
+    post-activation, or SH coefficients [N,K,3] with ``sh_degree`` (colour = SH + 0.5 clamped at
+    0); viewmats [C,4,4] world-to-camera (OpenCV axes); Ks [C,3,3]; backgrounds [C,D].
+    render_mode "RGB" | "D" (accumulated depth) | "ED" (expected depth) | "RGB+D" | "RGB+ED".
+
+    Returns (render [C,H,W,ch], alphas [C,H,W,1], meta). Gradients reach means, quats/scales or
+    covars, opacities, colors/SH and backgrounds (viewmats and Ks are constants). ``meta`` holds
+    the projection (means2d, depths, conics, radii) and what the culls skipped: ``culled`` per
+    reason and ``n_culled``, ``n_pairs`` (tile-Gaussian pairs) vs ``n_pairs_bbox`` (without the
+    ellipse-vs-tile test), ``empty_tiles``, ``pixels_stopped_early`` and
+    ``gaussian_pixel_evals`` (alpha evaluations done). ``ellipse_test=False`` keeps the
+    bounding-box pairs (same image; for measuring what the test saves).
+    """
+    tensors = [t for t in (means, quats, scales, opacities, colors, viewmats, Ks, covars,
+                           backgrounds) if isinstance(t, torch.Tensor)]
+    dtype = means.dtype if isinstance(means, torch.Tensor) else None
+    which = resolve_backend(backend, dtype=dtype, tensors=tensors)
+    if which == "torch":
+        return rasterization_torch(means, quats, scales, opacities, colors, viewmats, Ks, width,
+                                   height, covars=covars, sh_degree=sh_degree,
+                                   backgrounds=backgrounds, render_mode=render_mode,
+                                   near_plane=near_plane, far_plane=far_plane, eps2d=eps2d,
+                                   tile_size=tile_size)
+    color_dim, _, _ = _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width,
+                                    height, covars, sh_degree, backgrounds, render_mode,
+                                    near_plane, far_plane, eps2d, tile_size)
+    cfg = RasterConfig(int(width), int(height), float(near_plane), float(far_plane),
+                       float(eps2d), int(tile_size), render_mode, sh_degree, bool(ellipse_test))
+    covars6 = None if covars is None else _covars6(covars)
+    detach = lambda t: None if t is None else t.detach().contiguous()  # noqa: E731
+    bg = None
+    if backgrounds is not None:
+        bg = _full_backgrounds(backgrounds.detach(), cfg, viewmats.shape[0], 0, means.dtype)
+    f, stats, proj_meta = _forward_opencl(
+        detach(means), detach(quats), detach(scales), detach(covars6), detach(opacities),
+        detach(colors), detach(viewmats), detach(Ks), detach(bg), cfg, color_dim)
+    render, alphas = _RasterizeOpenCL.apply(f, means, quats, scales, covars6, opacities, colors,
+                                            backgrounds)
+    meta = dict(proj_meta, **stats, tile_size=cfg.tile_size, tile_width=cfg.tiles_x,
+                tile_height=cfg.tiles_y, width=cfg.width, height=cfg.height,
+                n_cameras=int(viewmats.shape[0]), backend="opencl")
+    return _finish(render, alphas, cfg), alphas, meta
