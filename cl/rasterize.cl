@@ -25,6 +25,10 @@
  */
 #include "common.h"
 
+/* No fused multiply-add contraction: the kernels round like the torch reference, and forward
+ * and backward take identical alpha decisions. */
+#pragma OPENCL FP_CONTRACT OFF
+
 #ifndef CHANNELS
 #define CHANNELS 3
 #endif
@@ -485,6 +489,22 @@ inline void stage_batch(const uint first, const int count, const int lid,
     }
 }
 
+/* e^(-x) for the compositing loops. fp32: 2^n * 2^f with n = round(-x log2 e), |f| <= 1/2 and
+ * a degree-7 Taylor polynomial (truncation 5e-9, below the float ulp); written inline so that
+ * the pixel loops vectorise (the library exp is an opaque call there). fp64: the library exp. */
+inline real_t exp_neg(const real_t x) {
+#ifdef REAL_IS_DOUBLE
+    return exp(-x);
+#else
+    const float t = fmax(-x * 1.4426950408889634f, -126.0f);
+    const float n = -(float)(int)(0.5f - t); /* round(t) for t <= 0.5 */
+    const float f = (t - n) * 0.6931471805599453f;
+    const float p = 1.0f + f * (1.0f + f * (0.5f + f * (1.6666667e-1f + f * (4.1666668e-2f
+                    + f * (8.3333338e-3f + f * (1.3888889e-3f + f * 1.9841270e-4f))))));
+    return p * as_float(((int)n + 127) << 23);
+#endif
+}
+
 /* Column / row span [lo, hi] of the tile reached by the Gaussian's box (tile-local indices). */
 inline void box_span(const real_t m, const real_t e, const int origin, const int size, int *lo,
                      int *hi) {
@@ -578,7 +598,7 @@ __kernel void rasterize_forward(
                                                         (real_t)(tile.y0 + r) + REAL_C(0.5), &dx, &dy);
                     evals[q] += 1;
                     if (sigma < 0) continue;
-                    const real_t alpha = fmin(ALPHA_MAX, op * exp(-sigma));
+                    const real_t alpha = fmin(ALPHA_MAX, op * exp_neg(sigma));
                     if (alpha < ALPHA_MIN) continue;
                     const real_t next_T = T[q] * (1 - alpha);
                     if (next_T <= T_MIN) { /* this Gaussian is not composited */
@@ -712,7 +732,7 @@ __kernel void rasterize_backward(
                     const real_t sigma = gaussian_sigma(gm, (real_t)(tile.x0 + col) + REAL_C(0.5),
                                                         (real_t)(tile.y0 + r) + REAL_C(0.5), &dx, &dy);
                     if (sigma < 0) continue;
-                    const real_t vis = exp(-sigma);
+                    const real_t vis = exp_neg(sigma);
                     const real_t alpha = fmin(ALPHA_MAX, op * vis);
                     if (alpha < ALPHA_MIN) continue;
                     const real_t ra = 1 / (1 - alpha);

@@ -68,6 +68,7 @@ class RasterConfig:
     render_mode: str = "RGB"
     sh_degree: Optional[int] = None
     ellipse_test: bool = True  # exact ellipse-vs-tile test (False: the ellipse's bounding box)
+    work_items: Optional[int] = None  # per tile work-group; None: chosen from the device
 
     @property
     def tiles_x(self) -> int:
@@ -460,6 +461,11 @@ def _launch_shape(rt, cfg: RasterConfig, channels: int, dtype) -> Tuple[int, int
     device, the local memory and the tile's pixel count (a power of two dividing it) allow.
     """
     pixels = cfg.tile_size ** 2
+    if cfg.work_items is not None:
+        if pixels % cfg.work_items or cfg.work_items & (cfg.work_items - 1):
+            raise ValueError(f"work_items must be a power of two dividing tile_size^2={pixels}, "
+                             f"got {cfg.work_items}")
+        return cfg.work_items, (cfg.work_items if cfg.work_items > 1 else 64)
     if rt.limits.is_cpu:
         return 1, 64
     elt = 8 if dtype == torch.float64 else 4
@@ -666,7 +672,7 @@ class _RasterizeOpenCL(torch.autograd.Function):
 def rasterization(means, quats=None, scales=None, opacities=None, colors=None, viewmats=None,
                   Ks=None, width=None, height=None, *, covars=None, sh_degree=None,
                   backgrounds=None, render_mode="RGB", near_plane=0.01, far_plane=1e10,
-                  eps2d=0.3, tile_size=16, backend=None, ellipse_test=True):
+                  eps2d=0.3, tile_size=16, backend=None, ellipse_test=True, work_items=None):
     """Render N Gaussians into C cameras (gsplat 1.5 ``rasterization`` semantics).
 
     means [N,3]; quats [N,4] (w, x, y, z, normalised here) and scales [N,3], or covars [N,3,3]
@@ -681,7 +687,9 @@ def rasterization(means, quats=None, scales=None, opacities=None, colors=None, v
     reason and ``n_culled``, ``n_pairs`` (tile-Gaussian pairs) vs ``n_pairs_bbox`` (without the
     ellipse-vs-tile test), ``empty_tiles``, ``pixels_stopped_early`` and
     ``gaussian_pixel_evals`` (alpha evaluations done). ``ellipse_test=False`` keeps the
-    bounding-box pairs (same image; for measuring what the test saves).
+    bounding-box pairs (same image; for measuring what the test saves). ``work_items`` forces
+    the work-items per tile group (a power of two dividing tile_size^2; default from the
+    device), e.g. to run the GPU-shaped kernels on a CPU driver.
     """
     tensors = [t for t in (means, quats, scales, opacities, colors, viewmats, Ks, covars,
                            backgrounds) if isinstance(t, torch.Tensor)]
@@ -697,7 +705,8 @@ def rasterization(means, quats=None, scales=None, opacities=None, colors=None, v
                                     height, covars, sh_degree, backgrounds, render_mode,
                                     near_plane, far_plane, eps2d, tile_size)
     cfg = RasterConfig(int(width), int(height), float(near_plane), float(far_plane),
-                       float(eps2d), int(tile_size), render_mode, sh_degree, bool(ellipse_test))
+                       float(eps2d), int(tile_size), render_mode, sh_degree, bool(ellipse_test),
+                       work_items)
     covars6 = None if covars is None else _covars6(covars)
     detach = lambda t: None if t is None else t.detach().contiguous()  # noqa: E731
     bg = None
