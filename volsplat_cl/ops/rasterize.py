@@ -91,40 +91,49 @@ class RasterConfig:
 # input checks
 
 
+def _check_finite(name: str, t: torch.Tensor) -> None:
+    """ValueError if ``t`` holds NaN/inf; one sum decides in the common case (a finite sum means
+    finite entries; only an inf/NaN sum, which may be an overflow, scans every entry)."""
+    if t.numel() and not bool(torch.isfinite(t.detach().sum())):
+        bad = int((~torch.isfinite(t)).sum())
+        if bad:
+            raise ValueError(f"{name} must be finite, got {bad} NaN/inf value(s)")
+
+
 def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, covars,
                   sh_degree, backgrounds, render_mode, near_plane, far_plane, eps2d, tile_size):
     sizes: Dict[str, int] = {}
-    check_tensor("means", means, ("N", 3), FLOAT_DTYPES, sizes, finite=True)
+    check_tensor("means", means, ("N", 3), FLOAT_DTYPES, sizes)
     dtype = means.dtype
     if covars is None:
         if quats is None or scales is None:
             raise ValueError("pass either covars or both quats and scales, got "
                              f"quats={'None' if quats is None else 'tensor'}, "
                              f"scales={'None' if scales is None else 'tensor'}, covars=None")
-        check_tensor("quats", quats, ("N", 4), (dtype,), sizes, finite=True)
-        check_tensor("scales", scales, ("N", 3), (dtype,), sizes, finite=True)
+        check_tensor("quats", quats, ("N", 4), (dtype,), sizes)
+        check_tensor("scales", scales, ("N", 3), (dtype,), sizes)
     else:
         if quats is not None or scales is not None:
             raise ValueError("pass either covars or quats+scales, not both")
         if covars.dim() == 3:
-            check_tensor("covars", covars, ("N", 3, 3), (dtype,), sizes, finite=True)
+            check_tensor("covars", covars, ("N", 3, 3), (dtype,), sizes)
         else:
-            check_tensor("covars", covars, ("N", 6), (dtype,), sizes, finite=True)
-    check_tensor("opacities", opacities, ("N",), (dtype,), sizes, finite=True)
+            check_tensor("covars", covars, ("N", 6), (dtype,), sizes)
+    check_tensor("opacities", opacities, ("N",), (dtype,), sizes)
     if sh_degree is None:
-        check_tensor("colors", colors, ("N", None), (dtype,), sizes, finite=True)
+        check_tensor("colors", colors, ("N", None), (dtype,), sizes)
         color_dim = colors.shape[1]
     else:
         if not isinstance(sh_degree, int) or not 0 <= sh_degree <= 3:
             raise ValueError(f"sh_degree must be an int in [0, 3] or None, got {sh_degree!r}")
-        check_tensor("colors", colors, ("N", None, 3), (dtype,), sizes, finite=True)
+        check_tensor("colors", colors, ("N", None, 3), (dtype,), sizes)
         need = (sh_degree + 1) ** 2
         if colors.shape[1] < need:
             raise ValueError(f"colors (SH coefficients) must have shape [N, K>={need}, 3] for "
                              f"sh_degree={sh_degree}, got {list(colors.shape)}")
         color_dim = 3
-    check_tensor("viewmats", viewmats, ("C", 4, 4), (dtype,), sizes, finite=True)
-    check_tensor("Ks", Ks, ("C", 3, 3), (dtype,), sizes, finite=True)
+    check_tensor("viewmats", viewmats, ("C", 4, 4), (dtype,), sizes)
+    check_tensor("Ks", Ks, ("C", 3, 3), (dtype,), sizes)
     for name, v in (("width", width), ("height", height)):
         if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v <= 0:
             raise ValueError(f"{name} must be a positive int, got {v!r}")
@@ -141,7 +150,12 @@ def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, 
         raise ValueError(f"tile_size must be an int in [1, {MAX_TILE_SIZE}], got {tile_size!r}")
     if backgrounds is not None:
         dim = color_dim if render_mode in ("RGB", "RGB+D", "RGB+ED") else None
-        check_tensor("backgrounds", backgrounds, ("C", dim), (dtype,), sizes, finite=True)
+        check_tensor("backgrounds", backgrounds, ("C", dim), (dtype,), sizes)
+    for name, t in (("means", means), ("quats", quats), ("scales", scales), ("covars", covars),
+                    ("opacities", opacities), ("colors", colors), ("viewmats", viewmats),
+                    ("Ks", Ks), ("backgrounds", backgrounds)):
+        if t is not None:
+            _check_finite(name, t)
     fx, fy = Ks[:, 0, 0], Ks[:, 1, 1]
     if Ks.numel() and not bool(((fx > 0) & (fy > 0)).all()):
         raise ValueError("Ks must have positive focal lengths fx = K[0,0] and fy = K[1,1]")
@@ -638,7 +652,9 @@ def _backward_opencl(f: _Forward, grad_render: torch.Tensor, grad_alpha: torch.T
               real(cfg.near_plane), real(cfg.far_plane), real(cfg.eps2d), f.status.buf,
               grads.buf, v_means.buf, (v_quats or v_means).buf, (v_scales or v_means).buf,
               (v_cov or v_means).buf, v_opac.buf, v_colors.buf)
-    out = dict(means=v_means.torch(), opacities=v_opac.torch(), colors=v_colors.torch(),
+    # colours do not reach a depth-only render: no gradient (as the torch reference)
+    out = dict(means=v_means.torch(), opacities=v_opac.torch(),
+               colors=v_colors.torch() if cfg.with_color else None,
                quats=v_quats.torch() if v_quats is not None else None,
                scales=v_scales.torch() if v_scales is not None else None,
                covars6=v_cov.torch() if v_cov is not None else None)
