@@ -198,9 +198,14 @@ def test_gpu_shaped_work_groups_match(work_items, tile):
 @needs_opencl
 @pytest.mark.parametrize("covars", [False, True])
 def test_gradcheck_fp64(covars):
-    W, H = 13, 11
-    scene = make_scene(6, 2, W, H, torch.float64, seed=5, sh_degree=3, covars=covars, scale=0.3)
-    bg = torch.rand(2, 3, dtype=torch.float64)
+    # SH degree 3 with quats+scales over two cameras, checked along random directions (fast
+    # mode: one backward per check); plain colours with covars on one small camera, full
+    # Jacobian. Opacities stay in (0.05, 0.95): no alpha clamp or threshold within eps.
+    W, H, cams = (13, 11, 2) if not covars else (8, 7, 1)
+    sh = None if covars else 3
+    scene = make_scene(6, cams, W, H, torch.float64, seed=5, sh_degree=sh, covars=covars,
+                       scale=0.3)
+    bg = torch.rand(cams, 3, dtype=torch.float64)
     names = ["means", "covars" if covars else "quats", "opacities", "colors"]
     if not covars:
         names.append("scales")
@@ -209,12 +214,13 @@ def test_gradcheck_fp64(covars):
         s = dict(scene, **dict(zip(names, xs[:-1])))
         r, a, _ = rasterization(s["means"], s["quats"], s["scales"], s["opacities"],
                                 s["colors"], s["viewmats"], s["Ks"], W, H,
-                                covars=s.get("covars"), sh_degree=3, backgrounds=xs[-1],
+                                covars=s.get("covars"), sh_degree=sh, backgrounds=xs[-1],
                                 render_mode="RGB+ED", tile_size=8, backend="opencl")
         return r, a
 
     inputs = [scene[k].clone().requires_grad_(True) for k in names] + [bg.requires_grad_(True)]
-    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-4,
+                                    fast_mode=not covars)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -597,7 +597,8 @@ def _forward_opencl(means, quats, scales, covars6, opacities, colors, viewmats, 
     T_final = f.out_T.torch()
     status = f.status.torch()
     stats = dict(
-        culled={name: int((status == k).sum()) for k, name in enumerate(STATUS_NAMES) if k},
+        culled=dict(zip(STATUS_NAMES[1:], torch.bincount(
+            status.reshape(-1).to(torch.int64), minlength=len(STATUS_NAMES))[1:].tolist())),
         n_pairs=int(n_pairs),
         n_pairs_bbox=int(bbox_counts.torch().to(torch.int64).sum()),
         pixels_stopped_early=int(stopped.torch().to(torch.int64).sum()),
