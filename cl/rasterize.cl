@@ -46,9 +46,15 @@
 #endif
 
 #define COLOR_DIM (CHANNELS - DEPTH_CHANNEL)
+/* helpers of the per-pixel loops: some compilers (PoCL's) will not inline them on their own */
+#define HOT __attribute__((always_inline))
+#if defined(ROW_SPANS) && !defined(REAL_IS_DOUBLE)
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+#endif
 #define TILE_PIXELS (TILE * TILE)
 #define PIX_PER_ITEM (TILE_PIXELS / LOCAL)
-#define GRAD_STRIDE (6 + CHANNELS) /* per pair: mean2d x, y, conic a, b, c, opacity, channels */
+#define GRAD_STRIDE (6 + CHANNELS)
+#define GEOM 9 /* staged per Gaussian: mean x, y, conic a, b, c, opacity, box x, y, threshold */ /* per pair: mean2d x, y, conic a, b, c, opacity, channels */
 
 #define ALPHA_MIN (REAL_C(1.0) / REAL_C(255.0))
 #define ALPHA_MAX REAL_C(0.999)
@@ -306,7 +312,7 @@ inline int tile_touched(const int tx, const int ty, const real_t mx, const real_
 }
 
 /* Clamp a float coordinate into [lo, hi] before the integer conversion (no UB on huge values). */
-inline int clamp_to_int(const real_t v, const int lo, const int hi) {
+HOT inline int clamp_to_int(const real_t v, const int lo, const int hi) {
     if (!(v >= (real_t)lo)) return lo; /* also catches NaN */
     if (v >= (real_t)hi) return hi;
     return (int)v;
@@ -476,7 +482,7 @@ inline void stage_batch(const uint first, const int count, const int lid,
                         __local real_t *l_feat) {
     for (int j = lid; j < count; j += LOCAL) {
         const uint id = sorted_gid[first + j];
-        __local real_t *gm = l_geom + 8 * j;
+        __local real_t *gm = l_geom + GEOM * j;
         gm[0] = means2d[2 * id];
         gm[1] = means2d[2 * id + 1];
         gm[2] = conics[3 * id];
@@ -485,6 +491,7 @@ inline void stage_batch(const uint first, const int count, const int lid,
         gm[5] = opacities[id % n];
         gm[6] = extents[2 * id];
         gm[7] = extents[2 * id + 1];
+        gm[8] = quad_threshold(gm[5]);
         for (int k = 0; k < CHANNELS; ++k) l_feat[CHANNELS * j + k] = feats[(size_t)id * CHANNELS + k];
     }
 }
@@ -492,7 +499,7 @@ inline void stage_batch(const uint first, const int count, const int lid,
 /* e^(-x) for the compositing loops. fp32: 2^n * 2^f with n = round(-x log2 e), |f| <= 1/2 and
  * a degree-7 Taylor polynomial (truncation 5e-9, below the float ulp); written inline so that
  * the pixel loops vectorise (the library exp is an opaque call there). fp64: the library exp. */
-inline real_t exp_neg(const real_t x) {
+HOT inline real_t exp_neg(const real_t x) {
 #ifdef REAL_IS_DOUBLE
     return exp(-x);
 #else
@@ -505,8 +512,29 @@ inline real_t exp_neg(const real_t x) {
 #endif
 }
 
+/* Columns [*lo, *hi] (tile-local, within [c0, c1]) of row offset dy where d^T G d can stay
+ * <= thresh: the roots of a dx^2 + 2 b dy dx + (c dy^2 - thresh), solved in double so that
+ * even ill-conditioned conics get exact spans, widened by 1e-3 px. Returns 0 if the row is
+ * missed. */
+#ifdef ROW_SPANS
+HOT inline int row_span(const real_t mx, const real_t dy, __local const real_t *gm, const int x0,
+                    const int c0, const int c1, int *lo, int *hi) {
+    const double a = gm[2], b = (double)gm[3] * (double)dy;
+    const double cq = (double)gm[4] * (double)dy * (double)dy - (double)gm[8];
+    const double disc = b * b - a * cq;
+    if (disc < 0) return 0;
+    const double sq = sqrt(disc);
+    /* pixel centre px = mx - dx */
+    const double px_lo = (double)mx - (-b + sq) / a, px_hi = (double)mx - (-b - sq) / a;
+    const double col_lo = ceil(px_lo - 0.5 - x0 - 1e-3), col_hi = floor(px_hi - 0.5 - x0 + 1e-3);
+    *lo = col_lo > c0 ? (col_lo > c1 ? c1 + 1 : (int)col_lo) : c0;
+    *hi = col_hi < c1 ? (col_hi < c0 ? c0 - 1 : (int)col_hi) : c1;
+    return *lo <= *hi;
+}
+#endif
+
 /* Column / row span [lo, hi] of the tile reached by the Gaussian's box (tile-local indices). */
-inline void box_span(const real_t m, const real_t e, const int origin, const int size, int *lo,
+HOT inline void box_span(const real_t m, const real_t e, const int origin, const int size, int *lo,
                      int *hi) {
     *lo = clamp_to_int(ceil(m - e - REAL_C(0.5)) - origin, 0, size);
     *hi = clamp_to_int(floor(m + e - REAL_C(0.5)) - origin, -1, size - 1);
@@ -528,7 +556,7 @@ __kernel void rasterize_forward(
     const int height, const int tiles_x, const int tiles_y, __global real_t *out_feats,
     __global real_t *out_T, __global int *last_index, __global int *n_evals,
     __global uchar *stopped) {
-    __local real_t l_geom[8 * BATCH];
+    __local real_t l_geom[GEOM * BATCH];
     __local real_t l_feat[CHANNELS * BATCH];
     __local int l_active[LOCAL];
     const int lid = get_local_id(0);
@@ -574,7 +602,7 @@ __kernel void rasterize_forward(
         }
         if (l_active[0] == 0) break;
         for (int j = 0; j < count; ++j) {
-            __local const real_t *gm = l_geom + 8 * j;
+            __local const real_t *gm = l_geom + GEOM * j;
             __local const real_t *gf = l_feat + CHANNELS * j;
             const real_t op = gm[5];
             const int s = (int)(first + j);
@@ -584,7 +612,13 @@ __kernel void rasterize_forward(
             box_span(gm[0], gm[6], tile.x0, tile.w, &c0, &c1);
             box_span(gm[1], gm[7], tile.y0, tile.h, &r0, &r1);
             for (int r = r0; r <= r1; ++r) {
-                for (int col = c0; col <= c1; ++col) {
+                int cl = c0, ch = c1;
+#ifdef ROW_SPANS
+                if (!row_span(gm[0], gm[1] - ((real_t)(tile.y0 + r) + REAL_C(0.5)), gm, tile.x0,
+                              c0, c1, &cl, &ch))
+                    continue;
+#endif
+                for (int col = cl; col <= ch; ++col) {
                     const int q = r * TILE + col;
 #else
             for (int q = 0; q < PIX_PER_ITEM; ++q) {
@@ -646,7 +680,7 @@ __kernel void rasterize_backward(
     __global const real_t *out_T, __global const int *last_index,
     __global const real_t *grad_feats, __global const real_t *grad_alpha,
     __global real_t *pair_grads) {
-    __local real_t l_geom[8 * BATCH];
+    __local real_t l_geom[GEOM * BATCH];
     __local real_t l_feat[CHANNELS * BATCH];
 #if LOCAL > 1
     __local real_t l_red[LOCAL * GRAD_STRIDE];
@@ -708,7 +742,7 @@ __kernel void rasterize_backward(
                     l_geom, l_feat);
         barrier(CLK_LOCAL_MEM_FENCE);
         for (int j = count - 1; j >= 0; --j) {
-            __local const real_t *gm = l_geom + 8 * j;
+            __local const real_t *gm = l_geom + GEOM * j;
             __local const real_t *gf = l_feat + CHANNELS * j;
             const real_t op = gm[5];
             const int s = (int)(first + j);
@@ -719,7 +753,13 @@ __kernel void rasterize_backward(
             box_span(gm[0], gm[6], tile.x0, tile.w, &c0, &c1);
             box_span(gm[1], gm[7], tile.y0, tile.h, &r0, &r1);
             for (int r = r0; r <= r1; ++r) {
-                for (int col = c0; col <= c1; ++col) {
+                int cl = c0, ch = c1;
+#ifdef ROW_SPANS
+                if (!row_span(gm[0], gm[1] - ((real_t)(tile.y0 + r) + REAL_C(0.5)), gm, tile.x0,
+                              c0, c1, &cl, &ch))
+                    continue;
+#endif
+                for (int col = cl; col <= ch; ++col) {
                     const int q = r * TILE + col;
 #else
             for (int q = 0; q < PIX_PER_ITEM; ++q) {

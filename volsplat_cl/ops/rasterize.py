@@ -69,6 +69,7 @@ class RasterConfig:
     sh_degree: Optional[int] = None
     ellipse_test: bool = True  # exact ellipse-vs-tile test (False: the ellipse's bounding box)
     work_items: Optional[int] = None  # per tile work-group; None: chosen from the device
+    row_spans: bool = True  # one-work-item path: walk only each row's span of the ellipse
 
     @property
     def tiles_x(self) -> int:
@@ -496,8 +497,11 @@ def _launch_shape(rt, cfg: RasterConfig, channels: int, dtype) -> Tuple[int, int
 
 
 def _defines(rt, cfg: RasterConfig, channels: int, dtype, local: int, batch: int):
-    return dict(rt.real_defines(dtype), CHANNELS=channels, DEPTH_CHANNEL=int(cfg.with_depth),
-                TILE=cfg.tile_size, LOCAL=local, BATCH=batch)
+    d = dict(rt.real_defines(dtype), CHANNELS=channels, DEPTH_CHANNEL=int(cfg.with_depth),
+             TILE=cfg.tile_size, LOCAL=local, BATCH=batch)
+    if local == 1 and rt.limits.fp64 and cfg.row_spans:
+        d["ROW_SPANS"] = 1  # per-row ellipse spans, solved in double (see cl/rasterize.cl)
+    return d
 
 
 class _Forward:
