@@ -100,14 +100,22 @@ def bench_one(n: int, width: int, height: int, cams: int, reps: int, torch_reps:
         evals_full_tiles=meta["n_pairs_bbox"] * meta["tile_size"] ** 2,
         empty_tiles=meta["empty_tiles"])
     if with_torch:
-        ref_img, ref_grads, _ = _run(rasterization_torch, scene, width, height, True)
+        # the torch reference is slow: its timed forward+backward runs also give the errors
+        t_ref = []
+        for _ in range(torch_reps):
+            t0 = time.perf_counter()
+            ref_img, ref_grads, _ = _run(rasterization_torch, scene, width, height, True)
+            t_ref.append(time.perf_counter() - t0)
+        row["torch_fwdbwd_s"] = statistics.median(t_ref)
         row["torch_fwd_s"] = _median_time(
             lambda: _run(rasterization_torch, scene, width, height, False), torch_reps)
-        row["torch_fwdbwd_s"] = _median_time(
-            lambda: _run(rasterization_torch, scene, width, height, True), torch_reps)
         row["speedup_fwd"] = row["torch_fwd_s"] / t_fwd
         row["speedup_fwdbwd"] = row["torch_fwdbwd_s"] / t_fb
-        row["max_err_img"] = float((img - ref_img).abs().max())
+        err = (img - ref_img).abs()
+        row["max_err_img"] = float(err.max())
+        # alpha = 1/255 and T = 1e-4 are thresholds: a last-ulp difference in exp can flip one
+        # Gaussian at one pixel (a jump of ~1/255); count the pixels that differ by > 1e-4
+        row["pixels_err_gt_1e-4"] = int((err.amax(-1) > 1e-4).sum())
         row["max_rel_err_grad"] = max(
             float((g - r).abs().max() / r.abs().max().clamp_min(1e-30))
             for g, r in zip(grads, ref_grads))
@@ -140,7 +148,7 @@ def main() -> None:
     rows = run(quick=args.quick, with_torch=not args.no_torch, garden=not args.no_garden)
     timing = ["gaussians", "size", "cams", "ocl_fwd_s", "torch_fwd_s", "speedup_fwd",
               "ocl_fwdbwd_s", "torch_fwdbwd_s", "speedup_fwdbwd", "max_err_img",
-              "max_rel_err_grad", "evals_per_s"]
+              "pixels_err_gt_1e-4", "max_rel_err_grad", "evals_per_s"]
     skip = ["gaussians", "size", "cams", "culled", "pairs", "pairs_bbox", "pairs_gsplat_square",
             "empty_tiles", "stopped_early", "evals", "evals_full_tiles"]
     for cols in (timing, skip):

@@ -299,16 +299,17 @@ inline real_t rect_min_quadratic(const real_t a, const real_t b, const real_t c,
     return best;
 }
 
-/* Does the alpha >= 1/255 ellipse reach a pixel centre of tile (tx, ty)? */
+/* Does the alpha >= 1/255 ellipse reach a pixel centre of tile (tx, ty)? project_forward
+ * (counting) and emit_pairs (writing) both call this, so they agree on every pair. */
 inline int tile_touched(const int tx, const int ty, const real_t mx, const real_t my,
-                        __global const real_t *conic, const real_t thresh, const int width,
-                        const int height) {
+                        const real_t ca, const real_t cb, const real_t cc, const real_t thresh,
+                        const int width, const int height) {
     /* pixel centres of the tile, clipped to the image, as offsets from the mean */
     const real_t x0 = (real_t)(tx * TILE) + REAL_C(0.5) - mx - CULL_ABS_SLACK;
     const real_t x1 = (real_t)(min((tx + 1) * TILE, width) - 1) + REAL_C(0.5) - mx + CULL_ABS_SLACK;
     const real_t y0 = (real_t)(ty * TILE) + REAL_C(0.5) - my - CULL_ABS_SLACK;
     const real_t y1 = (real_t)(min((ty + 1) * TILE, height) - 1) + REAL_C(0.5) - my + CULL_ABS_SLACK;
-    return rect_min_quadratic(conic[0], conic[1], conic[2], x0, x1, y0, y1) <= thresh;
+    return rect_min_quadratic(ca, cb, cc, x0, x1, y0, y1) <= thresh;
 }
 
 /* Clamp a float coordinate into [lo, hi] before the integer conversion (no UB on huge values). */
@@ -361,13 +362,9 @@ __kernel void project_forward(
             bbox = (uint)(rect[2] - rect[0] + 1) * (uint)(rect[3] - rect[1] + 1);
             if (ellipse_test) {
                 for (int ty = rect[1]; ty <= rect[3]; ++ty)
-                    for (int tx = rect[0]; tx <= rect[2]; ++tx) {
-                        const real_t x0 = (real_t)(tx * TILE) + REAL_C(0.5) - p.mean2d[0] - CULL_ABS_SLACK;
-                        const real_t x1 = (real_t)(min((tx + 1) * TILE, width) - 1) + REAL_C(0.5) - p.mean2d[0] + CULL_ABS_SLACK;
-                        const real_t y0 = (real_t)(ty * TILE) + REAL_C(0.5) - p.mean2d[1] - CULL_ABS_SLACK;
-                        const real_t y1 = (real_t)(min((ty + 1) * TILE, height) - 1) + REAL_C(0.5) - p.mean2d[1] + CULL_ABS_SLACK;
-                        count += rect_min_quadratic(p.conic[0], p.conic[1], p.conic[2], x0, x1, y0, y1) <= thresh;
-                    }
+                    for (int tx = rect[0]; tx <= rect[2]; ++tx)
+                        count += tile_touched(tx, ty, p.mean2d[0], p.mean2d[1], p.conic[0],
+                                              p.conic[1], p.conic[2], thresh, width, height);
             } else {
                 count = bbox;
             }
@@ -437,12 +434,14 @@ __kernel void emit_pairs(__global const real_t *means2d, __global const real_t *
     const ulong cam_tiles = (ulong)cam * (ulong)(tiles_x * tiles_y);
     const real_t thresh = quad_threshold(opacities[g]);
     const real_t mx = means2d[2 * id], my = means2d[2 * id + 1];
-    __global const real_t *conic = conics + 3 * id;
+    const real_t ca = conics[3 * id], cb = conics[3 * id + 1], cc = conics[3 * id + 2];
     uint out = offsets[id];
+    const uint out_end = out + tile_counts[id]; /* never past this Gaussian's slots */
     for (int ty = tile_rect[4 * id + 1]; ty <= tile_rect[4 * id + 3]; ++ty)
         for (int tx = tile_rect[4 * id]; tx <= tile_rect[4 * id + 2]; ++tx) {
-            if (ellipse_test && !tile_touched(tx, ty, mx, my, conic, thresh, width, height))
+            if (ellipse_test && !tile_touched(tx, ty, mx, my, ca, cb, cc, thresh, width, height))
                 continue;
+            if (out >= out_end) return;
             keys[out] = ((cam_tiles + (ulong)(ty * tiles_x + tx)) << 32) | depth_bits;
             pair_gid[out] = id;
             ++out;

@@ -273,6 +273,24 @@ def test_deterministic():
     assert torch.equal(r1, r2) and all(torch.equal(g1[k], g2[k]) for k in g1)
 
 
+@needs_opencl
+@pytest.mark.parametrize("n", [0, 7])
+def test_nothing_visible(n):
+    """No Gaussians, or all behind the camera: background image, zero alpha, zero gradients."""
+    scene = make_scene(max(n, 1), 2, 19, 14, seed=1)
+    scene = {k: (v[:n] if k not in ("viewmats", "Ks") else v) for k, v in scene.items()}
+    scene["means"] = scene["means"].clone()
+    scene["means"][:, 2] = -10.0
+    bg = torch.rand(2, 3)
+    r, a, g, meta = render_and_grads(ocl(), scene, 19, 14, backgrounds=bg)
+    assert torch.equal(a, torch.zeros_like(a))
+    assert torch.allclose(r, bg[:, None, None, :].expand_as(r))
+    assert meta["n_pairs"] == 0 and meta["culled"]["depth"] == 2 * n
+    for k, v in g.items():
+        if k != "backgrounds" and v is not None:
+            assert torch.equal(v, torch.zeros_like(v)), k
+
+
 # ---------------------------------------------------------------------------------------------
 # numerical stress: everything finite
 

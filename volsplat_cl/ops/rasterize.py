@@ -489,7 +489,7 @@ def _launch_shape(rt, cfg: RasterConfig, channels: int, dtype) -> Tuple[int, int
         local *= 2
     while local > 1:
         batch = local
-        need = batch * (8 + channels) * elt + local * ((6 + channels) * elt + 4) + 256
+        need = batch * (9 + channels) * elt + local * ((6 + channels) * elt + 4) + 256
         if need <= rt.limits.local_mem_size:
             break
         local //= 2
@@ -565,6 +565,11 @@ def _forward_opencl(means, quats, scales, covars6, opacities, colors, viewmats, 
               u(n), u(n_cams), *common, i32(cfg.tiles_x), i32(cfg.tiles_y),
               i32(cfg.ellipse_test), f.means2d.buf, f.conics.buf, f.depths.buf, f.feats.buf,
               f.extents.buf, f.rect.buf, f.counts.buf, bbox_counts.buf, f.status.buf)
+    # the uint32 scan must not wrap: refuse scenes with 2^31 or more tile-Gaussian pairs
+    pair_total = int(f.counts.torch().to(torch.int64).sum()) if total else 0
+    if pair_total >= 2 ** 31:
+        raise ValueError(f"the Gaussians touch {pair_total} (tile, Gaussian) pairs, more than "
+                         "2^31 - 1; use fewer or smaller Gaussians, or a larger tile_size")
     f.offsets = rt.scratch((max(total, 1),), torch.int32)
     n_pairs = exclusive_scan(rt, f.counts, total, out=f.offsets) if total else 0
     f.n_pairs = n_pairs
