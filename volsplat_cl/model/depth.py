@@ -1,0 +1,143 @@
+"""Depth per view: plane-sweep cost volume against the nearest views (OpenCL op) -> 2D CNN ->
+softmax over inverse-depth candidates -> soft-argmax depth and confidence; an optional second
+scale with per-pixel candidates around the upsampled first estimate (DepthSplat); upsampled to
+full resolution with a learned residual."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Dict, Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..ops.cost_volume import (inverse_depth_candidates, plane_sweep_cost_volume,
+                               soft_argmax_depth)
+from .backbone import _norm
+from .geometry import nearest_views, relative_pose
+
+
+@dataclasses.dataclass
+class DepthConfig:
+    num_depths: int = 32
+    num_neighbours: int = 2          # source views of each cost volume
+    cnn_channels: int = 64
+    cnn_blocks: int = 2
+    second_scale: bool = False       # refine at stride 2 with per-pixel candidates
+    second_num_depths: int = 8
+    second_range: float = 2.0        # +- this many first-scale candidate steps (in inverse depth)
+    refine_channels: int = 32
+    norm_groups: int = 8
+    backend: Optional[str] = None    # cost-volume backend (None: the global default)
+
+
+class _ResBlock(nn.Module):
+    def __init__(self, c: int, groups: int):
+        super().__init__()
+        self.body = nn.Sequential(nn.Conv2d(c, c, 3, 1, 1), _norm(c, groups), nn.GELU(),
+                                  nn.Conv2d(c, c, 3, 1, 1), _norm(c, groups))
+
+    def forward(self, x):
+        return F.gelu(x + self.body(x))
+
+
+class CostRegressor(nn.Module):
+    """[cost volume, image features] -> per-candidate logits."""
+
+    def __init__(self, num_depths: int, feat_channels: int, cfg: DepthConfig):
+        super().__init__()
+        c = cfg.cnn_channels
+        self.inp = nn.Conv2d(num_depths + feat_channels, c, 3, 1, 1)
+        self.blocks = nn.Sequential(*[_ResBlock(c, cfg.norm_groups) for _ in range(cfg.cnn_blocks)])
+        self.out = nn.Conv2d(c, num_depths, 3, 1, 1)
+
+    def forward(self, cost, feats):
+        x = F.gelu(self.inp(torch.cat([cost, feats], 1)))
+        return cost + self.out(self.blocks(x))  # a residual on the matching cost itself
+
+
+class DepthPredictor(nn.Module):
+    def __init__(self, feat_channels: int, half_channels: int, cfg: DepthConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.regressor = CostRegressor(cfg.num_depths, feat_channels, cfg)
+        if cfg.second_scale:
+            self.half_proj = nn.Conv2d(half_channels + feat_channels, feat_channels, 1)
+            self.regressor2 = CostRegressor(cfg.second_num_depths, feat_channels, cfg)
+        r = cfg.refine_channels
+        self.refine = nn.Sequential(nn.Conv2d(3 + 2 + half_channels, r, 3, 1, 1), nn.GELU(),
+                                    nn.Conv2d(r, r, 3, 1, 1), nn.GELU(), nn.Conv2d(r, 1, 3, 1, 1))
+        nn.init.zeros_(self.refine[-1].weight)
+        nn.init.zeros_(self.refine[-1].bias)
+
+    def _cost(self, feats, Ks, viewmats, depths, neighbours):
+        """feats [B,V,C,h,w]; Ks at this resolution; depths [B*V,D] or [B*V,D,h,w]."""
+        b, v, c, h, w = feats.shape
+        s = neighbours.shape[-1]
+        idx = neighbours.reshape(b, v * s, 1, 1, 1).expand(b, v * s, c, h, w)
+        src = torch.gather(feats, 1, idx).view(b * v, s, c, h, w)
+        k_src = torch.gather(Ks, 1, neighbours.reshape(b, v * s, 1, 1).expand(b, v * s, 3, 3))
+        ref_to_src = relative_pose(viewmats, neighbours).reshape(b * v, s, 4, 4)
+        return plane_sweep_cost_volume(feats.reshape(b * v, c, h, w), src,
+                                       Ks.reshape(b * v, 3, 3), k_src.view(b * v, s, 3, 3),
+                                       ref_to_src, depths, backend=self.cfg.backend)
+
+    def forward(self, images, half, mono, fused, Ks, viewmats, near, far) -> Dict[str, torch.Tensor]:
+        """images [B,V,3,H,W]; half [B,V,C2,H/2,W/2]; mono/fused [B,V,C,h,w]; Ks full-res pixels.
+
+        Returns depth [B,V,H,W], confidence [B,V,H,W] (max candidate probability) and the
+        coarse depth [B,V,h,w]."""
+        cfg = self.cfg
+        b, v, _, H, W = images.shape
+        h, w = fused.shape[-2:]
+        k = min(cfg.num_neighbours, v - 1)
+        neighbours = nearest_views(viewmats, k)
+        Ks_low = Ks.clone()
+        Ks_low[..., 0, :] *= w / W
+        Ks_low[..., 1, :] *= h / H
+        depths = inverse_depth_candidates(near, far, cfg.num_depths).to(fused.dtype)
+        depths = depths.repeat_interleave(v, 0)  # [B*V, D]
+        cost = self._cost(fused, Ks_low, viewmats, depths, neighbours)
+        logits = self.regressor(cost, fused.flatten(0, 1))
+        depth = soft_argmax_depth(logits, depths)
+        prob = torch.softmax(logits, 1)
+        conf = prob.max(1).values
+        inv_near = (1.0 / near).repeat_interleave(v)[:, None, None].to(depth.dtype)
+        inv_far = (1.0 / far).repeat_interleave(v)[:, None, None].to(depth.dtype)
+        coarse = depth
+
+        if cfg.second_scale:
+            h2, w2 = half.shape[-2:]
+            up = F.interpolate((1.0 / depth)[:, None], size=(h2, w2), mode="bilinear",
+                               align_corners=False)[:, 0]
+            step = (inv_near - inv_far) / max(1, cfg.num_depths - 1)
+            offs = torch.linspace(-cfg.second_range, cfg.second_range, cfg.second_num_depths,
+                                  dtype=up.dtype)
+            inv2 = (up[:, None] + offs[None, :, None, None] * step[:, None])
+            inv2 = torch.maximum(torch.minimum(inv2, inv_near[:, None]), inv_far[:, None])
+            depths2 = 1.0 / inv2.flip(1)  # far -> near, as the first scale orders them
+            feats_up = F.interpolate(fused.flatten(0, 1), size=(h2, w2), mode="bilinear",
+                                     align_corners=False)
+            f2 = self.half_proj(torch.cat([half.flatten(0, 1), feats_up], 1))
+            Ks_half = Ks.clone()
+            Ks_half[..., 0, :] *= w2 / W
+            Ks_half[..., 1, :] *= h2 / H
+            cost2 = self._cost(f2.view(b, v, *f2.shape[1:]), Ks_half, viewmats, depths2,
+                               neighbours)
+            logits2 = self.regressor2(cost2, f2)
+            depth = soft_argmax_depth(logits2, depths2)
+            conf = torch.softmax(logits2, 1).max(1).values
+
+        # full resolution: bilinear inverse depth plus a learned residual (normalised units)
+        inv = 1.0 / depth
+        inv_n = (inv - inv_far) / (inv_near - inv_far)
+        inv_up = F.interpolate(inv_n[:, None], size=(H, W), mode="bilinear", align_corners=False)
+        conf_up = F.interpolate(conf[:, None], size=(H, W), mode="bilinear", align_corners=False)
+        half_up = F.interpolate(half.flatten(0, 1), size=(H, W), mode="bilinear",
+                                align_corners=False)
+        res = self.refine(torch.cat([images.flatten(0, 1), inv_up, conf_up, half_up], 1))
+        inv_full = (inv_up + res).clamp(0.0, 1.0)[:, 0]
+        depth_full = 1.0 / (inv_far + inv_full * (inv_near - inv_far))
+        return {"depth": depth_full.view(b, v, H, W),
+                "confidence": conf_up[:, 0].view(b, v, H, W),
+                "coarse_depth": coarse.view(b, v, h, w)}

@@ -1,0 +1,64 @@
+"""Camera geometry shared by the model stages (OpenCV axes, world-to-camera viewmats, pixel
+centres at (j + 0.5, i + 0.5) as DESIGN.md fixes them)."""
+from __future__ import annotations
+
+import torch
+
+
+def pixel_centers(height: int, width: int, dtype=torch.float32) -> torch.Tensor:
+    """[H, W, 2] (x, y) of pixel centres."""
+    ys = torch.arange(height, dtype=dtype) + 0.5
+    xs = torch.arange(width, dtype=dtype) + 0.5
+    yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([xx, yy], -1)
+
+
+def unproject_depth(depth: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor) -> torch.Tensor:
+    """World points of every pixel: depth [..., H, W], Ks [..., 3, 3] (pixels of this depth map),
+    viewmats [..., 4, 4] world-to-camera -> [..., H, W, 3]."""
+    h, w = depth.shape[-2:]
+    uv = pixel_centers(h, w, depth.dtype)
+    ones = torch.ones_like(uv[..., :1])
+    pix = torch.cat([uv, ones], -1)  # [H, W, 3]
+    rays = torch.einsum("...ij,hwj->...hwi", torch.linalg.inv(Ks), pix)
+    cam = rays * depth[..., None]
+    cam_to_world = torch.linalg.inv(viewmats)
+    rot, trans = cam_to_world[..., :3, :3], cam_to_world[..., :3, 3]
+    return torch.einsum("...ij,...hwj->...hwi", rot, cam) + trans[..., None, None, :]
+
+
+def camera_centers(viewmats: torch.Tensor) -> torch.Tensor:
+    """Camera centres in world space: [..., 4, 4] -> [..., 3]."""
+    rot, trans = viewmats[..., :3, :3], viewmats[..., :3, 3]
+    return -torch.einsum("...ji,...j->...i", rot, trans)
+
+
+def nearest_views(viewmats: torch.Tensor, k: int) -> torch.Tensor:
+    """For each view, the indices of its ``k`` nearest other views by camera-centre distance:
+    viewmats [B, V, 4, 4] -> [B, V, k] (ties broken by index, so the choice is deterministic)."""
+    b, v = viewmats.shape[:2]
+    if not 1 <= k <= v - 1:
+        raise ValueError(f"k must be in [1, V-1] = [1, {v - 1}], got {k}")
+    centres = camera_centers(viewmats)
+    dist = torch.cdist(centres, centres)
+    eye = torch.eye(v, dtype=torch.bool, device=dist.device).expand(b, v, v)
+    dist = dist.masked_fill(eye, float("inf"))
+    # stable sort so equal distances keep index order
+    order = torch.sort(dist, dim=-1, stable=True).indices
+    return order[..., :k]
+
+
+def relative_pose(viewmats: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """ref_to_src [B, V, S, 4, 4] mapping each view's camera frame to its sources' frames."""
+    b, v, s = index.shape
+    src = torch.gather(viewmats, 1, index.reshape(b, v * s, 1, 1).expand(b, v * s, 4, 4))
+    src = src.reshape(b, v, s, 4, 4)
+    return src @ torch.linalg.inv(viewmats)[:, :, None]
+
+
+def scale_intrinsics(Ks: torch.Tensor, factor: float) -> torch.Tensor:
+    """Intrinsics of an image resized by ``factor`` (pixel-centre convention preserved:
+    x' = factor * x for continuous coordinates, so fx, fy, cx, cy all scale)."""
+    out = Ks.clone()
+    out[..., :2, :] = out[..., :2, :] * factor
+    return out

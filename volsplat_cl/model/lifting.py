@@ -1,0 +1,68 @@
+"""Lifting: per-pixel features -> every pixel unprojected at its depth -> voxel_scatter_mean
+into the sparse grid (the OpenCL op)."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..ops.voxel import VoxelGrid, voxel_scatter_mean
+from .geometry import unproject_depth
+
+
+@dataclasses.dataclass
+class LiftConfig:
+    channels: int = 32         # learned per-pixel feature width (RGB and confidence are appended)
+    hidden: int = 32
+    voxel_size: float = 0.1    # world units
+    backend: Optional[str] = None
+
+
+class PixelFeatureRegressor(nn.Module):
+    """conv([RGB, normalised inverse depth, confidence, upsampled features]) -> features."""
+
+    def __init__(self, feat_channels: int, cfg: LiftConfig):
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(3 + 1 + 1 + feat_channels, cfg.hidden, 3, 1, 1),
+                                 nn.GELU(), nn.Conv2d(cfg.hidden, cfg.channels, 3, 1, 1))
+
+    def forward(self, rgb, inv_depth_n, conf, feats):
+        return self.net(torch.cat([rgb, inv_depth_n, conf, feats], 1))
+
+
+class Lifter(nn.Module):
+    def __init__(self, feat_channels: int, cfg: LiftConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.regressor = PixelFeatureRegressor(feat_channels, cfg)
+
+    @property
+    def out_channels(self) -> int:
+        return self.cfg.channels + 4
+
+    def pixel_features(self, images, depth, confidence, fused, near, far):
+        """[B*V, C+4, H, W]: learned features, then RGB and confidence (kept verbatim so the
+        voxel mean carries the mean input colour the heads use)."""
+        b, v, _, H, W = images.shape
+        rgb = images.flatten(0, 1)
+        inv_near = (1.0 / near).repeat_interleave(v)[:, None, None, None].to(depth.dtype)
+        inv_far = (1.0 / far).repeat_interleave(v)[:, None, None, None].to(depth.dtype)
+        inv_n = ((1.0 / depth.flatten(0, 1)[:, None]) - inv_far) / (inv_near - inv_far)
+        conf = confidence.flatten(0, 1)[:, None]
+        feats = F.interpolate(fused.flatten(0, 1), size=(H, W), mode="bilinear",
+                              align_corners=False)
+        learned = self.regressor(rgb, inv_n, conf, feats)
+        return torch.cat([learned, rgb, conf], 1)
+
+    def forward(self, images, depth, confidence, fused, Ks, viewmats, near, far) -> VoxelGrid:
+        b, v, _, H, W = images.shape
+        pix = self.pixel_features(images, depth, confidence, fused, near, far)
+        c = pix.shape[1]
+        points = unproject_depth(depth, Ks, viewmats).reshape(-1, 3)
+        feats = pix.view(b, v, c, H, W).permute(0, 1, 3, 4, 2).reshape(-1, c)
+        batch = torch.arange(b).repeat_interleave(v * H * W)
+        return voxel_scatter_mean(points, feats, self.cfg.voxel_size, batch_index=batch,
+                                  backend=self.cfg.backend)

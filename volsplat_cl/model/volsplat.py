@@ -1,0 +1,183 @@
+"""The VolSplat model: images -> features -> depth -> lifted voxels -> U-Net -> Gaussians."""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import warnings
+from typing import Dict, Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..ops.checks import check_tensor
+from ..ops.rasterize import rasterization
+from ..runtime import use_backend
+from .backbone import Backbone, BackboneConfig
+from .depth import DepthConfig, DepthPredictor
+from .gaussians import Gaussians
+from .geometry import unproject_depth
+from .heads import HEAD_KINDS, HeadConfig, PixelGaussianHead, VoxelGaussianHead
+from .lifting import LiftConfig, Lifter
+from .unet import SparseUNet, SparseUNetConfig
+
+PRESETS = ("cpu-small", "paper")
+
+
+@dataclasses.dataclass
+class VolSplatConfig:
+    backbone: BackboneConfig = dataclasses.field(default_factory=BackboneConfig)
+    depth: DepthConfig = dataclasses.field(default_factory=DepthConfig)
+    lift: LiftConfig = dataclasses.field(default_factory=LiftConfig)
+    unet_channels: Tuple[int, ...] = (32, 48, 64, 96)
+    unet_norm: str = "group"
+    head: HeadConfig = dataclasses.field(default_factory=HeadConfig)
+    backend: Optional[str] = None   # None: the process default (VOLSPLAT_BACKEND / use_backend)
+
+    @classmethod
+    def preset(cls, name: str = "cpu-small", head: str = "seed18") -> "VolSplatConfig":
+        if name not in PRESETS:
+            raise ValueError(f"preset must be one of {PRESETS}, got {name!r}")
+        if head not in HEAD_KINDS:
+            raise ValueError(f"head must be one of {HEAD_KINDS}, got {head!r}")
+        if name == "cpu-small":
+            return cls(head=HeadConfig(kind=head))
+        # the public VolSplat code's widths
+        return cls(backbone=BackboneConfig(stem_channels=64, stage_channels=(64, 96, 128),
+                                           feature_channels=128, attention_layers=6,
+                                           attention_heads=4, window_size=8),
+                   depth=DepthConfig(num_depths=128, cnn_channels=128, cnn_blocks=4,
+                                     second_scale=True, second_num_depths=32,
+                                     refine_channels=64),
+                   lift=LiftConfig(channels=64, hidden=64, voxel_size=0.1),
+                   unet_channels=(64, 128, 256, 512), unet_norm="batch",
+                   head=HeadConfig(kind=head, hidden=128))
+
+
+def _check_inputs(images, Ks, viewmats, near, far):
+    sizes = {}
+    check_tensor("images", images, ("B", "V", 3, "H", "W"), (torch.float32, torch.float64), sizes)
+    check_tensor("Ks", Ks, ("B", "V", 3, 3), (torch.float32, torch.float64), sizes, finite=True)
+    check_tensor("viewmats", viewmats, ("B", "V", 4, 4), (torch.float32, torch.float64), sizes,
+                 finite=True)
+    check_tensor("near", near, ("B",), (torch.float32, torch.float64), sizes, finite=True)
+    check_tensor("far", far, ("B",), (torch.float32, torch.float64), sizes, finite=True)
+    b, v, _, h, w = images.shape
+    if v < 2:
+        raise ValueError(f"images must hold at least 2 context views (V >= 2), got V={v}")
+    if h % 4 or w % 4 or h < 16 or w < 16:
+        raise ValueError(f"images must be at least 16x16 with H, W multiples of 4, got {h}x{w}")
+    if not bool(((near > 0) & (far > near)).all()):
+        raise ValueError(f"need 0 < near < far, got near={near.tolist()} far={far.tolist()}")
+    det = torch.linalg.det(Ks.double())
+    if not bool((det.abs() > 1e-12).all()):
+        raise ValueError("Ks must be invertible intrinsics, got a singular K")
+    rot_det = torch.linalg.det(viewmats[..., :3, :3].double())
+    if not bool(((rot_det - 1).abs() < 1e-3).all()):
+        raise ValueError("viewmats must be rigid world-to-camera transforms (rotation det 1), "
+                         f"got rotation determinants {rot_det.flatten().tolist()[:4]}...")
+
+
+class VolSplat(nn.Module):
+    """Feed-forward voxel-aligned Gaussian splatting (or the pixel-aligned baseline)."""
+
+    def __init__(self, config: Optional[VolSplatConfig] = None):
+        super().__init__()
+        self.config = cfg = config or VolSplatConfig()
+        self.backbone = Backbone(cfg.backbone)
+        half_ch = self.backbone.encoder.half_channels
+        self.depth = DepthPredictor(cfg.backbone.feature_channels, half_ch, cfg.depth)
+        self.lifter = Lifter(cfg.backbone.feature_channels, cfg.lift)
+        c = self.lifter.out_channels
+        if cfg.head.kind == "pixel_aligned":
+            self.unet = None
+            self.head = PixelGaussianHead(c, cfg.head)
+        else:
+            self.unet = SparseUNet(SparseUNetConfig(in_channels=c, channels=cfg.unet_channels,
+                                                    levels=len(cfg.unet_channels),
+                                                    norm=cfg.unet_norm))
+            self.head = VoxelGaussianHead(c, cfg.head)
+
+    @classmethod
+    def from_preset(cls, name: str = "cpu-small", head: str = "seed18") -> "VolSplat":
+        return cls(VolSplatConfig.preset(name, head))
+
+    def _backend_scope(self):
+        return use_backend(self.config.backend) if self.config.backend else contextlib.nullcontext()
+
+    def forward(self, images, Ks, viewmats, near, far, return_aux: bool = False):
+        """images [B,V,3,H,W] in [0,1], Ks [B,V,3,3] pixels, viewmats [B,V,4,4] world-to-camera,
+        near/far [B] -> Gaussians (and, with ``return_aux``, a dict of intermediate results)."""
+        _check_inputs(images, Ks, viewmats, near, far)
+        with self._backend_scope():
+            return self._forward(images, Ks, viewmats, near, far, return_aux)
+
+    def _forward(self, images, Ks, viewmats, near, far, return_aux):
+        b, v, _, H, W = images.shape
+        half, mono, fused = self.backbone(images, viewmats)
+        d = self.depth(images, half, mono, fused, Ks, viewmats, near, far)
+        aux: Dict[str, object] = dict(d)
+        if self.config.head.kind == "pixel_aligned":
+            pix = self.lifter.pixel_features(images, d["depth"], d["confidence"], fused, near, far)
+            depth = d["depth"].flatten(0, 1)
+            points = unproject_depth(d["depth"], Ks, viewmats).flatten(0, 1)
+            cam_centre = torch.linalg.inv(viewmats)[..., :3, 3].flatten(0, 1)
+            dirs = F.normalize(points - cam_centre[:, None, None], dim=-1)
+            focal = Ks[..., 0, 0].flatten(0, 1)[:, None, None]
+            out = self.head(pix, images.flatten(0, 1), depth, points, dirs, depth / focal)
+            batch = torch.arange(b).repeat_interleave(v * H * W)
+            g = Gaussians(batch_index=batch, batch_size=b, **out)
+        else:
+            grid = self.lifter(images, d["depth"], d["confidence"], fused, Ks, viewmats, near, far)
+            aux["voxels"] = grid
+            if grid.num_voxels == 0:
+                warnings.warn("VolSplat: the voxel grid is empty; no Gaussians", RuntimeWarning)
+                g = _empty_gaussians(b, self.config.head, images.dtype)
+            else:
+                refined = self.unet.refine(grid.feats, grid.coords)
+                c = self.lifter.cfg.channels
+                voxel_rgb = grid.feats[:, c:c + 3]
+                out = self.head(refined, grid.centers().to(refined.dtype), voxel_rgb,
+                                grid.voxel_size)
+                g = Gaussians(batch_index=grid.coords[:, 0].long(), batch_size=b, **out)
+        return (g, aux) if return_aux else g
+
+    def render(self, gaussians: Gaussians, viewmats, Ks, height: int, width: int,
+               backgrounds=None):
+        """Render each scene's Gaussians into its cameras: viewmats [B,C,4,4], Ks [B,C,3,3]
+        -> (images [B,C,H,W,3], alphas [B,C,H,W,1])."""
+        with self._backend_scope():
+            return render(gaussians, viewmats, Ks, height, width, backgrounds)
+
+
+def _empty_gaussians(b: int, head: HeadConfig, dtype) -> Gaussians:
+    k = (head.sh_degree + 1) ** 2
+    z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
+    if head.kind == "seed18":
+        return Gaussians(means=z(0, 3), opacities=z(0), sh=z(0, k, 3), covars=z(0, 3, 3),
+                         batch_index=torch.zeros(0, dtype=torch.int64), batch_size=b)
+    return Gaussians(means=z(0, 3), opacities=z(0), sh=z(0, k, 3), scales=z(0, 3),
+                     quats=z(0, 4), batch_index=torch.zeros(0, dtype=torch.int64), batch_size=b)
+
+
+def render(gaussians: Gaussians, viewmats, Ks, height: int, width: int, backgrounds=None):
+    """Rasterize each scene b of ``gaussians`` into viewmats[b] / Ks[b] ([B,C,...])."""
+    b, c = viewmats.shape[:2]
+    images, alphas = [], []
+    for s in range(b):
+        g = gaussians.scene(s) if gaussians.batch_size > 1 else gaussians
+        bg = None if backgrounds is None else backgrounds[s]
+        if g.num == 0:
+            warnings.warn("render: no Gaussians in this scene; the image is the background",
+                          RuntimeWarning)
+            base = torch.zeros(c, height, width, 3, dtype=viewmats.dtype)
+            img = base if bg is None else base + bg[:, None, None, :]
+            images.append(img)
+            alphas.append(torch.zeros(c, height, width, 1, dtype=viewmats.dtype))
+            continue
+        img, alpha, _ = rasterization(g.means, g.quats, g.scales, g.opacities, g.sh,
+                                      viewmats[s], Ks[s], width, height, covars=g.covars,
+                                      sh_degree=g.sh_degree, backgrounds=bg)
+        images.append(img)
+        alphas.append(alpha)
+    return torch.stack(images), torch.stack(alphas)
