@@ -1,0 +1,417 @@
+"""Training and evaluation loops (`volsplat-cl train`), single process or torch.distributed.
+
+Data order is a pure function of (seed, global example number): example ``e`` of the run draws
+its scene and views from a generator seeded with (seed, e). A resumed run therefore sees exactly
+the batches the uninterrupted run would have seen, with no iterator state to save, and every
+rank of a distributed run draws disjoint examples (rank r takes slots r*b .. r*b+b-1 of each
+global batch).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import os
+import pathlib
+import random
+import tempfile
+import time
+import warnings
+from collections import OrderedDict
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch.utils.data import DataLoader, Dataset
+
+from .data import (DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig,
+                   load_scene_frames, read_index, read_raw_chunk)
+from .data.dataset import scene_views
+from .model.volsplat import VolSplat, VolSplatConfig
+from .runtime import use_backend
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    data: str = ""                       # dataset directory (chunks + index.json)
+    out: str = "runs/volsplat"           # checkpoints and logs
+    preset: str = "cpu-small"
+    head: str = "seed18"
+    image_size: Sequence[int] = (64, 64)
+    context_views: int = 2
+    target_views: int = 2
+    min_gap: int = 4
+    max_gap: int = 12
+    gap_warm_up_steps: int = 0
+    near: float = 0.5
+    far: float = 20.0
+    voxel_size: Optional[float] = None   # None: the preset's
+    batch_size: int = 1                  # per process
+    steps: int = 1000
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    grad_clip: float = 0.5
+    lpips_weight: float = 0.05
+    lpips_net: str = "alex"
+    depth_weight: float = 0.0            # L1 on inverse depth against ground truth, if present
+    flip: bool = True
+    eval_every: int = 0                  # 0: never
+    eval_examples: int = 4
+    checkpoint_every: int = 100
+    log_every: int = 10
+    seed: int = 0
+    workers: int = 0
+    backend: Optional[str] = None
+    progress: bool = True
+
+
+# --------------------------------------------------------------------------------------------
+# data
+
+
+class StepExamples(Dataset):
+    """Example ``e`` = scene and views drawn with a generator seeded by (seed, e)."""
+
+    def __init__(self, cfg: TrainConfig, stage: str = "train", cache_chunks: int = 4):
+        self.cfg = cfg
+        self.index = sorted(read_index(cfg.data).items())
+        if not self.index:
+            raise ValueError(f"{cfg.data}: index.json lists no scenes")
+        self.dataset_config = DatasetConfig(root=cfg.data, image_size=tuple(cfg.image_size),
+                                            near=cfg.near, far=cfg.far,
+                                            with_depth=cfg.depth_weight > 0)
+        self.sampler = ViewSampler(ViewSamplerConfig(
+            num_context_views=cfg.context_views, num_target_views=cfg.target_views,
+            min_distance_between_context_views=cfg.min_gap,
+            max_distance_between_context_views=cfg.max_gap,
+            warm_up_steps=cfg.gap_warm_up_steps,
+            initial_min_distance_between_context_views=max(cfg.context_views - 1, cfg.min_gap // 2),
+            initial_max_distance_between_context_views=max(cfg.min_gap, cfg.max_gap // 2)), stage)
+        self.flip = cfg.flip and stage == "train"
+        self._cache: "OrderedDict[pathlib.Path, Dict[str, dict]]" = OrderedDict()
+        self._cache_size = cache_chunks
+        self.examples_per_step = 1
+
+    def __len__(self):  # examples are addressed by number; the sampler bounds them
+        return 2 ** 62
+
+    def _raw(self, key: str, path: pathlib.Path) -> dict:
+        if path not in self._cache:
+            self._cache[path] = {str(r["key"]): r for r in read_raw_chunk(path)}
+            while len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
+        self._cache.move_to_end(path)
+        return self._cache[path][key]
+
+    def __getitem__(self, e: int) -> dict:
+        gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + int(e))
+        self.sampler.global_step = int(e) // max(1, self.examples_per_step)
+        for _ in range(len(self.index)):
+            key, path = self.index[int(torch.randint(len(self.index), (), generator=gen))]
+            raw = self._raw(key, path)
+            try:
+                context, target = self.sampler.sample(len(raw["images"]), gen, scene=key)
+            except NotEnoughFrames:
+                continue
+            break
+        else:
+            raise ValueError(f"{self.cfg.data}: no scene has enough frames for a context gap "
+                             f"of {self.cfg.min_gap}")
+        wanted = sorted(set(context.tolist()) | set(target.tolist()))
+        scene = load_scene_frames(raw, path, frames=wanted, with_depth=self.cfg.depth_weight > 0)
+        pos = {f: i for i, f in enumerate(wanted)}
+        out = {"scene": key}
+        flip = self.flip and bool(torch.rand((), generator=gen) < 0.5)
+        for name, idx in (("context", context), ("target", target)):
+            views = scene_views(scene, self.dataset_config,
+                                torch.tensor([pos[int(i)] for i in idx], dtype=torch.long))
+            out[name] = flip_views(views) if flip else views
+        return out
+
+
+def flip_views(views: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """Mirror images left-right and the world with them: viewmat' = F·V·S with
+    F = S = diag(-1, 1, 1, 1) keeps every rotation proper, cx' = W - cx keeps fx positive."""
+    out = dict(views)
+    w = views["images"].shape[-1]
+    out["images"] = views["images"].flip(-1)
+    if "depths" in views:
+        out["depths"] = views["depths"].flip(-1)
+    ks = views["Ks"].clone()
+    ks[..., 0, 2] = w - ks[..., 0, 2]
+    out["Ks"] = ks
+    s = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=views["viewmats"].dtype))
+    out["viewmats"] = s @ views["viewmats"] @ s
+    return out
+
+
+class _RankSlots(torch.utils.data.Sampler):
+    """Global example numbers of this rank from ``start_step`` on."""
+
+    def __init__(self, start_step: int, steps: int, batch: int, rank: int, world: int):
+        self.start, self.steps, self.batch, self.rank, self.world = start_step, steps, batch, rank, world
+
+    def __iter__(self):
+        for step in range(self.start, self.steps):
+            base = step * self.batch * self.world + self.rank * self.batch
+            yield from range(base, base + self.batch)
+
+    def __len__(self):
+        return max(0, self.steps - self.start) * self.batch
+
+
+def _collate(items: List[dict]) -> dict:
+    out = {"scene": [it["scene"] for it in items]}
+    for part in ("context", "target"):
+        out[part] = {k: torch.stack([it[part][k] for it in items]) for k in items[0][part]}
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# model, loss, checkpoints
+
+
+def build_model(cfg: TrainConfig) -> VolSplat:
+    mcfg = VolSplatConfig.preset(cfg.preset, cfg.head)
+    if cfg.voxel_size is not None:
+        mcfg.lift.voxel_size = float(cfg.voxel_size)
+    mcfg.backend = cfg.backend
+    return VolSplat(mcfg)
+
+
+def render_targets(model: VolSplat, batch: dict):
+    ctx, tgt = batch["context"], batch["target"]
+    net = model.module if hasattr(model, "module") else model
+    gaussians, aux = model(ctx["images"], ctx["Ks"], ctx["viewmats"], ctx["near"][:, 0],
+                           ctx["far"][:, 0], return_aux=True)
+    h, w = tgt["images"].shape[-2:]
+    images, _ = net.render(gaussians, tgt["viewmats"], tgt["Ks"], h, w)
+    return images, gaussians, aux
+
+
+def compute_loss(cfg: TrainConfig, pred: torch.Tensor, batch: dict, aux: dict):
+    """pred [B,T,H,W,3] -> (total loss, parts)."""
+    gt = batch["target"]["images"].permute(0, 1, 3, 4, 2)
+    mse = F.mse_loss(pred, gt)
+    parts = {"mse": mse.detach()}
+    loss = mse
+    if cfg.lpips_weight > 0:
+        from .metrics import lpips
+        lp = lpips(pred.flatten(0, 1).clamp(0, 1), gt.flatten(0, 1), net=cfg.lpips_net).mean()
+        loss = loss + cfg.lpips_weight * lp
+        parts["lpips"] = lp.detach()
+    if cfg.depth_weight > 0 and "depths" in batch["context"]:
+        gt_depth = batch["context"]["depths"]
+        valid = gt_depth > 0
+        inv_pred = 1.0 / aux["depth"]
+        inv_gt = 1.0 / gt_depth.clamp_min(1e-6)
+        dl = (inv_pred - inv_gt).abs()[valid].mean() if bool(valid.any()) else inv_pred.sum() * 0
+        loss = loss + cfg.depth_weight * dl
+        parts["depth"] = dl.detach()
+    with torch.no_grad():
+        parts["psnr"] = -10 * torch.log10(F.mse_loss(pred.clamp(0, 1), gt).clamp_min(1e-10))
+    return loss, parts
+
+
+def make_optimizer(cfg: TrainConfig, model):
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(2, cfg.steps),
+                                                pct_start=0.05, anneal_strategy="cos",
+                                                cycle_momentum=False)
+    return opt, sched
+
+
+def _rng_state() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+            "python": random.getstate()}
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def save_checkpoint(path: str, model, opt, sched, step: int, cfg: TrainConfig) -> None:
+    """Atomic: a temp file in the same directory, then rename over ``path``."""
+    net = model.module if hasattr(model, "module") else model
+    state = {"model": net.state_dict(), "optimizer": opt.state_dict(),
+             "scheduler": sched.state_dict(), "step": step, "rng": _rng_state(),
+             "train_config": dataclasses.asdict(cfg),
+             "model_config": dataclasses.asdict(net.config)}
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=directory)
+    os.close(fd)
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_model_config(d: dict) -> VolSplatConfig:
+    from .model.backbone import BackboneConfig
+    from .model.depth import DepthConfig
+    from .model.heads import HeadConfig
+    from .model.lifting import LiftConfig
+    d = dict(d)
+    return VolSplatConfig(backbone=BackboneConfig(**d.pop("backbone")),
+                          depth=DepthConfig(**d.pop("depth")), lift=LiftConfig(**d.pop("lift")),
+                          head=HeadConfig(**d.pop("head")),
+                          unet_channels=tuple(d.pop("unet_channels")), **d)
+
+
+def load_checkpoint_model(path: str) -> VolSplat:
+    """The model of a checkpoint (for inference)."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    model = VolSplat(load_model_config(state["model_config"]))
+    model.load_state_dict(state["model"])
+    return model
+
+
+# --------------------------------------------------------------------------------------------
+# the loop
+
+
+def _distributed() -> bool:
+    return int(os.environ.get("WORLD_SIZE", "1")) > 1
+
+
+def _init_distributed():
+    if not _distributed():
+        return 0, 1
+    if not dist.is_initialized():
+        dist.init_process_group(backend=os.environ.get("VOLSPLAT_DIST_BACKEND", "gloo"))
+    return dist.get_rank(), dist.get_world_size()
+
+
+def evaluate(model, cfg: TrainConfig, examples: int) -> Dict[str, float]:
+    """Mean PSNR over ``examples`` fixed validation examples (seed-offset draws)."""
+    ds = StepExamples(dataclasses.replace(cfg, seed=cfg.seed + 7919, flip=False), stage="val")
+    net = model.module if hasattr(model, "module") else model
+    was_training = net.training
+    net.eval()
+    psnrs = []
+    with torch.no_grad():
+        for e in range(examples):
+            batch = _collate([ds[e]])
+            pred, _, _ = render_targets(net, batch)
+            gt = batch["target"]["images"].permute(0, 1, 3, 4, 2)
+            psnrs.append(float(-10 * torch.log10(F.mse_loss(pred.clamp(0, 1), gt))))
+    net.train(was_training)
+    return {"val_psnr": float(np.mean(psnrs))}
+
+
+def train(cfg: TrainConfig, resume: bool = False) -> List[dict]:
+    """Run (or continue) training; returns the logged history of this process."""
+    if not cfg.data:
+        raise ValueError("TrainConfig.data: a dataset directory is required")
+    rank, world = _init_distributed()
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+    model = build_model(cfg)
+    opt, sched = make_optimizer(cfg, model)
+    ckpt = os.path.join(cfg.out, "checkpoint.pt")
+    start = 0
+    if resume and os.path.exists(ckpt):
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start = int(state["step"])
+        _set_rng_state(state["rng"])
+    elif resume:
+        warnings.warn(f"--resume: no checkpoint at {ckpt}; starting from step 0", RuntimeWarning)
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(model)
+    ds = StepExamples(cfg)
+    ds.examples_per_step = cfg.batch_size * world
+    loader = DataLoader(ds, batch_size=cfg.batch_size, collate_fn=_collate,
+                        sampler=_RankSlots(start, cfg.steps, cfg.batch_size, rank, world),
+                        num_workers=cfg.workers, persistent_workers=False)
+    history: List[dict] = []
+    bar = None
+    if cfg.progress and rank == 0:
+        from tqdm import tqdm
+        bar = tqdm(total=cfg.steps, initial=start, desc="train", dynamic_ncols=True)
+    model.train()
+    t_last, images_since = time.perf_counter(), 0
+    step = start
+    scope = use_backend(cfg.backend) if cfg.backend else contextlib.nullcontext()
+    with scope:
+        for batch in loader:
+            pred, gaussians, aux = render_targets(model, batch)
+            loss, parts = compute_loss(cfg, pred, batch, aux)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            sched.step()
+            step += 1
+            images_since += pred.shape[0] * pred.shape[1] * world
+            record = {"step": step, "loss": float(loss), "grad_norm": float(grad_norm),
+                      "gaussians": gaussians.num / max(1, gaussians.batch_size),
+                      "lr": sched.get_last_lr()[0], **{k: float(v) for k, v in parts.items()}}
+            if cfg.eval_every and step % cfg.eval_every == 0 and rank == 0:
+                record.update(evaluate(model, cfg, cfg.eval_examples))
+            history.append(record)
+            if bar is not None:
+                now = time.perf_counter()
+                bar.set_postfix(loss=f"{record['loss']:.4f}", psnr=f"{record['psnr']:.2f}",
+                                img_s=f"{images_since / max(1e-9, now - t_last):.1f}")
+                bar.update(1)
+                if step % cfg.log_every == 0:
+                    t_last, images_since = now, 0
+            if rank == 0 and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
+                save_checkpoint(ckpt, model, opt, sched, step, cfg)
+                _append_log(cfg.out, history[-1])
+    if bar is not None:
+        bar.close()
+    return history
+
+
+def _append_log(out: str, record: dict) -> None:
+    with open(os.path.join(out, "log.jsonl"), "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="volsplat-cl train", description="Train VolSplat.")
+    defaults = TrainConfig()
+    for field in dataclasses.fields(TrainConfig):
+        name = "--" + field.name.replace("_", "-")
+        default = getattr(defaults, field.name)
+        if field.name == "image_size":
+            p.add_argument(name, type=int, nargs=2, default=list(default), metavar=("H", "W"))
+        elif isinstance(default, bool):
+            p.add_argument(name, action=argparse.BooleanOptionalAction, default=default)
+        elif field.name in ("voxel_size",):
+            p.add_argument(name, type=float, default=default)
+        elif field.name == "backend":
+            p.add_argument(name, choices=["auto", "opencl", "torch"], default=default)
+        else:
+            p.add_argument(name, type=type(default), default=default)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    return p
+
+
+def train_main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    resume = args.resume
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
+    values["image_size"] = tuple(values["image_size"])
+    cfg = TrainConfig(**values)
+    history = train(cfg, resume=resume)
+    if history and (not _distributed() or dist.get_rank() == 0):
+        last = history[-1]
+        print(json.dumps({k: last[k] for k in ("step", "loss", "psnr", "gaussians") if k in last}))
+    if _distributed() and dist.is_initialized():
+        dist.destroy_process_group()
+    return 0
