@@ -356,7 +356,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> List[dict]:
             sched.step()
             step += 1
             images_since += pred.shape[0] * pred.shape[1] * world
-            record = {"step": step, "loss": float(loss), "grad_norm": float(grad_norm),
+            record = {"step": step, "loss": float(loss.detach()), "grad_norm": float(grad_norm),
                       "gaussians": gaussians.num / max(1, gaussians.batch_size),
                       "lr": sched.get_last_lr()[0], **{k: float(v) for k, v in parts.items()}}
             if cfg.eval_every and step % cfg.eval_every == 0 and rank == 0:
