@@ -1,0 +1,216 @@
+"""The VolSplat model: stage shapes, gradients through every stage and op, backend parity,
+empty grids, bad inputs; and the Gaussians' PLY round trip."""
+import warnings
+
+import pytest
+import torch
+
+from conftest import requires_opencl
+from volsplat_cl.model.backbone import Backbone, BackboneConfig
+from volsplat_cl.model.gaussians import (Gaussians, covariance_from_scale_rot, quat_to_rotmat,
+                                         rotmat_to_quat, scale_rot_from_covariance)
+from volsplat_cl.model.geometry import nearest_views, unproject_depth
+from volsplat_cl.model.volsplat import VolSplat, VolSplatConfig
+from volsplat_cl.runtime import use_backend
+
+
+def _scene(b=1, v=2, h=32, w=32, seed=0):
+    """Cameras on a short baseline looking down +z at a textured scene 2-6 units away."""
+    g = torch.Generator().manual_seed(seed)
+    images = torch.rand(b, v, 3, h, w, generator=g)
+    K = torch.tensor([[0.9 * w, 0, w / 2], [0, 0.9 * w, h / 2], [0, 0, 1.0]])
+    Ks = K.repeat(b, v, 1, 1)
+    viewmats = torch.eye(4).repeat(b, v, 1, 1)
+    viewmats[..., 0, 3] = -0.15 * torch.arange(v, dtype=torch.float32)
+    near, far = torch.full((b,), 1.0), torch.full((b,), 8.0)
+    return images, Ks, viewmats, near, far
+
+
+def _small_model(head="seed18", voxel_size=0.2):
+    cfg = VolSplatConfig.preset("cpu-small", head)
+    cfg.backbone = BackboneConfig(stem_channels=16, stage_channels=(16, 32), feature_channels=32,
+                                  attention_layers=2, attention_heads=2, window_size=4)
+    cfg.depth.num_depths = 8
+    cfg.depth.cnn_channels = 16
+    cfg.depth.cnn_blocks = 1
+    cfg.depth.refine_channels = 8
+    cfg.lift.channels = 8
+    cfg.lift.hidden = 8
+    cfg.lift.voxel_size = voxel_size
+    cfg.unet_channels = (8, 16)
+    cfg.head.hidden = 16
+    return VolSplat(cfg)
+
+
+def test_geometry_helpers():
+    _, Ks, viewmats, _, _ = _scene(v=3)
+    depth = torch.full((1, 3, 4, 4), 2.0)
+    pts = unproject_depth(depth, Ks, viewmats)
+    # every point projects back to its own pixel centre in its own view
+    cam = torch.einsum("bvij,bvhwj->bvhwi", viewmats[..., :3, :3], pts) + viewmats[..., None, None, :3, 3]
+    uv = torch.einsum("bvij,bvhwj->bvhwi", Ks, cam)
+    uv = uv[..., :2] / uv[..., 2:]
+    ys, xs = torch.meshgrid(torch.arange(4) + 0.5, torch.arange(4) + 0.5, indexing="ij")
+    torch.testing.assert_close(uv[0, 1], torch.stack([xs, ys], -1).float(), atol=1e-4, rtol=0)
+    nb = nearest_views(viewmats, 2)
+    assert nb[0, 0].tolist() == [1, 2] and nb[0, 2].tolist() == [1, 0]
+    with pytest.raises(ValueError, match="k must be"):
+        nearest_views(viewmats, 3)
+
+
+def test_backbone_shapes_and_window_locality():
+    cfg = BackboneConfig(stem_channels=16, stage_channels=(16, 32), feature_channels=32,
+                         attention_layers=2, attention_heads=2, window_size=4)
+    net = Backbone(cfg).eval()
+    images, _, viewmats, _, _ = _scene(b=2, v=3, h=32, w=48)
+    half, mono, fused = net(images, viewmats)
+    assert half.shape == (2, 3, 16, 16, 24)
+    assert mono.shape == fused.shape == (2, 3, 32, 8, 12)
+    # the attention mixes views: changing view 2 changes view 0's fused features but not its mono
+    images2 = images.clone()
+    images2[:, 2] = torch.rand_like(images2[:, 2])
+    _, mono2, fused2 = net(images2, viewmats)
+    assert torch.equal(mono2[:, 0], mono[:, 0])
+    assert not torch.allclose(fused2[:, 0], fused[:, 0])
+
+
+def test_quaternion_and_covariance_helpers():
+    q = torch.nn.functional.normalize(torch.randn(100, 4, dtype=torch.float64), dim=-1)
+    q = torch.where(q[:, :1] < 0, -q, q)
+    torch.testing.assert_close(rotmat_to_quat(quat_to_rotmat(q)), q)
+    s = torch.rand(100, 3, dtype=torch.float64) + 0.1
+    cov = covariance_from_scale_rot(s, q)
+    s2, q2 = scale_rot_from_covariance(cov)
+    torch.testing.assert_close(covariance_from_scale_rot(s2, q2), cov)
+
+
+def test_ply_round_trip(tmp_path):
+    plyfile = pytest.importorskip("plyfile")
+    n = 50
+    g = Gaussians(means=torch.randn(n, 3), opacities=torch.rand(n) * 0.98 + 0.01,
+                  sh=torch.randn(n, 9, 3), batch_index=torch.zeros(n, dtype=torch.int64),
+                  scales=torch.rand(n, 3) + 0.05,
+                  quats=torch.nn.functional.normalize(torch.randn(n, 4), dim=-1))
+    path = tmp_path / "scene.ply"
+    g.save_ply(str(path))
+    # the INRIA layout, as 3DGS viewers read it
+    ply = plyfile.PlyData.read(str(path))
+    names = [p.name for p in ply["vertex"].properties]
+    assert names[:9] == ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+    assert names[9:33] == [f"f_rest_{i}" for i in range(24)]
+    assert names[33:] == ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2",
+                          "rot_3"]
+    back = Gaussians.load_ply(str(path))
+    torch.testing.assert_close(back.means, g.means)
+    torch.testing.assert_close(back.sh, g.sh)
+    torch.testing.assert_close(back.opacities, g.opacities, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(back.covariances(), g.covariances(), rtol=1e-4, atol=1e-6)
+    (tmp_path / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nend_header\n")
+    with pytest.raises(ValueError, match="bad.ply"):
+        Gaussians.load_ply(str(tmp_path / "bad.ply"))
+
+
+@pytest.mark.parametrize("head", ["seed18", "sh38", "pixel_aligned"])
+def test_forward_shapes_and_render(head):
+    torch.manual_seed(0)
+    model = _small_model(head)
+    images, Ks, viewmats, near, far = _scene(b=2)
+    g, aux = model(images, Ks, viewmats, near, far, return_aux=True)
+    assert aux["depth"].shape == (2, 2, 32, 32)
+    assert bool(((aux["depth"] >= 1.0 - 1e-4) & (aux["depth"] <= 8.0 + 1e-3)).all())
+    assert g.batch_size == 2 and g.sh.shape[1:] == (9, 3)
+    if head == "pixel_aligned":
+        assert g.num == 2 * 2 * 32 * 32
+    else:
+        grid = aux["voxels"]
+        assert g.num == grid.num_voxels and g.num < 2 * 2 * 32 * 32
+        # every Gaussian stays within its voxel's offset range r = 3 v_s of the centre
+        r = model.config.head.offset_range * grid.voxel_size
+        assert bool(((g.means - grid.centers()).abs() <= r / 2 + 1e-5).all())
+    if head == "seed18":
+        assert bool((torch.linalg.eigvalsh(g.covars) > 0).all())  # SPD by construction
+    imgs, alphas = model.render(g, viewmats, Ks, 32, 32)
+    assert imgs.shape == (2, 2, 32, 32, 3) and alphas.shape == (2, 2, 32, 32, 1)
+    assert bool(torch.isfinite(imgs).all())
+
+
+def _param_groups(model):
+    return {"backbone": model.backbone.encoder, "attention": model.backbone.transformer,
+            "depth": model.depth, "lifting": model.lifter, "unet": model.unet, "head": model.head}
+
+
+@requires_opencl
+def test_gradient_reaches_every_stage_through_opencl_ops():
+    torch.manual_seed(0)
+    model = _small_model("seed18")
+    images, Ks, viewmats, near, far = _scene()
+    with use_backend("opencl"):
+        g = model(images, Ks, viewmats, near, far)
+        pred, _ = model.render(g, viewmats, Ks, 32, 32)
+    loss = ((pred - images.permute(0, 1, 3, 4, 2)) ** 2).mean()
+    loss.backward()
+    for name, module in _param_groups(model).items():
+        grads = [p.grad for p in module.parameters()]
+        assert all(gr is not None for gr in grads), f"{name}: a parameter got no gradient"
+        assert sum(float(gr.abs().sum()) for gr in grads) > 0, f"{name}: all-zero gradient"
+
+
+@requires_opencl
+def test_opencl_and_torch_backends_agree():
+    torch.manual_seed(0)
+    model = _small_model("seed18").eval()
+    images, Ks, viewmats, near, far = _scene()
+    results = {}
+    for backend in ("opencl", "torch"):
+        model.zero_grad()
+        with use_backend(backend):
+            g = model(images, Ks, viewmats, near, far)
+            pred, _ = model.render(g, viewmats, Ks, 32, 32)
+        pred.sum().backward()
+        results[backend] = (g, pred, [p.grad.clone() for p in model.parameters()])
+    (g_cl, p_cl, gr_cl), (g_t, p_t, gr_t) = results["opencl"], results["torch"]
+    assert g_cl.num == g_t.num
+    # fp32 through ~40 layers and four ops, each agreeing to ~1e-6 relative: the images agree to
+    # 1e-4 and the gradients to 1e-3 relative to their scale.
+    torch.testing.assert_close(g_cl.means, g_t.means, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(p_cl, p_t, rtol=1e-4, atol=1e-4)
+    for a, b in zip(gr_cl, gr_t):
+        scale = float(b.abs().max()) + 1e-12
+        assert float((a - b).abs().max()) <= 1e-3 * scale + 1e-8
+
+
+def test_empty_voxel_grid_gives_background():
+    model = _small_model("seed18")
+    images, Ks, viewmats, near, far = _scene()
+    # every depth lands outside... no: every pixel must land in some voxel; an empty grid arises
+    # from an empty image batch element, which the input checks forbid, so test the render path
+    from volsplat_cl.model.volsplat import _empty_gaussians
+    g = _empty_gaussians(1, model.config.head, torch.float32)
+    bg = torch.tensor([[0.2, 0.4, 0.6]]).expand(2, 3)[None]
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        imgs, alphas = model.render(g, viewmats, Ks, 32, 32, backgrounds=bg)
+    assert any("no Gaussians" in str(x.message) for x in w)
+    torch.testing.assert_close(imgs[0, 0], torch.tensor([0.2, 0.4, 0.6]).expand(32, 32, 3))
+    assert float(alphas.abs().max()) == 0.0
+
+
+def test_bad_inputs():
+    model = _small_model("seed18")
+    images, Ks, viewmats, near, far = _scene()
+    bad = dict(images=images, Ks=Ks, viewmats=viewmats, near=near, far=far)
+    cases = []
+    cases.append((dict(bad, images=images[:, :1], Ks=Ks[:, :1], viewmats=viewmats[:, :1]), "V >= 2"))
+    cases.append((dict(bad, images=torch.rand(1, 2, 3, 30, 32)), "multiples of 4"))
+    cases.append((dict(bad, Ks=torch.zeros_like(Ks)), "singular"))
+    vm = viewmats.clone()
+    vm[0, 1, 0, 3] = float("nan")
+    cases.append((dict(bad, viewmats=vm), "viewmats"))
+    cases.append((dict(bad, Ks=Ks[:, :1]), "Ks"))
+    cases.append((dict(bad, near=far, far=near), "near < far"))
+    vm2 = viewmats.clone()
+    vm2[0, 0, :3, :3] *= 2
+    cases.append((dict(bad, viewmats=vm2), "rigid"))
+    for kwargs, msg in cases:
+        with pytest.raises(ValueError, match=msg):
+            model(**kwargs)
