@@ -171,12 +171,15 @@ def test_opencl_and_torch_backends_agree():
     (g_cl, p_cl, gr_cl), (g_t, p_t, gr_t) = results["opencl"], results["torch"]
     assert g_cl.num == g_t.num
     # fp32 through ~40 layers and four ops, each agreeing to ~1e-6 relative: the images agree to
-    # 1e-4 and the gradients to 1e-3 relative to their scale.
+    # 1e-4 and each parameter's gradient to 1e-3 of its own scale. Parameters whose true gradient
+    # is zero (a bias right before a normalisation) hold only rounding noise on both sides, so
+    # the bound also admits 1e-5 of the largest gradient of the model.
     torch.testing.assert_close(g_cl.means, g_t.means, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(p_cl, p_t, rtol=1e-4, atol=1e-4)
+    global_scale = max(float(b.abs().max()) for b in gr_t)
     for a, b in zip(gr_cl, gr_t):
-        scale = float(b.abs().max()) + 1e-12
-        assert float((a - b).abs().max()) <= 1e-3 * scale + 1e-8
+        scale = float(b.abs().max())
+        assert float((a - b).abs().max()) <= 1e-3 * scale + 1e-5 * global_scale
 
 
 def test_empty_voxel_grid_gives_background():
