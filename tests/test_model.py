@@ -182,19 +182,24 @@ def test_opencl_and_torch_backends_agree():
         assert float((a - b).abs().max()) <= 1e-3 * scale + 1e-5 * global_scale
 
 
-def test_empty_voxel_grid_gives_background():
+def test_empty_voxel_grid_gives_zero_gaussians_and_background(monkeypatch):
+    # Real inputs always occupy voxels (every pixel lifts to a point), so the lifting stage is
+    # made to return an empty grid to exercise the model's handling of it.
+    from volsplat_cl.ops.voxel import voxel_scatter_mean
     model = _small_model("seed18")
     images, Ks, viewmats, near, far = _scene()
-    # every depth lands outside... no: every pixel must land in some voxel; an empty grid arises
-    # from an empty image batch element, which the input checks forbid, so test the render path
-    from volsplat_cl.model.volsplat import _empty_gaussians
-    g = _empty_gaussians(1, model.config.head, torch.float32)
-    bg = torch.tensor([[0.2, 0.4, 0.6]]).expand(2, 3)[None]
+    empty = voxel_scatter_mean(torch.zeros(0, 3), torch.zeros(0, model.lifter.out_channels), 0.2)
+    monkeypatch.setattr(model.lifter, "forward", lambda *a, **k: empty)
+    bg = torch.tensor([0.2, 0.4, 0.6]).expand(1, 2, 3)
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
+        g = model(images, Ks, viewmats, near, far)
         imgs, alphas = model.render(g, viewmats, Ks, 32, 32, backgrounds=bg)
-    assert any("no Gaussians" in str(x.message) for x in w)
-    torch.testing.assert_close(imgs[0, 0], torch.tensor([0.2, 0.4, 0.6]).expand(32, 32, 3))
+    assert g.num == 0
+    messages = [str(x.message) for x in w]
+    assert any("voxel grid is empty" in m for m in messages)
+    assert any("no Gaussians" in m for m in messages)
+    torch.testing.assert_close(imgs[0, 1], torch.tensor([0.2, 0.4, 0.6]).expand(32, 32, 3))
     assert float(alphas.abs().max()) == 0.0
 
 
