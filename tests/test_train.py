@@ -1,0 +1,117 @@
+"""Training: overfitting one scene lowers the loss, resume continues exactly, flips are
+consistent, and 2-process DDP averages gradients as one process on the union batch does."""
+import dataclasses
+import os
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from volsplat_cl.data import packaged_test_split, read_raw_chunk, write_index, write_re10k_chunk
+from volsplat_cl.model.geometry import unproject_depth
+from volsplat_cl.train import (StepExamples, TrainConfig, _collate, _RankSlots, build_model,
+                               compute_loss, flip_views, render_targets, train)
+
+
+def _tiny(cfg: TrainConfig) -> TrainConfig:
+    return dataclasses.replace(cfg, image_size=(32, 32), lpips_weight=0.0, progress=False,
+                               min_gap=2, max_gap=4, near=0.5, far=20.0, voxel_size=0.25)
+
+
+@pytest.fixture(scope="module")
+def one_scene(tmp_path_factory):
+    """A dataset directory holding the first scene of the packaged split only."""
+    root = tmp_path_factory.mktemp("one_scene")
+    src = packaged_test_split()
+    raw = read_raw_chunk(sorted(src.glob("*.torch"))[0])[0]
+    write_re10k_chunk(root / "000000.torch", [raw])
+    write_index(root, {"000000.torch": [str(raw["key"])]})
+    return str(root)
+
+
+def test_overfit_one_scene_lowers_loss(one_scene, tmp_path):
+    cfg = _tiny(TrainConfig(data=one_scene, out=str(tmp_path), steps=30, lr=2e-3,
+                            checkpoint_every=1000, flip=False, seed=1))
+    hist = train(cfg)
+    first = sum(h["mse"] for h in hist[:5]) / 5
+    last = sum(h["mse"] for h in hist[-5:]) / 5
+    assert last < 0.7 * first, (first, last)
+    assert os.path.exists(os.path.join(tmp_path, "checkpoint.pt"))  # written at the last step
+
+
+def test_resume_continues_exactly(one_scene, tmp_path):
+    base = _tiny(TrainConfig(data=one_scene, steps=4, checkpoint_every=2, seed=3))
+    full = train(dataclasses.replace(base, out=str(tmp_path / "full")))
+    part = dataclasses.replace(base, out=str(tmp_path / "part"))
+    train(dataclasses.replace(part, steps=2))
+    resumed = train(part, resume=True)
+    assert [h["step"] for h in resumed] == [3, 4]
+    for a, b in zip(full[2:], resumed):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-6, abs=1e-9)
+
+
+def test_flip_keeps_geometry_consistent():
+    """A mirrored image pair with mirrored cameras: pixels that match across views still match."""
+    ds = StepExamples(_tiny(TrainConfig(data=str(packaged_test_split()), depth_weight=1.0,
+                                        flip=False)))
+    views = ds[0]["context"]
+    flipped = flip_views(views)
+    assert bool((torch.linalg.det(flipped["viewmats"][:, :3, :3]) > 0.999).all())
+    for v in (views, flipped):
+        pts = unproject_depth(v["depths"], v["Ks"], v["viewmats"])  # [V, H, W, 3]
+        cam = torch.einsum("ij,hwj->hwi", v["viewmats"][1, :3, :3], pts[0]) + v["viewmats"][1, :3, 3]
+        uv = torch.einsum("ij,hwj->hwi", v["Ks"][1], cam)
+        v["uv01"] = uv[..., :2] / uv[..., 2:]
+    w = views["images"].shape[-1]
+    # view 0's pixel (i, W-1-j) in the flipped pair lands at x' = W - x of the original landing
+    mirrored = flipped["uv01"].flip(1)
+    ok = views["depths"][0] > 0
+    torch.testing.assert_close(mirrored[..., 0][ok], (w - views["uv01"][..., 0])[ok], atol=2e-3,
+                               rtol=0)
+    torch.testing.assert_close(mirrored[..., 1][ok], views["uv01"][..., 1][ok], atol=2e-3, rtol=0)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _grads(cfg: TrainConfig, rank: int, world: int):
+    torch.manual_seed(cfg.seed)
+    model = build_model(cfg)
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(model)
+    ds = StepExamples(cfg)
+    examples = list(_RankSlots(0, 1, cfg.batch_size, rank, world))
+    batch = _collate([ds[e] for e in examples])
+    pred, _, aux = render_targets(model, batch)
+    loss, _ = compute_loss(cfg, pred, batch, aux)
+    loss.backward()
+    return [p.grad.clone() for p in model.parameters()]
+
+
+def _ddp_worker(rank, world, port, cfg, out):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(world))
+    torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        grads = _grads(cfg, rank, world)
+        if rank == 0:
+            torch.save(grads, out)
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_ddp_two_processes_average_gradients(tmp_path):
+    cfg = _tiny(TrainConfig(data=str(packaged_test_split()), batch_size=1, seed=5, flip=True))
+    out = str(tmp_path / "ddp_grads.pt")
+    mp.spawn(_ddp_worker, args=(2, _free_port(), cfg, out), nprocs=2, join=True)
+    ddp = torch.load(out)
+    single = _grads(dataclasses.replace(cfg, batch_size=2), 0, 1)
+    assert len(ddp) == len(single)
+    scale = max(float(g.abs().max()) for g in single)
+    for a, b in zip(ddp, single):
+        # the same sums in another order (all-reduce) and per-scene rendering: fp32 rounding only
+        assert float((a - b).abs().max()) <= 1e-4 * scale
