@@ -32,7 +32,7 @@ def one_scene(tmp_path_factory):
 
 def test_overfit_one_scene_lowers_loss(one_scene, tmp_path):
     cfg = _tiny(TrainConfig(data=one_scene, out=str(tmp_path), steps=30, lr=2e-3,
-                            checkpoint_every=1000, flip=False, seed=1))
+                            checkpoint_every=1000, flip=False, seed=1, overfit=True))
     hist = train(cfg)
     first = sum(h["mse"] for h in hist[:5]) / 5
     last = sum(h["mse"] for h in hist[-5:]) / 5

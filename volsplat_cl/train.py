@@ -58,6 +58,7 @@ class TrainConfig:
     lpips_net: str = "alex"
     depth_weight: float = 0.0            # L1 on inverse depth against ground truth, if present
     flip: bool = True
+    overfit: bool = False                # repeat example 0 at every step (debugging, tests)
     eval_every: int = 0                  # 0: never
     eval_examples: int = 4
     checkpoint_every: int = 100
@@ -107,6 +108,8 @@ class StepExamples(Dataset):
         return self._cache[path][key]
 
     def __getitem__(self, e: int) -> dict:
+        if self.cfg.overfit:
+            e = 0
         gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + int(e))
         self.sampler.global_step = int(e) // max(1, self.examples_per_step)
         for _ in range(len(self.index)):
