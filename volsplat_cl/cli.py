@@ -46,7 +46,26 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("devices", help="list OpenCL platforms/devices and the chosen one")
     p.set_defaults(func=_cmd_devices)
+    # Sub-commands with parsers of their own take the rest of the command line verbatim.
+    for name, helptext in (("train", "train VolSplat (torchrun for several processes)"),
+                           ("make-data", "render synthetic RealEstate10K-format scenes")):
+        p = sub.add_parser(name, help=helptext, add_help=False)
+        p.add_argument("rest", nargs=argparse.REMAINDER)
+        p.set_defaults(func=_DELEGATES[name])
     return parser
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .train import train_main
+    return train_main(args.rest)
+
+
+def _cmd_make_data(args: argparse.Namespace) -> int:
+    from .data import make_data_main
+    return make_data_main(args.rest)
+
+
+_DELEGATES = {"train": _cmd_train, "make-data": _cmd_make_data}
 
 
 def main(argv: Optional[List[str]] = None) -> int:

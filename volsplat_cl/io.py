@@ -1,0 +1,202 @@
+"""Images, videos and camera files. Every writer goes through a temp file and a rename, so a
+reader never sees a half-written file."""
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import tempfile
+from typing import Dict, List, Sequence, Tuple
+
+import numpy as np
+import torch
+
+
+def _atomic_target(path: str, suffix: str):
+    directory = os.path.dirname(os.path.abspath(path)) or "."
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=directory)
+    os.close(fd)
+    return tmp
+
+
+def _to_uint8(image: torch.Tensor) -> np.ndarray:
+    """[H, W, 3] or [3, H, W] float in [0, 1] -> HxWx3 uint8 BGR (OpenCV's order)."""
+    if image.dim() == 3 and image.shape[0] == 3 and image.shape[-1] != 3:
+        image = image.permute(1, 2, 0)
+    arr = (image.detach().float().clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
+    return np.ascontiguousarray(arr[..., ::-1])
+
+
+def save_image(path: str, image: torch.Tensor) -> None:
+    import cv2
+
+    tmp = _atomic_target(path, pathlib.Path(path).suffix or ".png")
+    try:
+        if not cv2.imwrite(tmp, _to_uint8(image)):
+            raise OSError(f"could not encode {path}")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def read_image(path: str) -> torch.Tensor:
+    """[3, H, W] float32 in [0, 1]; a clear error for a missing or unreadable file."""
+    import cv2
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"image {path} does not exist")
+    arr = cv2.imread(path, cv2.IMREAD_COLOR)
+    if arr is None:
+        raise ValueError(f"image {path} could not be decoded")
+    return torch.from_numpy(arr[..., ::-1].copy()).permute(2, 0, 1).float() / 255.0
+
+
+def save_video(path: str, frames: Sequence[torch.Tensor], fps: float = 24.0) -> None:
+    """MP4 (mp4v) through OpenCV; frames [H, W, 3] in [0, 1]."""
+    import cv2
+
+    if not frames:
+        raise ValueError("save_video: no frames")
+    h, w = frames[0].shape[:2]
+    tmp = _atomic_target(path, ".mp4")
+    try:
+        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        if not writer.isOpened():
+            raise OSError(f"OpenCV cannot write MP4 video {path}")
+        for f in frames:
+            writer.write(_to_uint8(f))
+        writer.release()
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_json(path: str, obj) -> None:
+    tmp = _atomic_target(path, ".json")
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=1)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def read_cameras_json(path: str) -> List[Dict[str, object]]:
+    """cameras.json: ``[{"image": name, "K": 3x3 pixels, "viewmat": 4x4 world-to-camera}, ...]``
+    (OpenCV axes) or ``{"frames": [...]}``; each entry becomes {"image", "K", "viewmat"}."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"cameras file {path} does not exist")
+    try:
+        data = json.loads(pathlib.Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    frames = data.get("frames") if isinstance(data, dict) else data
+    if not isinstance(frames, list) or not frames:
+        raise ValueError(f"{path}: expected a non-empty list of cameras (or {{'frames': [...]}})")
+    out = []
+    for i, fr in enumerate(frames):
+        if not isinstance(fr, dict) or "K" not in fr or "viewmat" not in fr:
+            raise ValueError(f"{path}: camera #{i} needs 'K' (3x3) and 'viewmat' (4x4)")
+        K = torch.tensor(fr["K"], dtype=torch.float32)
+        vm = torch.tensor(fr["viewmat"], dtype=torch.float32)
+        if K.shape != (3, 3) or vm.shape != (4, 4):
+            raise ValueError(f"{path}: camera #{i}: K must be 3x3 and viewmat 4x4, got "
+                             f"{list(K.shape)} and {list(vm.shape)}")
+        out.append({"image": fr.get("image"), "K": K, "viewmat": vm})
+    return out
+
+
+def _qvec_to_rotmat(q: Sequence[float]) -> torch.Tensor:
+    from .model.gaussians import quat_to_rotmat
+    return quat_to_rotmat(torch.tensor(q, dtype=torch.float64)).float()
+
+
+def read_colmap_text(model_dir: str) -> List[Dict[str, object]]:
+    """A COLMAP text model (cameras.txt + images.txt) as {"image", "K", "viewmat"} entries.
+
+    COLMAP's camera frame is OpenCV's (x right, y down, z forward) and its pose is
+    world-to-camera, so R, t map directly; pixel coordinates put the first pixel's centre at
+    (0.5, 0.5), as DESIGN.md does. Models PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL/RADIAL/OPENCV
+    (distortion ignored, with the principal point and focal lengths kept)."""
+    cams_path = os.path.join(model_dir, "cameras.txt")
+    imgs_path = os.path.join(model_dir, "images.txt")
+    for p in (cams_path, imgs_path):
+        if not os.path.isfile(p):
+            raise FileNotFoundError(f"COLMAP model {model_dir} lacks {os.path.basename(p)}")
+    cameras = {}
+    for line in pathlib.Path(cams_path).read_text().splitlines():
+        if not line.strip() or line.startswith("#"):
+            continue
+        parts = line.split()
+        cam_id, model, params = int(parts[0]), parts[1], [float(x) for x in parts[4:]]
+        if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+            fx = fy = params[0]
+            cx, cy = params[1], params[2]
+        elif model in ("PINHOLE", "OPENCV", "FULL_OPENCV"):
+            fx, fy, cx, cy = params[:4]
+        else:
+            raise ValueError(f"{cams_path}: camera model {model} is not supported")
+        cameras[cam_id] = torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float32)
+    out = []
+    lines = [ln for ln in pathlib.Path(imgs_path).read_text().splitlines() if not ln.startswith("#")]
+    # images.txt alternates a pose line and a 2D-points line (possibly empty)
+    i = 0
+    while i < len(lines):
+        if not lines[i].strip():
+            i += 1
+            continue
+        parts = lines[i].split()
+        q = [float(x) for x in parts[1:5]]
+        t = torch.tensor([float(x) for x in parts[5:8]])
+        cam_id, name = int(parts[8]), parts[9]
+        if cam_id not in cameras:
+            raise ValueError(f"{imgs_path}: image {name} names unknown camera {cam_id}")
+        vm = torch.eye(4)
+        vm[:3, :3] = _qvec_to_rotmat(q)
+        vm[:3, 3] = t
+        out.append({"image": name, "K": cameras[cam_id], "viewmat": vm})
+        i += 2
+    if not out:
+        raise ValueError(f"{imgs_path}: no images")
+    return out
+
+
+def interpolate_cameras(viewmats: torch.Tensor, frames: int) -> torch.Tensor:
+    """A smooth path through the camera centres of ``viewmats`` [V,4,4] (slerp of rotations,
+    linear centres) with ``frames`` poses."""
+    from .model.gaussians import quat_to_rotmat, rotmat_to_quat
+
+    v = viewmats.shape[0]
+    c2w = torch.linalg.inv(viewmats.double())
+    quats = rotmat_to_quat(c2w[:, :3, :3])
+    centres = c2w[:, :3, 3]
+    out = []
+    for f in range(frames):
+        s = f / max(1, frames - 1) * (v - 1)
+        i = min(int(s), v - 2) if v > 1 else 0
+        a = s - i if v > 1 else 0.0
+        q0, q1 = quats[i], quats[min(i + 1, v - 1)]
+        if float((q0 * q1).sum()) < 0:
+            q1 = -q1
+        dot = min(float((q0 * q1).sum()), 1.0)
+        theta = np.arccos(dot)
+        if theta < 1e-6:
+            q = q0
+        else:
+            q = (np.sin((1 - a) * theta) * q0 + np.sin(a * theta) * q1) / np.sin(theta)
+        m = torch.eye(4, dtype=torch.float64)
+        m[:3, :3] = quat_to_rotmat(q)
+        m[:3, 3] = (1 - a) * centres[i] + a * centres[min(i + 1, v - 1)]
+        out.append(torch.linalg.inv(m))
+    return torch.stack(out).to(viewmats.dtype)
+
+
+def image_size_of(images: Sequence[torch.Tensor]) -> Tuple[int, int]:
+    sizes = {tuple(im.shape[-2:]) for im in images}
+    if len(sizes) != 1:
+        raise ValueError(f"all images must have the same size, got {sorted(sizes)}")
+    return sizes.pop()
