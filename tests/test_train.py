@@ -31,11 +31,14 @@ def one_scene(tmp_path_factory):
 
 
 def test_overfit_one_scene_lowers_loss(one_scene, tmp_path):
-    cfg = _tiny(TrainConfig(data=one_scene, out=str(tmp_path), steps=30, lr=2e-3,
-                            checkpoint_every=1000, flip=False, seed=1, overfit=True))
+    # One fixed example, lr 1e-3: measured here, the MSE falls ~3x within 10-15 steps
+    # (0.0068 -> 0.0025 by step 8); the bound asks for a 30% drop of the 3-step means.
+    cfg = _tiny(TrainConfig(data=one_scene, out=str(tmp_path), steps=15, lr=1e-3,
+                            checkpoint_every=1000, flip=False, seed=1, overfit=True,
+                            voxel_size=0.1))
     hist = train(cfg)
-    first = sum(h["mse"] for h in hist[:5]) / 5
-    last = sum(h["mse"] for h in hist[-5:]) / 5
+    first = sum(h["mse"] for h in hist[:3]) / 3
+    last = sum(h["mse"] for h in hist[-3:]) / 3
     assert last < 0.7 * first, (first, last)
     assert os.path.exists(os.path.join(tmp_path, "checkpoint.pt"))  # written at the last step
 
