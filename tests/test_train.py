@@ -14,9 +14,12 @@ from volsplat_cl.train import (StepExamples, TrainConfig, _collate, _RankSlots, 
                                compute_loss, flip_views, render_targets, train)
 
 
-def _tiny(cfg: TrainConfig) -> TrainConfig:
-    return dataclasses.replace(cfg, image_size=(32, 32), lpips_weight=0.0, progress=False,
-                               min_gap=2, max_gap=4, near=0.5, far=20.0, voxel_size=0.25)
+def _tiny(**overrides) -> TrainConfig:
+    """32x32 images, short context gaps, no LPIPS (its weights are a separate download)."""
+    values = dict(image_size=(32, 32), lpips_weight=0.0, progress=False, min_gap=2, max_gap=4,
+                  near=0.5, far=10.0, voxel_size=0.25)
+    values.update(overrides)
+    return TrainConfig(**values)
 
 
 @pytest.fixture(scope="module")
@@ -33,9 +36,8 @@ def one_scene(tmp_path_factory):
 def test_overfit_one_scene_lowers_loss(one_scene, tmp_path):
     # One fixed example, lr 1e-3: measured here, the MSE falls ~3x within 10-15 steps
     # (0.0068 -> 0.0025 by step 8); the bound asks for a 30% drop of the 3-step means.
-    cfg = _tiny(TrainConfig(data=one_scene, out=str(tmp_path), steps=15, lr=1e-3,
-                            checkpoint_every=1000, flip=False, seed=1, overfit=True,
-                            voxel_size=0.1))
+    cfg = _tiny(data=one_scene, out=str(tmp_path), steps=15, lr=1e-3, checkpoint_every=1000,
+                flip=False, seed=1, overfit=True, voxel_size=0.1)
     hist = train(cfg)
     first = sum(h["mse"] for h in hist[:3]) / 3
     last = sum(h["mse"] for h in hist[-3:]) / 3
@@ -44,7 +46,7 @@ def test_overfit_one_scene_lowers_loss(one_scene, tmp_path):
 
 
 def test_resume_continues_exactly(one_scene, tmp_path):
-    base = _tiny(TrainConfig(data=one_scene, steps=4, checkpoint_every=2, seed=3))
+    base = _tiny(data=one_scene, steps=4, checkpoint_every=2, seed=3)
     full = train(dataclasses.replace(base, out=str(tmp_path / "full")))
     part = dataclasses.replace(base, out=str(tmp_path / "part"))
     train(dataclasses.replace(part, steps=2))
@@ -56,8 +58,7 @@ def test_resume_continues_exactly(one_scene, tmp_path):
 
 def test_flip_keeps_geometry_consistent():
     """A mirrored image pair with mirrored cameras: pixels that match across views still match."""
-    ds = StepExamples(_tiny(TrainConfig(data=str(packaged_test_split()), depth_weight=1.0,
-                                        flip=False)))
+    ds = StepExamples(_tiny(data=str(packaged_test_split()), depth_weight=1.0, flip=False))
     views = ds[0]["context"]
     flipped = flip_views(views)
     assert bool((torch.linalg.det(flipped["viewmats"][:, :3, :3]) > 0.999).all())
@@ -108,7 +109,7 @@ def _ddp_worker(rank, world, port, cfg, out):
 
 
 def test_ddp_two_processes_average_gradients(tmp_path):
-    cfg = _tiny(TrainConfig(data=str(packaged_test_split()), batch_size=1, seed=5, flip=True))
+    cfg = _tiny(data=str(packaged_test_split()), batch_size=1, seed=5, flip=True)
     out = str(tmp_path / "ddp_grads.pt")
     mp.spawn(_ddp_worker, args=(2, _free_port(), cfg, out), nprocs=2, join=True)
     ddp = torch.load(out)
