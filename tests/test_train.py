@@ -49,7 +49,7 @@ def test_resume_continues_exactly(one_scene, tmp_path):
     base = _tiny(data=one_scene, steps=4, checkpoint_every=2, seed=3)
     full = train(dataclasses.replace(base, out=str(tmp_path / "full")))
     part = dataclasses.replace(base, out=str(tmp_path / "part"))
-    train(dataclasses.replace(part, steps=2))
+    train(part, stop_at=2)  # interrupted right after the step-2 checkpoint
     resumed = train(part, resume=True)
     assert [h["step"] for h in resumed] == [3, 4]
     for a, b in zip(full[2:], resumed):

@@ -311,8 +311,11 @@ def evaluate(model, cfg: TrainConfig, examples: int) -> Dict[str, float]:
     return {"val_psnr": float(np.mean(psnrs))}
 
 
-def train(cfg: TrainConfig, resume: bool = False) -> List[dict]:
-    """Run (or continue) training; returns the logged history of this process."""
+def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None) -> List[dict]:
+    """Run (or continue) training; returns the logged history of this process.
+
+    ``stop_at`` ends this run after that global step (as an interruption would; the schedule
+    still spans ``cfg.steps``)."""
     if not cfg.data:
         raise ValueError("TrainConfig.data: a dataset directory is required")
     rank, world = _init_distributed()
@@ -375,6 +378,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> List[dict]:
             if rank == 0 and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
                 save_checkpoint(ckpt, model, opt, sched, step, cfg)
                 _append_log(cfg.out, history[-1])
+            if stop_at is not None and step >= stop_at:
+                break
     if bar is not None:
         bar.close()
     return history
