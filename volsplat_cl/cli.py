@@ -50,8 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, helptext in (("train", "train VolSplat (torchrun for several processes)"),
                            ("make-data", "render synthetic RealEstate10K-format scenes")):
         p = sub.add_parser(name, help=helptext, add_help=False)
-        p.add_argument("rest", nargs=argparse.REMAINDER)
-        p.set_defaults(func=_DELEGATES[name])
+        p.set_defaults(func=_DELEGATES[name], delegate=True)
     return parser
 
 
@@ -69,7 +68,13 @@ _DELEGATES = {"train": _cmd_train, "make-data": _cmd_make_data}
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    # Delegated sub-commands parse their own options (all that follows the sub-command name).
+    args, rest = parser.parse_known_args(argv)
+    if getattr(args, "delegate", False):
+        args.rest = rest
+    elif rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
     # Global options become the environment the runtime reads, before it first starts.
     if args.backend:
         os.environ["VOLSPLAT_BACKEND"] = args.backend
