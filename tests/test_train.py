@@ -34,14 +34,15 @@ def one_scene(tmp_path_factory):
 
 
 def test_overfit_one_scene_lowers_loss(one_scene, tmp_path):
-    # One fixed example, lr 1e-3: measured here, the MSE falls ~3x within 10-15 steps
-    # (0.0068 -> 0.0025 by step 8); the bound asks for a 30% drop of the 3-step means.
-    cfg = _tiny(data=one_scene, out=str(tmp_path), steps=15, lr=1e-3, checkpoint_every=1000,
+    # One fixed example, lr 1e-3. Measured here the MSE falls ~3x (0.0079 -> 0.0028) once the
+    # depth locks in, which took 8 steps in one run and longer in another (the voxel set jumps
+    # as the depth moves), so the run is 30 steps and the bound a 40% drop of the means.
+    cfg = _tiny(data=one_scene, out=str(tmp_path), steps=30, lr=1e-3, checkpoint_every=1000,
                 flip=False, seed=1, overfit=True, voxel_size=0.1)
     hist = train(cfg)
     first = sum(h["mse"] for h in hist[:3]) / 3
-    last = sum(h["mse"] for h in hist[-3:]) / 3
-    assert last < 0.7 * first, (first, last)
+    last = sum(h["mse"] for h in hist[-5:]) / 5
+    assert last < 0.6 * first, (first, last)
     assert os.path.exists(os.path.join(tmp_path, "checkpoint.pt"))  # written at the last step
 
 
