@@ -150,6 +150,22 @@ def test_gradient_matches_reference_fp32():
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-6, atol=1e-7)
 
 
+@requires_opencl
+def test_backward_with_temporary_upstream_gradients():
+    # out.sum() hands the backward a stride-0 gradient, which it makes contiguous in a temporary:
+    # the queue must keep that temporary alive until the kernel has read it (found by the stress
+    # suite: later calls read freed memory, ~1e15 garbage).
+    pts = _clustered(3000)
+    feats = torch.randn(3000, 24, requires_grad=True)
+    for _ in range(4):
+        g = voxel_scatter_mean(pts, feats, 0.1, backend="opencl")
+        (grad,) = torch.autograd.grad(g.feats.sum(), feats)
+        counts = g.counts[g.point_to_voxel].to(torch.float32)
+        torch.testing.assert_close(grad, (1.0 / counts)[:, None].expand(-1, 24), rtol=1e-6,
+                                   atol=0)
+        torch.randn(3000, 24).sum()  # churn the allocator between calls
+
+
 @pytest.mark.parametrize("backend", ["torch", pytest.param("opencl", marks=requires_opencl)])
 def test_bad_inputs(backend):
     pts, feats = torch.rand(10, 3), torch.rand(10, 4)

@@ -302,13 +302,16 @@ class DeviceArray:
         cl = self.runtime.cl
         if self.numel == 0:
             return torch.empty(self.shape, dtype=self.dtype)
+        pending = self.runtime._pending_host_tensors()
         if self.host is not None:
             mapped, _ = cl.enqueue_map_buffer(self.runtime.queue, self.buf, cl.map_flags.READ, 0,
                                               (self.nbytes,), np.uint8, is_blocking=True)
             mapped.base.release(self.runtime.queue)
-            return self.host
-        out = torch.empty(self.shape, dtype=self.dtype)
-        cl.enqueue_copy(self.runtime.queue, _np_view(out), self.buf, is_blocking=True)
+            out = self.host
+        else:
+            out = torch.empty(self.shape, dtype=self.dtype)
+            cl.enqueue_copy(self.runtime.queue, _np_view(out), self.buf, is_blocking=True)
+        self.runtime._release_host_tensors(pending)
         return out
 
 
@@ -353,6 +356,7 @@ class Runtime:
         self._lock = threading.Lock()
         self.cl_dir = find_cl_dir()
         self.synchronous = os.environ.get("VOLSPLAT_CL_SYNC", "0").strip() not in ("", "0")
+        self._in_flight: List[torch.Tensor] = []
 
     @property
     def device_name(self) -> str:
@@ -431,7 +435,7 @@ class Runtime:
         kernel(self.queue, tuple(int(g) for g in global_size),
                None if local_size is None else tuple(int(l) for l in local_size), *args)
         if self.synchronous:
-            self.queue.finish()
+            self.finish()
 
     # ---- buffers -----------------------------------------------------------------------------
     def upload(self, t: torch.Tensor, writable: bool = False) -> DeviceArray:
@@ -443,16 +447,16 @@ class Runtime:
         cl = self.cl
         if t.numel() == 0:
             return DeviceArray(self, self._dummy(), t.shape, t.dtype, t)
+        # The queue may read ``t`` after the caller has dropped it (a temporary such as
+        # ``x.contiguous()``): it stays referenced until the next sync point.
+        self._in_flight.append(t)
         if self.limits.host_unified_memory:
             flags = (cl.mem_flags.READ_WRITE if writable else cl.mem_flags.READ_ONLY)
             buf = cl.Buffer(self.context, flags | cl.mem_flags.USE_HOST_PTR, hostbuf=_np_view(t))
             return DeviceArray(self, buf, t.shape, t.dtype, t)
         buf = self._allocate(t.numel() * t.element_size())
         cl.enqueue_copy(self.queue, buf, _np_view(t), is_blocking=False)
-        # keep ``t`` alive until the non-blocking copy has been consumed
-        arr = DeviceArray(self, buf, t.shape, t.dtype, None)
-        arr._keepalive = t
-        return arr
+        return DeviceArray(self, buf, t.shape, t.dtype, None)
 
     def empty(self, shape: Sequence[int], dtype: torch.dtype) -> DeviceArray:
         shape = tuple(int(s) for s in shape)
@@ -461,6 +465,7 @@ class Runtime:
             return DeviceArray(self, self._dummy(), shape, dtype, torch.empty(shape, dtype=dtype))
         if self.limits.host_unified_memory:
             host = torch.empty(shape, dtype=dtype)
+            self._in_flight.append(host)  # kernels may still write it after the caller drops it
             buf = self.cl.Buffer(self.context,
                                  self.cl.mem_flags.READ_WRITE | self.cl.mem_flags.USE_HOST_PTR,
                                  hostbuf=_np_view(host))
@@ -514,7 +519,18 @@ class Runtime:
         return self._dummy_buf
 
     def finish(self) -> None:
+        pending = self._pending_host_tensors()
         self.queue.finish()
+        self._release_host_tensors(pending)
+
+    # Host tensors that queued commands read or write (zero-copy buffers, non-blocking
+    # uploads). A blocking call waits for every command queued before it, so the tensors that
+    # were pending when it was issued can then be let go.
+    def _pending_host_tensors(self) -> int:
+        return len(self._in_flight)
+
+    def _release_host_tensors(self, count: int) -> None:
+        del self._in_flight[:count]
 
 
 def round_up(n: int, m: int) -> int:
