@@ -12,10 +12,11 @@ import sys
 import pytest
 
 import oclgrind_cases
+from volsplat_cl import runtime
 import oclgrind_shadow_repro
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-OCLGRIND_ICD = os.environ.get("VOLSPLAT_OCLGRIND_ICD", "/usr/lib/oclgrind/liboclgrind-rt-icd.so")
+OCLGRIND_ICD = runtime.OCLGRIND_ICD
 
 pytestmark = [
     pytest.mark.oclgrind,

@@ -11,6 +11,11 @@ def _cmd_devices(args: argparse.Namespace) -> int:
     from . import runtime
 
     devices = runtime.list_devices()
+    oclgrind = runtime.OCLGRIND_ICD
+    if os.path.exists(oclgrind) and not any(runtime._is_simulator(d) for d in devices):
+        # Debian's package registers no ICD file: the simulator is opt-in per process.
+        print(f"Oclgrind is installed but not enabled: OCL_ICD_FILENAMES={oclgrind} "
+              "VOLSPLAT_CL_DEVICE=oclgrind volsplat-cl ... runs on it")
     if not devices:
         print("no OpenCL platform/device found; ops run on the torch backend")
         return 0

@@ -32,6 +32,8 @@ import numpy as np
 import torch
 
 BACKENDS = ("auto", "opencl", "torch")
+# Where Debian's oclgrind package puts its ICD library (the simulator the Oclgrind tests use).
+OCLGRIND_ICD = os.environ.get("VOLSPLAT_OCLGRIND_ICD", "/usr/lib/oclgrind/liboclgrind-rt-icd.so")
 
 _TORCH_TO_NUMPY = {
     torch.float32: np.float32,
