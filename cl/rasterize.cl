@@ -532,6 +532,54 @@ HOT inline int row_span(const real_t mx, const real_t dy, __local const real_t *
 }
 #endif
 
+/* One-work-item path, TILE a multiple of 8: eight columns at a time in OpenCL vector types
+ * (CPU drivers map them to SIMD registers). Per lane the arithmetic is the scalar path's. */
+#if LOCAL == 1 && (TILE % 8) == 0
+#define VEC_PATH 1
+#ifdef REAL_IS_DOUBLE
+typedef double8 realv_t;
+typedef long8 rmask_t;
+#define TO_IMASK(m) convert_int8(m)
+#define TO_RMASK(m) convert_long8(m)
+#define VLOAD(p) vload8(0, (p))
+#define VSTORE(v, p) vstore8((v), 0, (p))
+#else
+typedef float8 realv_t;
+typedef int8 rmask_t;
+#define TO_IMASK(m) (m)
+#define TO_RMASK(m) (m)
+#define VLOAD(p) vload8(0, (p))
+#define VSTORE(v, p) vstore8((v), 0, (p))
+#endif
+#define LANE_I ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
+#ifdef REAL_IS_DOUBLE
+#define convert_realv convert_double8
+#else
+#define convert_realv convert_float8
+#endif
+
+HOT inline realv_t exp_negv(const realv_t x) {
+#ifdef REAL_IS_DOUBLE
+    return exp(-x);
+#else
+    const float8 t = fmax(-x * 1.4426950408889634f, -126.0f);
+    const float8 n = -convert_float8(convert_int8(0.5f - t));
+    const float8 f = (t - n) * 0.6931471805599453f;
+    const float8 p = 1.0f + f * (1.0f + f * (0.5f + f * (1.6666667e-1f + f * (4.1666668e-2f
+                     + f * (8.3333338e-3f + f * (1.3888889e-3f + f * 1.9841270e-4f))))));
+    return p * as_float8((convert_int8(n) + 127) << 23);
+#endif
+}
+
+/* lane sums in a fixed order */
+HOT inline real_t hsum(const realv_t v) {
+    return ((v.s0 + v.s1) + (v.s2 + v.s3)) + ((v.s4 + v.s5) + (v.s6 + v.s7));
+}
+HOT inline int hsum_int(const int8 v) {
+    return ((v.s0 + v.s1) + (v.s2 + v.s3)) + ((v.s4 + v.s5) + (v.s6 + v.s7));
+}
+#endif
+
 /* Column / row span [lo, hi] of the tile reached by the Gaussian's box (tile-local indices). */
 HOT inline void box_span(const real_t m, const real_t e, const int origin, const int size, int *lo,
                      int *hi) {
@@ -573,16 +621,16 @@ __kernel void rasterize_forward(
     real_t T[PIX_PER_ITEM];
     real_t acc[PIX_PER_ITEM * CHANNELS];
     int last[PIX_PER_ITEM], evals[PIX_PER_ITEM];
-    uchar done[PIX_PER_ITEM], stop[PIX_PER_ITEM];
+    int done[PIX_PER_ITEM], stop[PIX_PER_ITEM]; /* 0 or -1 (vector-mask convention) */
     int active = 0;
     for (int q = 0; q < PIX_PER_ITEM; ++q) {
         const int p = lid + q * LOCAL;
         const int inside = (p % TILE) < tile.w && (p / TILE) < tile.h;
         T[q] = 1;
-        for (int k = 0; k < CHANNELS; ++k) acc[q * CHANNELS + k] = 0;
+        for (int k = 0; k < CHANNELS; ++k) acc[k * PIX_PER_ITEM + q] = 0;
         last[q] = -1;
         evals[q] = 0;
-        done[q] = !inside;
+        done[q] = inside ? 0 : -1;
         stop[q] = 0;
         active += inside;
     }
@@ -605,6 +653,45 @@ __kernel void rasterize_forward(
             __local const real_t *gf = l_feat + CHANNELS * j;
             const real_t op = gm[5];
             const int s = (int)(first + j);
+#ifdef VEC_PATH
+            if (active == 0) break;
+            int c0, c1, r0, r1;
+            box_span(gm[0], gm[6], tile.x0, tile.w, &c0, &c1);
+            box_span(gm[1], gm[7], tile.y0, tile.h, &r0, &r1);
+            for (int r = r0; r <= r1; ++r) {
+                int cl = c0, ch = c1;
+                const real_t dy = gm[1] - ((real_t)(tile.y0 + r) + REAL_C(0.5));
+#ifdef ROW_SPANS
+                if (!row_span(gm[0], dy, gm, tile.x0, c0, c1, &cl, &ch)) continue;
+#endif
+                for (int cb = cl & ~7; cb <= ch; cb += 8) {
+                    const int q0 = r * TILE + cb;
+                    const int8 colv = (int8)(cb) + LANE_I;
+                    const int8 inspan = (colv >= (int8)(cl)) & (colv <= (int8)(ch));
+                    const realv_t px = convert_realv(colv + (int8)(tile.x0)) + REAL_C(0.5);
+                    const realv_t dx = (realv_t)(gm[0]) - px;
+                    const realv_t sigma = REAL_C(0.5) * (gm[2] * dx * dx + gm[4] * dy * dy) + gm[3] * dx * dy;
+                    const realv_t alpha = fmin((realv_t)(ALPHA_MAX), op * exp_negv(sigma));
+                    const int8 donev = vload8(0, done + q0);
+                    const int8 live = inspan & ~donev;
+                    const int8 ok = live & TO_IMASK(sigma >= 0) & TO_IMASK(alpha >= ALPHA_MIN);
+                    const realv_t Tv = VLOAD(T + q0);
+                    const realv_t next_T = Tv * (1 - alpha);
+                    const int8 halt = ok & TO_IMASK(next_T <= T_MIN); /* not composited */
+                    const int8 use = ok & ~halt;
+                    const rmask_t use_r = TO_RMASK(use);
+                    const realv_t w = select((realv_t)(0), alpha * Tv, use_r);
+                    for (int k = 0; k < CHANNELS; ++k)
+                        VSTORE(VLOAD(acc + k * PIX_PER_ITEM + q0) + w * gf[k], acc + k * PIX_PER_ITEM + q0);
+                    VSTORE(select(Tv, next_T, use_r), T + q0);
+                    vstore8(select(vload8(0, last + q0), (int8)(s), use), 0, last + q0);
+                    vstore8(donev | halt, 0, done + q0);
+                    vstore8(vload8(0, stop + q0) | halt, 0, stop + q0);
+                    vstore8(vload8(0, evals + q0) - live, 0, evals + q0); /* live lanes are -1 */
+                    active += hsum_int(halt);
+                }
+            }
+#else
 #if LOCAL == 1
             if (active == 0) break;
             int c0, c1, r0, r1;
@@ -635,17 +722,18 @@ __kernel void rasterize_forward(
                     if (alpha < ALPHA_MIN) continue;
                     const real_t next_T = T[q] * (1 - alpha);
                     if (next_T <= T_MIN) { /* this Gaussian is not composited */
-                        done[q] = 1;
-                        stop[q] = 1;
+                        done[q] = -1;
+                        stop[q] = -1;
                         active -= 1;
                         continue;
                     }
                     const real_t w = alpha * T[q];
-                    for (int k = 0; k < CHANNELS; ++k) acc[q * CHANNELS + k] += w * gf[k];
+                    for (int k = 0; k < CHANNELS; ++k) acc[k * PIX_PER_ITEM + q] += w * gf[k];
                     T[q] = next_T;
                     last[q] = s;
                 }
             }
+#endif /* VEC_PATH */
         }
     }
 
@@ -655,14 +743,14 @@ __kernel void rasterize_forward(
         if (col >= tile.w || r >= tile.h) continue;
         const size_t pix = ((size_t)cam * height + (size_t)(tile.y0 + r)) * width + (size_t)(tile.x0 + col);
         for (int k = 0; k < CHANNELS; ++k) {
-            real_t v = acc[q * CHANNELS + k];
+            real_t v = acc[k * PIX_PER_ITEM + q];
             if (has_bg && k < COLOR_DIM) v += T[q] * backgrounds[cam * CHANNELS + k];
             out_feats[pix * CHANNELS + k] = v;
         }
         out_T[pix] = T[q];
         last_index[pix] = last[q];
         n_evals[pix] = evals[q];
-        stopped[pix] = stop[q];
+        stopped[pix] = stop[q] != 0;
     }
 }
 
@@ -715,8 +803,8 @@ __kernel void rasterize_backward(
         real_t dot = 0;
         for (int k = 0; k < CHANNELS; ++k) {
             const real_t v = inside ? grad_feats[pix * CHANNELS + k] : 0;
-            v_out[q * CHANNELS + k] = v;
-            buf[q * CHANNELS + k] = 0;
+            v_out[k * PIX_PER_ITEM + q] = v;
+            buf[k * PIX_PER_ITEM + q] = 0;
             if (has_bg && k < COLOR_DIM) dot += v * backgrounds[cam * CHANNELS + k];
         }
         bg_dot[q] = dot;
@@ -747,6 +835,55 @@ __kernel void rasterize_backward(
             const int s = (int)(first + j);
             real_t g[GRAD_STRIDE];
             for (int k = 0; k < GRAD_STRIDE; ++k) g[k] = 0;
+#ifdef VEC_PATH
+            int c0, c1, r0, r1;
+            box_span(gm[0], gm[6], tile.x0, tile.w, &c0, &c1);
+            box_span(gm[1], gm[7], tile.y0, tile.h, &r0, &r1);
+            realv_t gv[GRAD_STRIDE];
+            for (int k = 0; k < GRAD_STRIDE; ++k) gv[k] = (realv_t)(0);
+            for (int r = r0; r <= r1; ++r) {
+                int cl = c0, ch = c1;
+                const real_t dy = gm[1] - ((real_t)(tile.y0 + r) + REAL_C(0.5));
+#ifdef ROW_SPANS
+                if (!row_span(gm[0], dy, gm, tile.x0, c0, c1, &cl, &ch)) continue;
+#endif
+                for (int cb = cl & ~7; cb <= ch; cb += 8) {
+                    const int q0 = r * TILE + cb;
+                    const int8 colv = (int8)(cb) + LANE_I;
+                    const int8 inspan = (colv >= (int8)(cl)) & (colv <= (int8)(ch));
+                    const realv_t px = convert_realv(colv + (int8)(tile.x0)) + REAL_C(0.5);
+                    const realv_t dx = (realv_t)(gm[0]) - px;
+                    const realv_t sigma = REAL_C(0.5) * (gm[2] * dx * dx + gm[4] * dy * dy) + gm[3] * dx * dy;
+                    const realv_t vis = exp_negv(sigma);
+                    const realv_t alpha = fmin((realv_t)(ALPHA_MAX), op * vis);
+                    const int8 ok = inspan & ((int8)(s) <= vload8(0, last + q0))
+                                    & TO_IMASK(sigma >= 0) & TO_IMASK(alpha >= ALPHA_MIN);
+                    const rmask_t ok_r = TO_RMASK(ok);
+                    const realv_t ra = 1 / (1 - alpha);
+                    const realv_t Tq = select(VLOAD(T + q0), VLOAD(T + q0) * ra, ok_r);
+                    VSTORE(Tq, T + q0);
+                    const realv_t fac = alpha * Tq;
+                    realv_t v_alpha = (realv_t)(0);
+                    for (int k = 0; k < CHANNELS; ++k) {
+                        const realv_t vo = VLOAD(v_out + k * PIX_PER_ITEM + q0);
+                        const realv_t bq = VLOAD(buf + k * PIX_PER_ITEM + q0);
+                        gv[6 + k] += select((realv_t)(0), fac * vo, ok_r);
+                        v_alpha += (gf[k] * Tq - bq * ra) * vo;
+                        VSTORE(select(bq, bq + gf[k] * fac, ok_r), buf + k * PIX_PER_ITEM + q0);
+                    }
+                    v_alpha += VLOAD(T_final + q0) * ra * (VLOAD(v_a_out + q0) - VLOAD(bg_dot + q0));
+                    const rmask_t un_r = TO_RMASK(ok & TO_IMASK(op * vis <= ALPHA_MAX));
+                    const realv_t v_sigma = select((realv_t)(0), -op * vis * v_alpha, un_r);
+                    gv[0] += v_sigma * (gm[2] * dx + gm[3] * dy);
+                    gv[1] += v_sigma * (gm[3] * dx + gm[4] * dy);
+                    gv[2] += REAL_C(0.5) * v_sigma * dx * dx;
+                    gv[3] += v_sigma * dx * dy;
+                    gv[4] += REAL_C(0.5) * v_sigma * dy * dy;
+                    gv[5] += select((realv_t)(0), vis * v_alpha, un_r);
+                }
+            }
+            for (int k = 0; k < GRAD_STRIDE; ++k) g[k] = hsum(gv[k]);
+#else
 #if LOCAL == 1
             int c0, c1, r0, r1;
             box_span(gm[0], gm[6], tile.x0, tile.w, &c0, &c1);
@@ -779,10 +916,10 @@ __kernel void rasterize_backward(
                     const real_t fac = alpha * T[q];
                     real_t v_alpha = 0;
                     for (int k = 0; k < CHANNELS; ++k) {
-                        const real_t vo = v_out[q * CHANNELS + k];
+                        const real_t vo = v_out[k * PIX_PER_ITEM + q];
                         g[6 + k] += fac * vo;
-                        v_alpha += (gf[k] * T[q] - buf[q * CHANNELS + k] * ra) * vo;
-                        buf[q * CHANNELS + k] += gf[k] * fac;
+                        v_alpha += (gf[k] * T[q] - buf[k * PIX_PER_ITEM + q] * ra) * vo;
+                        buf[k * PIX_PER_ITEM + q] += gf[k] * fac;
                     }
                     v_alpha += T_final[q] * ra * (v_a_out[q] - bg_dot[q]);
                     if (op * vis <= ALPHA_MAX) {
@@ -796,6 +933,7 @@ __kernel void rasterize_backward(
                     }
                 }
             }
+#endif /* VEC_PATH */
 #if LOCAL > 1
             for (int k = 0; k < GRAD_STRIDE; ++k) l_red[k * LOCAL + lid] = g[k];
             barrier(CLK_LOCAL_MEM_FENCE);
