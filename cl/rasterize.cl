@@ -19,9 +19,14 @@
  * does not depend on tiles, so every cull below is a conservative superset test and the image
  * is the same with or without it.
  *
+ * Within a tile, LOCAL == 1 (CPU drivers) walks only each Gaussian's alpha box, row by row
+ * (with ROW_SPANS: only the ellipse's span of each row), eight columns at a time in vector
+ * types when TILE is a multiple of 8; LOCAL > 1 (GPUs) gives each work-item TILE^2 / LOCAL
+ * pixels and reduces the per-pair gradients in local memory.
+ *
  * Compile-time defines: CHANNELS (composited channels), DEPTH_CHANNEL (1 if the last channel is
  * the camera depth), TILE (tile side), LOCAL (work-items per tile group), BATCH (Gaussians staged
- * per round), REAL_IS_DOUBLE.
+ * per round), ROW_SPANS (per-row ellipse spans, needs fp64), REAL_IS_DOUBLE.
  */
 #include "common.h"
 
