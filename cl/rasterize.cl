@@ -57,6 +57,8 @@
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 #endif
 #define TILE_PIXELS (TILE * TILE)
+/* Pixel (row, column) in a tile is computed as r = p / TILE, col = p - r * TILE, never with
+ * `%`: LLVM fuses a div/rem pair with a `freeze` instruction that Oclgrind cannot simulate. */
 #define PIX_PER_ITEM (TILE_PIXELS / LOCAL)
 #define GRAD_STRIDE (6 + CHANNELS)
 #define GEOM 9 /* staged per Gaussian: mean x, y, conic a, b, c, opacity, box x, y, threshold */ /* per pair: mean2d x, y, conic a, b, c, opacity, channels */
@@ -492,7 +494,7 @@ inline void stage_batch(const uint first, const int count, const int lid,
         gm[2] = conics[3 * id];
         gm[3] = conics[3 * id + 1];
         gm[4] = conics[3 * id + 2];
-        gm[5] = opacities[id % n];
+        gm[5] = opacities[id - (id / n) * n];
         gm[6] = extents[2 * id];
         gm[7] = extents[2 * id + 1];
         gm[8] = quad_threshold(gm[5]);
@@ -630,7 +632,7 @@ __kernel void rasterize_forward(
     int active = 0;
     for (int q = 0; q < PIX_PER_ITEM; ++q) {
         const int p = lid + q * LOCAL;
-        const int inside = (p % TILE) < tile.w && (p / TILE) < tile.h;
+        const int inside = (p - (p / TILE) * TILE) < tile.w && (p / TILE) < tile.h;
         T[q] = 1;
         for (int k = 0; k < CHANNELS; ++k) acc[k * PIX_PER_ITEM + q] = 0;
         last[q] = -1;
@@ -715,7 +717,7 @@ __kernel void rasterize_forward(
             for (int q = 0; q < PIX_PER_ITEM; ++q) {
                 {
                     const int p = lid + q * LOCAL;
-                    const int r = p / TILE, col = p % TILE;
+                    const int r = p / TILE, col = p - r * TILE;
 #endif
                     if (done[q]) continue;
                     real_t dx, dy;
@@ -744,7 +746,7 @@ __kernel void rasterize_forward(
 
     for (int q = 0; q < PIX_PER_ITEM; ++q) {
         const int p = lid + q * LOCAL;
-        const int r = p / TILE, col = p % TILE;
+        const int r = p / TILE, col = p - r * TILE;
         if (col >= tile.w || r >= tile.h) continue;
         const size_t pix = ((size_t)cam * height + (size_t)(tile.y0 + r)) * width + (size_t)(tile.x0 + col);
         for (int k = 0; k < CHANNELS; ++k) {
@@ -796,7 +798,7 @@ __kernel void rasterize_backward(
     int max_last = -1;
     for (int q = 0; q < PIX_PER_ITEM; ++q) {
         const int p = lid + q * LOCAL;
-        const int r = p / TILE, col = p % TILE;
+        const int r = p / TILE, col = p - r * TILE;
         const int inside = col < tile.w && r < tile.h;
         const size_t pix = ((size_t)cam * height + (size_t)(tile.y0 + min(r, tile.h - 1))) * width
                            + (size_t)(tile.x0 + min(col, tile.w - 1));
@@ -906,7 +908,7 @@ __kernel void rasterize_backward(
             for (int q = 0; q < PIX_PER_ITEM; ++q) {
                 {
                     const int p = lid + q * LOCAL;
-                    const int r = p / TILE, col = p % TILE;
+                    const int r = p / TILE, col = p - r * TILE;
 #endif
                     if (s > last[q]) continue;
                     real_t dx, dy;
