@@ -63,11 +63,18 @@ def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float
     return statistics.median(times)
 
 
-def matmul_gflops(repeats: int = 5) -> float:
-    a = torch.randn(1024, 1024)
-    b = torch.randn(1024, 1024)
-    ms = _median_ms(lambda: a @ b, repeats)
-    return 2 * 1024 ** 3 / (ms * 1e6)
+def _interleaved_medians(fns: Dict[str, Callable[[], object]], repeats: int) -> Dict[str, float]:
+    """Median milliseconds of each function, run round-robin (one call of each per round, after
+    one warm-up round) so that every engine sees the same load on a shared machine."""
+    for fn in fns.values():
+        fn()
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - t0) * 1e3)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def _dense(feats, coords, weight, ks, stride, grid):
@@ -90,10 +97,11 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
         raise RuntimeError("the benchmark needs an OpenCL device")
     # quick: a quarter of the sites in a 64^3 grid (the same surface density)
     n_sites, grid = (12500, 64) if quick else (50000, 128)
-    repeats = 3 if quick else 5
+    repeats = 3 if quick else 7
     coords = surface_coords(n_sites, grid)
     rt = get_runtime()
-    peak = matmul_gflops()
+    # torch fp32 matmul at 1024^2, timed within each case's rounds: the machine's practical peak
+    mm_a, mm_b = torch.randn(1024, 1024), torch.randn(1024, 1024)
     rows = []
     cases = [("64->64 3^3 subm", 64, 64, 3, 1), ("164->64 3^3 subm", 164, 64, 3, 1),
              ("64->64 2^3 stride 2", 64, 64, 2, 2)]
@@ -104,9 +112,6 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
         feats = torch.randn(coords.shape[0], cin)
         weight = torch.randn(ks ** 3, cin, cout) / math.sqrt(cin * ks ** 3)
         bias = torch.randn(cout)
-        build_ms = _median_ms(lambda: build_kernel_map_opencl(coords, ks, stride), repeats)
-        build_ref_ms = _median_ms(lambda: build_kernel_map_reference(coords, ks, stride),
-                                  repeats)
         kmap = build_kernel_map(coords, ks, stride, backend="opencl")
         flops = 2.0 * kmap.num_pairs * cin * cout
 
@@ -130,17 +135,21 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
             out.backward(torch.ones_like(out))
             return out
 
-        ms_cl = _median_ms(fwd_cl, repeats)
-        # the unfused variant (gathered copy of the input rows, then the same GEMM)
-        ms_unfused = _median_ms(lambda: _conv_opencl(feats, weight, bias, kmap, fused=False),
-                                repeats)
-        ms_ref = _median_ms(fwd_ref, repeats)
-        ms_fb_cl = _median_ms(fb_cl, repeats)
-        ms_fb_ref = _median_ms(fb_ref, repeats)
-        # the bare GEMMs of the reference, no gather/scatter (a pair count never exceeds M)
-        gemm_ms = _median_ms(lambda: [feats[:b - a] @ weight[k] for k, (a, b) in
-                                      enumerate(zip(kmap.offsets[:-1], kmap.offsets[1:]))
-                                      if b > a], repeats)
+        ms = _interleaved_medians({
+            "fwd": fwd_cl,
+            # the unfused variant: a gathered copy of the input rows, then the same GEMM
+            "unfused": lambda: _conv_opencl(feats, weight, bias, kmap, fused=False),
+            "ref": fwd_ref,
+            # the bare GEMMs of the reference, no gather/scatter (a pair count never exceeds M)
+            "gemm": lambda: [feats[:b - a] @ weight[k] for k, (a, b) in
+                             enumerate(zip(kmap.offsets[:-1], kmap.offsets[1:])) if b > a],
+            "fb": fb_cl, "fb_ref": fb_ref,
+            "build": lambda: build_kernel_map_opencl(coords, ks, stride),
+            "build_ref": lambda: build_kernel_map_reference(coords, ks, stride),
+            "matmul": lambda: mm_a @ mm_b,
+        }, repeats)
+        ms_cl, ms_fb_cl = ms["fwd"], ms["fb"]
+        peak = 2 * 1024 ** 3 / (ms["matmul"] * 1e6)
         dense_ms = float("nan")
         if cin <= 64:  # the dense 164-channel grid alone would take 1.4 GB
             with torch.no_grad():
@@ -158,15 +167,15 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
         g_err = max(_errors(a, b)[1] for a, b in zip(g_cl, (fr.grad, wr.grad, br.grad)))
         rows.append({
             "case": name, "sites": coords.shape[0], "pairs": kmap.num_pairs,
-            "fwd_ms": ms_cl, "unfused_fwd_ms": ms_unfused, "ref_fwd_ms": ms_ref, "fwd_speedup": ms_ref / ms_cl,
-            "gemm_only_ms": gemm_ms,
-            "fwdbwd_ms": ms_fb_cl, "ref_fwdbwd_ms": ms_fb_ref,
-            "fwdbwd_speedup": ms_fb_ref / ms_fb_cl,
+            "fwd_ms": ms_cl, "unfused_fwd_ms": ms["unfused"], "ref_fwd_ms": ms["ref"],
+            "fwd_speedup": ms["ref"] / ms_cl, "gemm_only_ms": ms["gemm"],
+            "fwdbwd_ms": ms_fb_cl, "ref_fwdbwd_ms": ms["fb_ref"],
+            "fwdbwd_speedup": ms["fb_ref"] / ms_fb_cl,
             "dense_fwd_ms": dense_ms, "vs_dense": dense_ms / ms_cl,
             "fwd_gflops": flops / (ms_cl * 1e6), "fwdbwd_gflops": 3 * flops / (ms_fb_cl * 1e6),
             "matmul_gflops": peak, "fwd_peak_frac": flops / (ms_cl * 1e6) / peak,
             "max_abs_err": abs_err, "max_rel_err": rel_err, "grad_max_rel_err": g_err,
-            "map_build_ms": build_ms, "ref_map_build_ms": build_ref_ms,
+            "map_build_ms": ms["build"], "ref_map_build_ms": ms["build_ref"],
             "device": rt.device_name,
         })
     return rows

@@ -492,8 +492,9 @@ class GemmConfig:
     fused: bool    # gather inside the GEMM tile (else gather into a buffer first)
 
 
-# Chosen by measurement (bench/bench_sparse_conv.py): gathering inside the tile is faster than a
-# gathered copy on PoCL; see the closing note of issue 4.
+# Chosen by measurement (bench/bench_sparse_conv.py, 50k surface sites, PoCL on 2 EPYC cores):
+# gathering inside the tile beats a gathered copy + the same GEMM by 2x (64->64 subm: 83 vs
+# 165 ms, 164->64: 106 vs 237 ms, stride 2: 6 vs 16 ms).
 FUSED_GATHER = True
 
 
