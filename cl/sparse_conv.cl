@@ -406,6 +406,72 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
     }
 }
 
+#if TK >= CIN
+/* All offsets in one launch (CPU drivers): work-item = one part of the map, i.e. a chunk of
+ * outputs in the order the map's queries were visited; its pairs of offset k are
+ * [slots[k * nparts + part], the next slot) (the scanned counts of kmap_query_sorted), and no
+ * other work-item touches its output rows, so it walks the offsets in turn with no atomics and
+ * one launch instead of one per offset. The work-group stages W_k in local memory per offset.
+ * Offsets are visited first (the one that covers every output once, which stores with the
+ * bias; -1: none, the rows were filled with the bias) and then in ascending order, as the
+ * per-offset launches do, so both paths give the same sums.
+ * Global (nparts rounded up to the local size, ceil(COUT / CT)). */
+__kernel void sconv_gemm_parts(__global const real_t *x, __global const real_t *w,
+                               __global const int *pair_in, __global const int *pair_out,
+                               __global const uint *slots, const uint nparts, const uint kvol,
+                               const uint npairs, const int first, __global real_t *out,
+                               __global const real_t *bias, const int has_bias) {
+    __local real_t wl[CIN * CT];
+    const uint lid = get_local_id(0), lsize = get_local_size(0);
+    const uint part = get_global_id(0);
+    const uint ct0 = get_group_id(1) * CT;
+    for (uint kk = 0; kk < kvol; ++kk) {
+        const uint k = first < 0 ? kk : (kk == 0 ? (uint)first : (kk <= (uint)first ? kk - 1 : kk));
+        const int accumulate = first < 0 || kk > 0;
+        barrier(CLK_LOCAL_MEM_FENCE); /* the previous offset's tile is consumed */
+        for (uint e = lid; e < CIN * CTV; e += lsize) {
+            const uint c = e / CTV, col = ct0 + (e % CTV) * VW;
+            const vec_t val = col < COUT ? VLOAD(0, w + ((size_t)k * CIN + c) * COUT + col)
+                                         : (vec_t)(0);
+            VSTORE(val, e, wl);
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+        if (part >= nparts) continue;
+        const size_t slot = (size_t)k * nparts + part;
+        const uint pbeg = slots[slot];
+        const uint pend = slot + 1 < (size_t)kvol * nparts ? slots[slot + 1] : npairs;
+        for (uint pb = pbeg; pb < pend; pb += R) {
+            vec_t acc[R][CTV];
+            UNROLL for (int r = 0; r < R; ++r)
+                UNROLL for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
+            int src[R];
+            UNROLL for (int r = 0; r < R; ++r) src[r] = pb + r < pend ? pair_in[pb + r] : -1;
+            for (uint c = 0; c < CIN; ++c) {
+                real_t a[R];
+                UNROLL for (int r = 0; r < R; ++r)
+                    a[r] = src[r] >= 0 ? x[(size_t)src[r] * CIN + c] : REAL_C(0.0);
+                UNROLL for (int v = 0; v < CTV; ++v) {
+                    const vec_t bw = VLOAD(v, wl + c * CT);
+                    UNROLL for (int r = 0; r < R; ++r) acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
+                }
+            }
+            UNROLL for (int r = 0; r < R; ++r) {
+                if (pb + r >= pend) break;
+                __global real_t *o = out + (size_t)pair_out[pb + r] * COUT;
+                UNROLL for (int v = 0; v < CTV; ++v) {
+                    const uint col = ct0 + v * VW;
+                    if (col >= COUT) break;
+                    vec_t val = acc[r][v];
+                    if (accumulate) val += VLOAD(0, o + col);
+                    else if (has_bias) val += VLOAD(0, bias + col);
+                    VSTORE(val, 0, o + col);
+                }
+            }
+        }
+    }
+}
+#endif
+
 /* out[m, COUT] = bias (or 0): the start of an accumulation. */
 __kernel void sconv_fill_bias(__global real_t *out, const uint m, __global const real_t *bias,
                               const int has_bias) {

@@ -231,16 +231,19 @@ def test_opencl_forward_backward_match_reference(ks, stride, transposed):
     sc.GemmConfig(ct=40, vw=1, rows=4, blocks=1, tk=24, local=16, ri=5, pch=3, fused=False),
     sc.GemmConfig(ct=32, vw=8, rows=4, blocks=3, tk=24, local=8, ri=4, pch=16, fused=False),
 ])
-def test_gemm_launch_shapes(cfg):
-    """The GEMM and weight-gradient kernels are correct for every tile shape (GPU-like,
-    chunked input channels, column tails, unfused gather, pair chunks), not only the one this
-    device picks."""
+@pytest.mark.parametrize("parts", [True, False])
+def test_gemm_launch_shapes(cfg, parts):
+    """The GEMM (all offsets in one launch, or one launch per offset) and weight-gradient
+    kernels are correct for every tile shape (GPU-like, chunked input channels, column tails,
+    unfused gather, pair chunks), not only the one this device picks."""
     coords = random_coords(300, extent=7, seed=6)
     feats, weight, bias = _data(coords, cin=24, cout=40, ks=3)
     kmap = build_kernel_map(coords, 3, 1, backend="opencl")
-    out = sc._conv_opencl(feats, weight, bias, kmap, cfg=cfg)
+    out = sc._conv_opencl(feats, weight, bias, kmap, cfg=cfg, parts=parts)
     torch.testing.assert_close(out, sparse_conv3d_reference(feats, kmap, weight, bias),
                                atol=ATOL, rtol=RTOL)
+    if not parts:
+        return
     grad_out = torch.randn(out.shape)
     w = weight.clone().requires_grad_()
     (sparse_conv3d_reference(feats, kmap, w) * grad_out).sum().backward()

@@ -67,6 +67,11 @@ class KernelMap:
     dev_in: Optional[DeviceArray] = None
     dev_out: Optional[DeviceArray] = None
     dev_offsets: Optional[DeviceArray] = None
+    # device maps built in query order: the pairs of offset k for the outputs of part p start
+    # at part_slots[k * nparts + p] (each part owns its output rows), see sconv_gemm_parts
+    part_slots: Optional[DeviceArray] = None
+    nparts: int = 0
+    submanifold: bool = False  # stride 1 onto the input sites themselves
 
     @property
     def kernel_volume(self) -> int:
@@ -85,6 +90,12 @@ class KernelMap:
         return KernelMap(self.kernel_size, self.stride, not self.transposed, self.n_out,
                          self.n_in, self.out_coords, self.pair_out, self.pair_in, self.offsets,
                          self.dev_out, self.dev_in, self.dev_offsets)
+
+    @property
+    def symmetric(self) -> bool:
+        """A submanifold map of an odd kernel: its adjoint is itself with offset k read as
+        kvol - 1 - k (delta -> -delta), so input gradients run on the same map."""
+        return self.submanifold and self.kernel_size % 2 == 1
 
     def device_arrays(self, rt) -> Tuple[DeviceArray, DeviceArray, DeviceArray]:
         if self.dev_in is None:
@@ -192,7 +203,8 @@ def build_kernel_map_reference(coords: torch.Tensor, kernel_size: int = 3, strid
         outs.append(rows.to(torch.int32))
         offsets.append(offsets[-1] + rows.numel())
     return KernelMap(kernel_size, stride, transposed, n_in, out_coords.shape[0], out_coords,
-                     torch.cat(ins), torch.cat(outs), offsets)
+                     torch.cat(ins), torch.cat(outs), offsets,
+                     submanifold=out_coords is coords and stride == 1 and not transposed)
 
 
 @dataclasses.dataclass
@@ -319,6 +331,7 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
         return KernelMap(kernel_size, stride, transposed, n_in, 0, out_coords, empty,
                          empty.clone(), [0] * (kvol + 1))
     offsets = rt.empty((kvol + 1,), torch.int32)
+    part_slots, nparts = None, 0
     if qorder is not None and not transposed and kernel_size <= _MAX_SORTED_KS:
         # merge join: per (offset, chunk of queries) counts -> scan -> pairs written in place
         chunk = _QUERY_CHUNK
@@ -336,6 +349,7 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
                 pair_out.buf)
         _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), slots.buf, counts.buf,
                 u32(nparts), u32(kvol), offsets.buf)
+        part_slots = slots
     else:
         # binary search per query, 0/1 flags -> scan -> compaction (pairs by output row)
         flags = rt.scratch((total_entries,), torch.int32)
@@ -353,7 +367,8 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
     offs = offsets.torch().tolist()
     index.check_unique()
     return KernelMap(kernel_size, stride, transposed, n_in, nq, out_coords, pair_in.torch(),
-                     pair_out.torch(), offs, pair_in, pair_out, offsets)
+                     pair_out.torch(), offs, pair_in, pair_out, offsets, part_slots, nparts,
+                     submanifold=out_coords is coords and stride == 1 and not transposed)
 
 
 class KernelMapCache:
@@ -548,15 +563,18 @@ def _padded_channels(rt, channels: int, dtype: torch.dtype) -> int:
 
 def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],
                  kmap: KernelMap, fused: Optional[bool] = None,
-                 cfg: Optional[GemmConfig] = None) -> torch.Tensor:
-    """out[n_out, Cout] = bias + sum_k scatter(gather(x, pair_in_k) . W_k, pair_out_k)."""
+                 cfg: Optional[GemmConfig] = None, parts: Optional[bool] = None) -> torch.Tensor:
+    """out[n_out, Cout] = bias + sum_k scatter(gather(x, pair_in_k) . W_k, pair_out_k).
+
+    parts: all offsets in one launch over the map's parts (default on CPU drivers when the map
+    has them), else one launch per non-empty offset."""
     rt = get_runtime()
     cout = weight.shape[2]
     padded = _padded_channels(rt, cout, x.dtype) if cfg is None else cout
     if padded != cout:
         weight = torch.nn.functional.pad(weight, (0, padded - cout))
         bias = None if bias is None else torch.nn.functional.pad(bias, (0, padded - cout))
-        return _conv_opencl(x, weight, bias, kmap, fused)[:, :cout].contiguous()
+        return _conv_opencl(x, weight, bias, kmap, fused, parts=parts)[:, :cout].contiguous()
     dtype = x.dtype
     cin, cout = weight.shape[1], weight.shape[2]
     n_out = kmap.n_out
@@ -577,6 +595,17 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
         fill = rt.kernel(_PROGRAM, "sconv_fill_bias", _defines(rt, dtype, cin, cout, cfg))
         _launch(rt, fill, (n_out * cout,), out.buf, np.uint32(n_out), dbias.buf, has_bias)
     if cin == 0:
+        return out.torch()
+    if parts is None:
+        parts = rt.limits.is_cpu and cfg.fused
+    if parts and kmap.part_slots is not None and cfg.tk >= cin:
+        # one launch for all offsets (CPU drivers: saves a launch and a wake-up per offset)
+        kern = rt.kernel(_PROGRAM, "sconv_gemm_parts", _defines(rt, dtype, cin, cout, cfg))
+        local = min(cfg.local, rt.work_group_size(kern, cfg.local))
+        rt.launch(kern, (kmap.nparts, -(-cout // cfg.ct)), (local, 1), dx.buf, dw.buf,
+                  d_in.buf, d_out.buf, kmap.part_slots.buf, np.uint32(kmap.nparts),
+                  np.uint32(len(counts)), np.uint32(kmap.num_pairs),
+                  np.int32(-1 if first is None else first), out.buf, dbias.buf, has_bias)
         return out.torch()
     order = ([first] if first is not None else []) + [k for k in range(len(counts))
                                                       if k != first and counts[k]]
@@ -666,8 +695,13 @@ class _SparseConv3dOpenCL(torch.autograd.Function):
         grad_out = grad_out.contiguous()
         grad_feats = grad_weight = grad_bias = None
         if ctx.needs_input_grad[0]:
-            grad_feats = _conv_opencl(grad_out, weight.transpose(1, 2).contiguous(), None,
-                                      kmap.swapped())
+            if kmap.symmetric:
+                # the adjoint of a submanifold map is the map itself with delta -> -delta
+                grad_feats = _conv_opencl(grad_out, weight.flip(0).transpose(1, 2).contiguous(),
+                                          None, kmap)
+            else:
+                grad_feats = _conv_opencl(grad_out, weight.transpose(1, 2).contiguous(), None,
+                                          kmap.swapped())
         if ctx.needs_input_grad[1]:
             grad_weight = _weight_grad_opencl(feats.contiguous(), grad_out, kmap)
         if ctx.has_bias and ctx.needs_input_grad[2]:
