@@ -12,7 +12,9 @@
  * offset.
  *
  * Convolution. Within one offset every output row appears at most once, so processing the
- * offsets in turn (one launch each, empty offsets skipped) accumulates without atomics. The GEMM
+ * offsets in turn (one launch each, empty offsets skipped) accumulates without atomics; maps
+ * built in query order also split into parts that own their output rows, so one launch can walk
+ * all offsets per part (sconv_gemm_parts, used on CPU drivers). The GEMM
  * gathers its input rows inside the tile: a work-group stages the offset's weight tile
  * [TK][CT] in local memory, every work-item keeps R pairs x CT output channels in registers
  * (CT / VW vectors per pair) and reads the gathered input scalars straight from their rows.

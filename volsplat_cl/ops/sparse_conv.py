@@ -1,10 +1,12 @@
 """Sparse 3D convolution as gather-GEMM-scatter (DESIGN.md, kernel family 3).
 
 ``sparse_conv3d`` builds (or reuses) a :class:`KernelMap` -- per kernel offset the (input row,
-output row) pairs -- and runs cl/sparse_conv.cl: one fused gather-GEMM-scatter launch per
-non-empty offset (no float atomics: within an offset an output row appears once), the same
-kernel on the swapped map for the input gradient, a tiled reduction over the pairs for the
-weight gradient. ``sparse_conv3d_reference`` (index_select + mm + index_add_ per offset) and
+output row) pairs -- and runs cl/sparse_conv.cl: a fused gather-GEMM-scatter, one launch per
+non-empty offset or (CPU drivers, maps built in query order) one launch walking all offsets per
+part of the outputs; no float atomics either way (within an offset an output row appears once).
+The input gradient is the same kernel on the adjoint map (for a submanifold map of an odd
+kernel: the map itself with flipped weights), the weight gradient a tiled reduction over the
+pairs. ``sparse_conv3d_reference`` (index_select + mm + index_add_ per offset) and
 ``build_kernel_map_reference`` (torch.sort + searchsorted) are the torch backend and the tests'
 oracle. Both backends give the same pairs per offset (grouped by offset; the reference sorts
 them by output row, the device map by the outputs' (b, i, j, k) order -- the same order when the
