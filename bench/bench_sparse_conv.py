@@ -182,7 +182,8 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
 
 
 def _table(rows) -> str:
-    cols = ["case", "pairs", "fwd_ms", "unfused_fwd_ms", "ref_fwd_ms", "fwd_speedup", "gemm_only_ms", "fwdbwd_ms",
+    cols = ["case", "pairs", "fwd_ms", "unfused_fwd_ms", "ref_fwd_ms", "fwd_speedup",
+            "gemm_only_ms", "fwdbwd_ms",
             "ref_fwdbwd_ms", "fwdbwd_speedup", "dense_fwd_ms", "vs_dense", "fwd_gflops",
             "fwdbwd_gflops", "matmul_gflops", "max_rel_err", "grad_max_rel_err", "map_build_ms",
             "ref_map_build_ms"]

@@ -261,7 +261,8 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
             found_per_z[tz] += found >= 0 ? 1u : 0u;
         }
     }
-    for (int tz = 0; tz < ks; ++tz) counts[(size_t)(dxy * ks + tz) * nparts + part] = found_per_z[tz];
+    for (int tz = 0; tz < ks; ++tz)
+        counts[(size_t)(dxy * ks + tz) * nparts + part] = found_per_z[tz];
 }
 
 /* Pairs of the merge-join map: each (part, dxy) work-item writes its found entries in query
@@ -385,7 +386,8 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
                 a[r] = src[r] >= 0 ? x[(size_t)src[r] * CIN + k0 + c] : REAL_C(0.0);
             UNROLL for (int v = 0; v < CTV; ++v) {
                 const vec_t bw = VLOAD(v, wl + c * CT);
-                UNROLL for (int r = 0; r < R; ++r) acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
+                UNROLL for (int r = 0; r < R; ++r)
+                    acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
             }
         }
 #if TK < CIN
@@ -454,7 +456,8 @@ __kernel void sconv_gemm_parts(__global const real_t *x, __global const real_t *
                     a[r] = src[r] >= 0 ? x[(size_t)src[r] * CIN + c] : REAL_C(0.0);
                 UNROLL for (int v = 0; v < CTV; ++v) {
                     const vec_t bw = VLOAD(v, wl + c * CT);
-                    UNROLL for (int r = 0; r < R; ++r) acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
+                    UNROLL for (int r = 0; r < R; ++r)
+                        acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
                 }
             }
             UNROLL for (int r = 0; r < R; ++r) {
@@ -529,7 +532,8 @@ __kernel void sconv_weight_grad(__global const real_t *x, __global const real_t 
                 UNROLL for (int i = 0; i < RI; ++i) a[i] = ci0 + i < CIN ? xr[i] : REAL_C(0.0);
                 UNROLL for (int v = 0; v < CTV; ++v) {
                     const vec_t gv = VLOAD(v, gl + pp * CT);
-                    UNROLL for (int i = 0; i < RI; ++i) acc[i][v] = FMA((vec_t)(a[i]), gv, acc[i][v]);
+                    UNROLL for (int i = 0; i < RI; ++i)
+                        acc[i][v] = FMA((vec_t)(a[i]), gv, acc[i][v]);
                 }
             }
         }

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Tuple
 
 import torch
 from torch import nn
@@ -213,7 +213,7 @@ class SparseUNet(nn.Module):
         self.head = SparseConv(ch[0], cfg.in_channels, 1, backend=be)
 
     def forward(self, feats: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-        """feats [M, in_channels], coords [M, 4] int32 (b, i, j, k) -> residual R [M, in_channels]."""
+        """feats [M, in_channels], coords [M, 4] int32 (b, i, j, k) -> residual R, same shape."""
         if feats.dim() != 2 or feats.shape[1] != self.config.in_channels:
             raise ValueError(f"feats must have shape [M, {self.config.in_channels}], got "
                              f"{list(feats.shape)}")
