@@ -330,3 +330,17 @@ def test_bad_inputs(backend):
     far[0, 1] = 2 ** 30
     with pytest.raises(ValueError, match="2\\^30"):
         sparse_conv3d(feats, far, weight, bias, backend=backend)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("ks,stride", [(3, 1), (3, 2)])
+def test_forward_onto_given_out_coords(backend, ks, stride):
+    """Forward convolution read at given output sites (any order, any subset)."""
+    coords = random_coords(150, seed=11)
+    out_coords = random_coords(80, extent=6 // stride + 1, seed=12)
+    feats, weight, bias = _data(coords, ks=ks)
+    out, oc = sparse_conv3d(feats, coords, weight, bias, ks, stride, out_coords=out_coords,
+                            backend=backend)
+    assert oc is out_coords
+    ref = dense_conv_oracle(feats, coords, weight, bias, ks, stride, out_coords)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=RTOL)
