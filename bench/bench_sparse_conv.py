@@ -196,9 +196,14 @@ def _table(rows) -> str:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="12.5k sites in 64^3, fewer repeats")
+    parser.add_argument("--torch-threads", type=int, default=0,
+                        help="torch intra-op threads for the torch engines (default: torch's)")
     args = parser.parse_args(argv)
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
     rows = run(quick=args.quick)
-    print(f"device: {rows[0]['device']}, sites {rows[0]['sites']}")
+    print(f"device: {rows[0]['device']}, sites {rows[0]['sites']}, "
+          f"torch threads {torch.get_num_threads()}")
     print(_table(rows))
 
 
