@@ -73,21 +73,17 @@ inline ulong pack_key(int b, int x, int y, int z, int4 lo, ulong s1, ulong s2, u
            + (ulong)(z - lo.s3);
 }
 
-/* keys[n] of (b, floor(i/div), floor(j/div), floor(k/div)) relative to lo. */
+/* keys[n] of (b, floor(i/div), floor(j/div), floor(k/div)) relative to lo, and rows[r] = r:
+ * the values sorted with the keys (their argsort). */
 __kernel void kmap_pack_keys(__global const int *coords, const uint n, const int4 lo,
                              const ulong s1, const ulong s2, const ulong s3, const int div,
-                             __global ulong *keys) {
+                             __global ulong *keys, __global uint *rows) {
     const uint r = get_global_id(0);
     if (r >= n) return;
+    rows[r] = r;
     __global const int *c = coords + 4 * (size_t)r;
     keys[r] = pack_key(c[0], floor_div(c[1], div), floor_div(c[2], div), floor_div(c[3], div),
                        lo, s1, s2, s3);
-}
-
-/* rows[i] = i: the values sorted with the keys (their argsort). */
-__kernel void kmap_iota(__global uint *rows, const uint n) {
-    const uint i = get_global_id(0);
-    if (i < n) rows[i] = i;
 }
 
 /* err[0] = 1 when two sorted keys are equal (duplicate coordinates). Several work-items may

@@ -249,12 +249,13 @@ def _sort_coords(rt, coords: torch.Tensor, div: int, dev_coords: DeviceArray = N
     n = coords.shape[0]
     dev = dev_coords if dev_coords is not None else rt.upload(coords)
     keys = rt.scratch((n,), torch.int64)
+    # our own identity values (radix_sort_pairs' default launches with a driver-chosen local
+    # size, which PoCL recompiles for every new n)
+    rows = rt.scratch((n,), torch.int32)
     u64 = np.uint64
     _launch(rt, rt.kernel(_PROGRAM, "kmap_pack_keys"), (n,), dev.buf, np.uint32(n), _int4(lo),
-              u64(spans[1]), u64(spans[2]), u64(spans[3]), np.int32(div), keys.buf)
+            u64(spans[1]), u64(spans[2]), u64(spans[3]), np.int32(div), keys.buf, rows.buf)
     key_bits = bits_needed(int(np.prod(spans, dtype=object)) - 1)
-    rows = rt.scratch((n,), torch.int32)  # our own identity values: a fixed-local-size launch
-    _launch(rt, rt.kernel(_PROGRAM, "kmap_iota"), (n,), rows.buf, np.uint32(n))
     skeys, perm = radix_sort_pairs(rt, keys, n, key_bits, rows)
     return lo, hi, spans, skeys, perm, dev
 
