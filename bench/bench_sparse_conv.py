@@ -17,7 +17,7 @@ import argparse
 import math
 import statistics
 import time
-from typing import Callable, Dict, List
+from typing import Callable, Dict, List, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -63,18 +63,23 @@ def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float
     return statistics.median(times)
 
 
-def _interleaved_medians(fns: Dict[str, Callable[[], object]], repeats: int) -> Dict[str, float]:
-    """Median milliseconds of each function, run round-robin (one call of each per round, after
-    one warm-up round) so that every engine sees the same load on a shared machine."""
+def _interleaved_medians(fns: Dict[str, Callable[[], object]], repeats: int
+                         ) -> Tuple[Dict[str, float], Dict[str, float]]:
+    """Median wall and process-CPU milliseconds of each function, run round-robin (one call of
+    each per round, after one warm-up round) so that every engine sees the same load on a
+    shared machine. CPU time counts every thread of the process (torch's spinning included)."""
     for fn in fns.values():
         fn()
-    times = {name: [] for name in fns}
+    wall = {name: [] for name in fns}
+    cpu = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
-            times[name].append((time.perf_counter() - t0) * 1e3)
-    return {name: statistics.median(t) for name, t in times.items()}
+            wall[name].append((time.perf_counter() - t0) * 1e3)
+            cpu[name].append((time.process_time() - c0) * 1e3)
+    med = lambda d: {name: statistics.median(t) for name, t in d.items()}  # noqa: E731
+    return med(wall), med(cpu)
 
 
 def _dense(feats, coords, weight, ks, stride, grid):
@@ -135,7 +140,7 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
             out.backward(torch.ones_like(out))
             return out
 
-        ms = _interleaved_medians({
+        ms, cpu = _interleaved_medians({
             "fwd": fwd_cl,
             # the unfused variant: a gathered copy of the input rows, then the same GEMM
             "unfused": lambda: _conv_opencl(feats, weight, bias, kmap, fused=False),
@@ -176,17 +181,23 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
             "matmul_gflops": peak, "fwd_peak_frac": flops / (ms_cl * 1e6) / peak,
             "max_abs_err": abs_err, "max_rel_err": rel_err, "grad_max_rel_err": g_err,
             "map_build_ms": ms["build"], "ref_map_build_ms": ms["build_ref"],
+            "fwd_cpu_ms": cpu["fwd"], "ref_fwd_cpu_ms": cpu["ref"],
+            "fwdbwd_cpu_ms": cpu["fb"], "ref_fwdbwd_cpu_ms": cpu["fb_ref"],
+            "map_build_cpu_ms": cpu["build"],
             "device": rt.device_name,
         })
     return rows
 
 
-def _table(rows) -> str:
-    cols = ["case", "pairs", "fwd_ms", "unfused_fwd_ms", "ref_fwd_ms", "fwd_speedup",
-            "gemm_only_ms", "fwdbwd_ms",
-            "ref_fwdbwd_ms", "fwdbwd_speedup", "dense_fwd_ms", "vs_dense", "fwd_gflops",
-            "fwdbwd_gflops", "matmul_gflops", "max_rel_err", "grad_max_rel_err", "map_build_ms",
-            "ref_map_build_ms"]
+WALL_COLUMNS = ["case", "pairs", "fwd_ms", "unfused_fwd_ms", "ref_fwd_ms", "fwd_speedup",
+                "gemm_only_ms", "fwdbwd_ms", "ref_fwdbwd_ms", "fwdbwd_speedup", "dense_fwd_ms",
+                "vs_dense", "map_build_ms", "ref_map_build_ms"]
+RATE_COLUMNS = ["case", "fwd_gflops", "fwdbwd_gflops", "matmul_gflops", "fwd_peak_frac",
+                "max_rel_err", "grad_max_rel_err", "fwd_cpu_ms", "ref_fwd_cpu_ms",
+                "fwdbwd_cpu_ms", "ref_fwdbwd_cpu_ms", "map_build_cpu_ms"]
+
+
+def _table(rows, cols) -> str:
     fmt = lambda v: f"{v:.3g}" if isinstance(v, float) else str(v)  # noqa: E731
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
@@ -204,7 +215,9 @@ def main(argv=None) -> None:
     rows = run(quick=args.quick)
     print(f"device: {rows[0]['device']}, sites {rows[0]['sites']}, "
           f"torch threads {torch.get_num_threads()}")
-    print(_table(rows))
+    print(_table(rows, WALL_COLUMNS))
+    print()
+    print(_table(rows, RATE_COLUMNS))
 
 
 if __name__ == "__main__":
