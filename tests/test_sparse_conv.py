@@ -228,7 +228,9 @@ def test_opencl_forward_backward_match_reference(ks, stride, transposed):
 @pytest.mark.parametrize("cfg", [
     sc.GemmConfig(ct=16, vw=4, rows=3, blocks=2, tk=8, local=4, ri=3, pch=5, fused=True),
     sc.GemmConfig(ct=8, vw=8, rows=1, blocks=5, tk=24, local=1, ri=1, pch=64, fused=True),
-    sc.GemmConfig(ct=40, vw=1, rows=4, blocks=1, tk=24, local=16, ri=5, pch=3, fused=False),
+    # more shapes (each one is a kernel build): run with -m slow
+    pytest.param(sc.GemmConfig(ct=40, vw=1, rows=4, blocks=1, tk=24, local=16, ri=5, pch=3,
+                               fused=False), marks=pytest.mark.slow),
     sc.GemmConfig(ct=32, vw=8, rows=4, blocks=3, tk=24, local=8, ri=4, pch=16, fused=False),
 ])
 @pytest.mark.parametrize("parts", [True, False])

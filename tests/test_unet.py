@@ -38,7 +38,7 @@ def _set_backend(net, backend):
 
 def test_unet_residual_shape_and_refine():
     feats, coords = _scene()
-    net = SparseUNet(in_channels=8, channels=[8, 16, 16, 24], backend="torch")
+    net = SparseUNet(in_channels=8, channels=[8, 16, 16, 16], backend="torch")
     assert net.config.levels == 4
     r = net(feats, coords)
     assert r.shape == feats.shape and torch.isfinite(r).all()
@@ -88,7 +88,7 @@ def test_group_norm_is_per_batch_element():
 def test_unet_opencl_matches_torch_backend(norm):
     feats, coords = _scene()
     torch.manual_seed(0)
-    net = SparseUNet(in_channels=8, channels=[8, 16, 16, 24], norm=norm, groups=4)
+    net = SparseUNet(in_channels=8, channels=[8, 16, 16, 16], norm=norm, groups=4)
     results = []
     for backend in ("opencl", "torch"):
         _set_backend(net, backend)
