@@ -17,7 +17,7 @@ import argparse
 import math
 import statistics
 import time
-from typing import Callable, Dict, List
+from typing import Callable, Dict, List, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -63,11 +63,23 @@ def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float
     return statistics.median(times)
 
 
-def matmul_gflops(repeats: int = 5) -> float:
-    a = torch.randn(1024, 1024)
-    b = torch.randn(1024, 1024)
-    ms = _median_ms(lambda: a @ b, repeats)
-    return 2 * 1024 ** 3 / (ms * 1e6)
+def _interleaved_medians(fns: Dict[str, Callable[[], object]], repeats: int
+                         ) -> Tuple[Dict[str, float], Dict[str, float]]:
+    """Median wall and process-CPU milliseconds of each function, run round-robin (one call of
+    each per round, after one warm-up round) so that every engine sees the same load on a
+    shared machine. CPU time counts every thread of the process (torch's spinning included)."""
+    for fn in fns.values():
+        fn()
+    wall = {name: [] for name in fns}
+    cpu = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            wall[name].append((time.perf_counter() - t0) * 1e3)
+            cpu[name].append((time.process_time() - c0) * 1e3)
+    med = lambda d: {name: statistics.median(t) for name, t in d.items()}  # noqa: E731
+    return med(wall), med(cpu)
 
 
 def _dense(feats, coords, weight, ks, stride, grid):
@@ -90,10 +102,11 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
         raise RuntimeError("the benchmark needs an OpenCL device")
     # quick: a quarter of the sites in a 64^3 grid (the same surface density)
     n_sites, grid = (12500, 64) if quick else (50000, 128)
-    repeats = 3 if quick else 5
+    repeats = 3 if quick else 7
     coords = surface_coords(n_sites, grid)
     rt = get_runtime()
-    peak = matmul_gflops()
+    # torch fp32 matmul at 1024^2, timed within each case's rounds: the machine's practical peak
+    mm_a, mm_b = torch.randn(1024, 1024), torch.randn(1024, 1024)
     rows = []
     cases = [("64->64 3^3 subm", 64, 64, 3, 1), ("164->64 3^3 subm", 164, 64, 3, 1),
              ("64->64 2^3 stride 2", 64, 64, 2, 2)]
@@ -104,9 +117,6 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
         feats = torch.randn(coords.shape[0], cin)
         weight = torch.randn(ks ** 3, cin, cout) / math.sqrt(cin * ks ** 3)
         bias = torch.randn(cout)
-        build_ms = _median_ms(lambda: build_kernel_map_opencl(coords, ks, stride), repeats)
-        build_ref_ms = _median_ms(lambda: build_kernel_map_reference(coords, ks, stride),
-                                  repeats)
         kmap = build_kernel_map(coords, ks, stride, backend="opencl")
         flops = 2.0 * kmap.num_pairs * cin * cout
 
@@ -130,17 +140,21 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
             out.backward(torch.ones_like(out))
             return out
 
-        ms_cl = _median_ms(fwd_cl, repeats)
-        # the unfused variant (gathered copy of the input rows, then the same GEMM)
-        ms_unfused = _median_ms(lambda: _conv_opencl(feats, weight, bias, kmap, fused=False),
-                                repeats)
-        ms_ref = _median_ms(fwd_ref, repeats)
-        ms_fb_cl = _median_ms(fb_cl, repeats)
-        ms_fb_ref = _median_ms(fb_ref, repeats)
-        # the bare GEMMs of the reference, no gather/scatter (a pair count never exceeds M)
-        gemm_ms = _median_ms(lambda: [feats[:b - a] @ weight[k] for k, (a, b) in
-                                      enumerate(zip(kmap.offsets[:-1], kmap.offsets[1:]))
-                                      if b > a], repeats)
+        ms, cpu = _interleaved_medians({
+            "fwd": fwd_cl,
+            # the unfused variant: a gathered copy of the input rows, then the same GEMM
+            "unfused": lambda: _conv_opencl(feats, weight, bias, kmap, fused=False),
+            "ref": fwd_ref,
+            # the bare GEMMs of the reference, no gather/scatter (a pair count never exceeds M)
+            "gemm": lambda: [feats[:b - a] @ weight[k] for k, (a, b) in
+                             enumerate(zip(kmap.offsets[:-1], kmap.offsets[1:])) if b > a],
+            "fb": fb_cl, "fb_ref": fb_ref,
+            "build": lambda: build_kernel_map_opencl(coords, ks, stride),
+            "build_ref": lambda: build_kernel_map_reference(coords, ks, stride),
+            "matmul": lambda: mm_a @ mm_b,
+        }, repeats)
+        ms_cl, ms_fb_cl = ms["fwd"], ms["fb"]
+        peak = 2 * 1024 ** 3 / (ms["matmul"] * 1e6)
         dense_ms = float("nan")
         if cin <= 64:  # the dense 164-channel grid alone would take 1.4 GB
             with torch.no_grad():
@@ -158,25 +172,32 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
         g_err = max(_errors(a, b)[1] for a, b in zip(g_cl, (fr.grad, wr.grad, br.grad)))
         rows.append({
             "case": name, "sites": coords.shape[0], "pairs": kmap.num_pairs,
-            "fwd_ms": ms_cl, "unfused_fwd_ms": ms_unfused, "ref_fwd_ms": ms_ref, "fwd_speedup": ms_ref / ms_cl,
-            "gemm_only_ms": gemm_ms,
-            "fwdbwd_ms": ms_fb_cl, "ref_fwdbwd_ms": ms_fb_ref,
-            "fwdbwd_speedup": ms_fb_ref / ms_fb_cl,
+            "fwd_ms": ms_cl, "unfused_fwd_ms": ms["unfused"], "ref_fwd_ms": ms["ref"],
+            "fwd_speedup": ms["ref"] / ms_cl, "gemm_only_ms": ms["gemm"],
+            "fwdbwd_ms": ms_fb_cl, "ref_fwdbwd_ms": ms["fb_ref"],
+            "fwdbwd_speedup": ms["fb_ref"] / ms_fb_cl,
             "dense_fwd_ms": dense_ms, "vs_dense": dense_ms / ms_cl,
             "fwd_gflops": flops / (ms_cl * 1e6), "fwdbwd_gflops": 3 * flops / (ms_fb_cl * 1e6),
             "matmul_gflops": peak, "fwd_peak_frac": flops / (ms_cl * 1e6) / peak,
             "max_abs_err": abs_err, "max_rel_err": rel_err, "grad_max_rel_err": g_err,
-            "map_build_ms": build_ms, "ref_map_build_ms": build_ref_ms,
+            "map_build_ms": ms["build"], "ref_map_build_ms": ms["build_ref"],
+            "fwd_cpu_ms": cpu["fwd"], "ref_fwd_cpu_ms": cpu["ref"],
+            "fwdbwd_cpu_ms": cpu["fb"], "ref_fwdbwd_cpu_ms": cpu["fb_ref"],
+            "map_build_cpu_ms": cpu["build"],
             "device": rt.device_name,
         })
     return rows
 
 
-def _table(rows) -> str:
-    cols = ["case", "pairs", "fwd_ms", "unfused_fwd_ms", "ref_fwd_ms", "fwd_speedup", "gemm_only_ms", "fwdbwd_ms",
-            "ref_fwdbwd_ms", "fwdbwd_speedup", "dense_fwd_ms", "vs_dense", "fwd_gflops",
-            "fwdbwd_gflops", "matmul_gflops", "max_rel_err", "grad_max_rel_err", "map_build_ms",
-            "ref_map_build_ms"]
+WALL_COLUMNS = ["case", "pairs", "fwd_ms", "unfused_fwd_ms", "ref_fwd_ms", "fwd_speedup",
+                "gemm_only_ms", "fwdbwd_ms", "ref_fwdbwd_ms", "fwdbwd_speedup", "dense_fwd_ms",
+                "vs_dense", "map_build_ms", "ref_map_build_ms"]
+RATE_COLUMNS = ["case", "fwd_gflops", "fwdbwd_gflops", "matmul_gflops", "fwd_peak_frac",
+                "max_rel_err", "grad_max_rel_err", "fwd_cpu_ms", "ref_fwd_cpu_ms",
+                "fwdbwd_cpu_ms", "ref_fwdbwd_cpu_ms", "map_build_cpu_ms"]
+
+
+def _table(rows, cols) -> str:
     fmt = lambda v: f"{v:.3g}" if isinstance(v, float) else str(v)  # noqa: E731
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
@@ -186,10 +207,17 @@ def _table(rows) -> str:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="12.5k sites in 64^3, fewer repeats")
+    parser.add_argument("--torch-threads", type=int, default=0,
+                        help="torch intra-op threads for the torch engines (default: torch's)")
     args = parser.parse_args(argv)
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
     rows = run(quick=args.quick)
-    print(f"device: {rows[0]['device']}, sites {rows[0]['sites']}")
-    print(_table(rows))
+    print(f"device: {rows[0]['device']}, sites {rows[0]['sites']}, "
+          f"torch threads {torch.get_num_threads()}")
+    print(_table(rows, WALL_COLUMNS))
+    print()
+    print(_table(rows, RATE_COLUMNS))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,9 @@
  * offset.
  *
  * Convolution. Within one offset every output row appears at most once, so processing the
- * offsets in turn (one launch each, empty offsets skipped) accumulates without atomics. The GEMM
+ * offsets in turn (one launch each, empty offsets skipped) accumulates without atomics; maps
+ * built in query order also split into parts that own their output rows, so one launch can walk
+ * all offsets per part (sconv_gemm_parts, used on CPU drivers). The GEMM
  * gathers its input rows inside the tile: a work-group stages the offset's weight tile
  * [TK][CT] in local memory, every work-item keeps R pairs x CT output channels in registers
  * (CT / VW vectors per pair) and reads the gathered input scalars straight from their rows.
@@ -71,21 +73,17 @@ inline ulong pack_key(int b, int x, int y, int z, int4 lo, ulong s1, ulong s2, u
            + (ulong)(z - lo.s3);
 }
 
-/* keys[n] of (b, floor(i/div), floor(j/div), floor(k/div)) relative to lo. */
+/* keys[n] of (b, floor(i/div), floor(j/div), floor(k/div)) relative to lo, and rows[r] = r:
+ * the values sorted with the keys (their argsort). */
 __kernel void kmap_pack_keys(__global const int *coords, const uint n, const int4 lo,
                              const ulong s1, const ulong s2, const ulong s3, const int div,
-                             __global ulong *keys) {
+                             __global ulong *keys, __global uint *rows) {
     const uint r = get_global_id(0);
     if (r >= n) return;
+    rows[r] = r;
     __global const int *c = coords + 4 * (size_t)r;
     keys[r] = pack_key(c[0], floor_div(c[1], div), floor_div(c[2], div), floor_div(c[3], div),
                        lo, s1, s2, s3);
-}
-
-/* rows[i] = i: the values sorted with the keys (their argsort). */
-__kernel void kmap_iota(__global uint *rows, const uint n) {
-    const uint i = get_global_id(0);
-    if (i < n) rows[i] = i;
 }
 
 /* err[0] = 1 when two sorted keys are equal (duplicate coordinates). Several work-items may
@@ -259,7 +257,8 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
             found_per_z[tz] += found >= 0 ? 1u : 0u;
         }
     }
-    for (int tz = 0; tz < ks; ++tz) counts[(size_t)(dxy * ks + tz) * nparts + part] = found_per_z[tz];
+    for (int tz = 0; tz < ks; ++tz)
+        counts[(size_t)(dxy * ks + tz) * nparts + part] = found_per_z[tz];
 }
 
 /* Pairs of the merge-join map: each (part, dxy) work-item writes its found entries in query
@@ -383,7 +382,8 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
                 a[r] = src[r] >= 0 ? x[(size_t)src[r] * CIN + k0 + c] : REAL_C(0.0);
             UNROLL for (int v = 0; v < CTV; ++v) {
                 const vec_t bw = VLOAD(v, wl + c * CT);
-                UNROLL for (int r = 0; r < R; ++r) acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
+                UNROLL for (int r = 0; r < R; ++r)
+                    acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
             }
         }
 #if TK < CIN
@@ -405,6 +405,73 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
         }
     }
 }
+
+#if TK >= CIN
+/* All offsets in one launch (CPU drivers): work-item = one part of the map, i.e. a chunk of
+ * outputs in the order the map's queries were visited; its pairs of offset k are
+ * [slots[k * nparts + part], the next slot) (the scanned counts of kmap_query_sorted), and no
+ * other work-item touches its output rows, so it walks the offsets in turn with no atomics and
+ * one launch instead of one per offset. The work-group stages W_k in local memory per offset.
+ * Offsets are visited first (the one that covers every output once, which stores with the
+ * bias; -1: none, the rows were filled with the bias) and then in ascending order, as the
+ * per-offset launches do, so both paths give the same sums.
+ * Global (nparts rounded up to the local size, ceil(COUT / CT)). */
+__kernel void sconv_gemm_parts(__global const real_t *x, __global const real_t *w,
+                               __global const int *pair_in, __global const int *pair_out,
+                               __global const uint *slots, const uint nparts, const uint kvol,
+                               const uint npairs, const int first, __global real_t *out,
+                               __global const real_t *bias, const int has_bias) {
+    __local real_t wl[CIN * CT];
+    const uint lid = get_local_id(0), lsize = get_local_size(0);
+    const uint part = get_global_id(0);
+    const uint ct0 = get_group_id(1) * CT;
+    for (uint kk = 0; kk < kvol; ++kk) {
+        const uint k = first < 0 ? kk : (kk == 0 ? (uint)first : (kk <= (uint)first ? kk - 1 : kk));
+        const int accumulate = first < 0 || kk > 0;
+        barrier(CLK_LOCAL_MEM_FENCE); /* the previous offset's tile is consumed */
+        for (uint e = lid; e < CIN * CTV; e += lsize) {
+            const uint c = e / CTV, col = ct0 + (e % CTV) * VW;
+            const vec_t val = col < COUT ? VLOAD(0, w + ((size_t)k * CIN + c) * COUT + col)
+                                         : (vec_t)(0);
+            VSTORE(val, e, wl);
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+        if (part >= nparts) continue;
+        const size_t slot = (size_t)k * nparts + part;
+        const uint pbeg = slots[slot];
+        const uint pend = slot + 1 < (size_t)kvol * nparts ? slots[slot + 1] : npairs;
+        for (uint pb = pbeg; pb < pend; pb += R) {
+            vec_t acc[R][CTV];
+            UNROLL for (int r = 0; r < R; ++r)
+                UNROLL for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
+            int src[R];
+            UNROLL for (int r = 0; r < R; ++r) src[r] = pb + r < pend ? pair_in[pb + r] : -1;
+            for (uint c = 0; c < CIN; ++c) {
+                real_t a[R];
+                UNROLL for (int r = 0; r < R; ++r)
+                    a[r] = src[r] >= 0 ? x[(size_t)src[r] * CIN + c] : REAL_C(0.0);
+                UNROLL for (int v = 0; v < CTV; ++v) {
+                    const vec_t bw = VLOAD(v, wl + c * CT);
+                    UNROLL for (int r = 0; r < R; ++r)
+                        acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
+                }
+            }
+            UNROLL for (int r = 0; r < R; ++r) {
+                if (pb + r >= pend) break;
+                __global real_t *o = out + (size_t)pair_out[pb + r] * COUT;
+                UNROLL for (int v = 0; v < CTV; ++v) {
+                    const uint col = ct0 + v * VW;
+                    if (col >= COUT) break;
+                    vec_t val = acc[r][v];
+                    if (accumulate) val += VLOAD(0, o + col);
+                    else if (has_bias) val += VLOAD(0, bias + col);
+                    VSTORE(val, 0, o + col);
+                }
+            }
+        }
+    }
+}
+#endif
 
 /* out[m, COUT] = bias (or 0): the start of an accumulation. */
 __kernel void sconv_fill_bias(__global real_t *out, const uint m, __global const real_t *bias,
@@ -461,7 +528,8 @@ __kernel void sconv_weight_grad(__global const real_t *x, __global const real_t 
                 UNROLL for (int i = 0; i < RI; ++i) a[i] = ci0 + i < CIN ? xr[i] : REAL_C(0.0);
                 UNROLL for (int v = 0; v < CTV; ++v) {
                     const vec_t gv = VLOAD(v, gl + pp * CT);
-                    UNROLL for (int i = 0; i < RI; ++i) acc[i][v] = FMA((vec_t)(a[i]), gv, acc[i][v]);
+                    UNROLL for (int i = 0; i < RI; ++i)
+                        acc[i][v] = FMA((vec_t)(a[i]), gv, acc[i][v]);
                 }
             }
         }

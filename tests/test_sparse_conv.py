@@ -228,19 +228,24 @@ def test_opencl_forward_backward_match_reference(ks, stride, transposed):
 @pytest.mark.parametrize("cfg", [
     sc.GemmConfig(ct=16, vw=4, rows=3, blocks=2, tk=8, local=4, ri=3, pch=5, fused=True),
     sc.GemmConfig(ct=8, vw=8, rows=1, blocks=5, tk=24, local=1, ri=1, pch=64, fused=True),
-    sc.GemmConfig(ct=40, vw=1, rows=4, blocks=1, tk=24, local=16, ri=5, pch=3, fused=False),
+    # more shapes (each one is a kernel build): run with -m slow
+    pytest.param(sc.GemmConfig(ct=40, vw=1, rows=4, blocks=1, tk=24, local=16, ri=5, pch=3,
+                               fused=False), marks=pytest.mark.slow),
     sc.GemmConfig(ct=32, vw=8, rows=4, blocks=3, tk=24, local=8, ri=4, pch=16, fused=False),
 ])
-def test_gemm_launch_shapes(cfg):
-    """The GEMM and weight-gradient kernels are correct for every tile shape (GPU-like,
-    chunked input channels, column tails, unfused gather, pair chunks), not only the one this
-    device picks."""
+@pytest.mark.parametrize("parts", [True, False])
+def test_gemm_launch_shapes(cfg, parts):
+    """The GEMM (all offsets in one launch, or one launch per offset) and weight-gradient
+    kernels are correct for every tile shape (GPU-like, chunked input channels, column tails,
+    unfused gather, pair chunks), not only the one this device picks."""
     coords = random_coords(300, extent=7, seed=6)
     feats, weight, bias = _data(coords, cin=24, cout=40, ks=3)
     kmap = build_kernel_map(coords, 3, 1, backend="opencl")
-    out = sc._conv_opencl(feats, weight, bias, kmap, cfg=cfg)
+    out = sc._conv_opencl(feats, weight, bias, kmap, cfg=cfg, parts=parts)
     torch.testing.assert_close(out, sparse_conv3d_reference(feats, kmap, weight, bias),
                                atol=ATOL, rtol=RTOL)
+    if not parts:
+        return
     grad_out = torch.randn(out.shape)
     w = weight.clone().requires_grad_()
     (sparse_conv3d_reference(feats, kmap, w) * grad_out).sum().backward()
@@ -327,3 +332,17 @@ def test_bad_inputs(backend):
     far[0, 1] = 2 ** 30
     with pytest.raises(ValueError, match="2\\^30"):
         sparse_conv3d(feats, far, weight, bias, backend=backend)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("ks,stride", [(3, 1), (3, 2)])
+def test_forward_onto_given_out_coords(backend, ks, stride):
+    """Forward convolution read at given output sites (any order, any subset)."""
+    coords = random_coords(150, seed=11)
+    out_coords = random_coords(80, extent=6 // stride + 1, seed=12)
+    feats, weight, bias = _data(coords, ks=ks)
+    out, oc = sparse_conv3d(feats, coords, weight, bias, ks, stride, out_coords=out_coords,
+                            backend=backend)
+    assert oc is out_coords
+    ref = dense_conv_oracle(feats, coords, weight, bias, ks, stride, out_coords)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=RTOL)
