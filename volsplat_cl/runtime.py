@@ -429,13 +429,18 @@ class Runtime:
 
     def launch(self, kernel, global_size: Sequence[int], local_size: Optional[Sequence[int]],
                *args) -> None:
-        """Enqueue ``kernel``; global sizes are rounded up to the local size (kernels bound-check)."""
+        """Enqueue ``kernel``; global sizes are rounded up to the local size (kernels bound-check).
+
+        ``local_size=None`` means a fixed 1D-style shape (up to 64 work-items along dim 0), not
+        the driver's choice: PoCL compiles a kernel once per local size, so letting it pick a
+        size that follows the problem size would recompile for every new input size."""
         if any(g == 0 for g in global_size):
             return
-        if local_size is not None:
-            global_size = [round_up(g, l) for g, l in zip(global_size, local_size)]
+        if local_size is None:
+            local_size = (self.work_group_size(kernel, 64),) + (1,) * (len(global_size) - 1)
+        global_size = [round_up(g, l) for g, l in zip(global_size, local_size)]
         kernel(self.queue, tuple(int(g) for g in global_size),
-               None if local_size is None else tuple(int(l) for l in local_size), *args)
+               tuple(int(l) for l in local_size), *args)
         if self.synchronous:
             self.finish()
 
