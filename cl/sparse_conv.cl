@@ -31,6 +31,9 @@
  */
 #include "common.h"
 
+/* Quotient and remainder are computed as q = a / b, r = a - q * b, never as a `/` and `%`
+ * pair: LLVM fuses such a pair with a `freeze` instruction that Oclgrind cannot simulate. */
+
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
 
@@ -109,9 +112,13 @@ __kernel void kmap_write_unique(__global const ulong *skeys, __global const uint
     const uint i = get_global_id(0);
     if (i >= n || !heads[i]) return;
     ulong key = skeys[i];
-    const int z = (int)(key % s3) + lo.s3; key /= s3;
-    const int y = (int)(key % s2) + lo.s2; key /= s2;
-    const int x = (int)(key % s1) + lo.s1; key /= s1;
+    ulong q = key / s3;
+    const int z = (int)(key - q * s3) + lo.s3;
+    key = q / s2;
+    const int y = (int)(q - key * s2) + lo.s2;
+    q = key / s1;
+    const int x = (int)(key - q * s1) + lo.s1;
+    key = q;
     __global int *c = out_coords + 4 * (size_t)rank[i];
     c[0] = (int)key + lo.s0;
     c[1] = x;
@@ -141,7 +148,8 @@ __kernel void kmap_query(__global const int *qcoords, const uint nq,
     const uint q = get_global_id(0), dxy = get_global_id(1);
     if (q >= nq || dxy >= (uint)(ks * ks)) return;
     const int r = (ks - 1) / 2;
-    const int dx = (int)(dxy / (uint)ks) - r, dy = (int)(dxy % (uint)ks) - r;
+    const uint dxq = dxy / (uint)ks;
+    const int dx = (int)dxq - r, dy = (int)(dxy - dxq * (uint)ks) - r;
     __global const int *c = qcoords + 4 * (size_t)q;
     const int b = c[0];
     const size_t row0 = (size_t)dxy * (size_t)ks * nq + q; /* k = dxy * ks + (dz + r) */
@@ -169,15 +177,15 @@ __kernel void kmap_query(__global const int *qcoords, const uint nq,
         }
     } else {
         const int nx = c[1] - dx, ny = c[2] - dy;
-        const bool exact_xy = (nx % stride) == 0 && (ny % stride) == 0;
         const int x = floor_div(nx, stride), y = floor_div(ny, stride);
+        const bool exact_xy = x * stride == nx && y * stride == ny;
         const bool box = exact_xy && b >= lo.s0 && b <= hi.s0 && x >= lo.s1 && x <= hi.s1 &&
                          y >= lo.s2 && y <= hi.s2;
         for (int t = 0; t < ks; ++t) {
             const int nz = c[3] - (t - r);
             const int z = floor_div(nz, stride);
             int found = -1;
-            if (box && (nz % stride) == 0 && z >= lo.s3 && z <= hi.s3) {
+            if (box && z * stride == nz && z >= lo.s3 && z <= hi.s3) {
                 const ulong key = pack_key(b, x, y, z, lo, s1, s2, s3);
                 const uint pos = lower_bound(skeys, ns, key);
                 if (pos < ns && skeys[pos] == key) found = (int)sperm[pos];
@@ -221,7 +229,8 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
     if (t0 >= nq) return;
     const uint t1 = min(nq, t0 + chunk);
     const int r = (ks - 1) / 2;
-    const int dx = (int)(dxy / (uint)ks) - r, dy = (int)(dxy % (uint)ks) - r;
+    const uint dxq = dxy / (uint)ks;
+    const int dx = (int)dxq - r, dy = (int)(dxy - dxq * (uint)ks) - r;
     const size_t plane = (size_t)dxy * (size_t)ks * nq;
     const uint nparts = (nq + chunk - 1) / chunk;
     uint pos = 0;
@@ -357,7 +366,7 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
     {
 #endif
         for (uint e = lid; e < TK * CTV; e += lsize) {
-            const uint c = e / CTV, col = ct0 + (e % CTV) * VW;
+            const uint c = e / CTV, col = ct0 + (e - c * CTV) * VW;
             const vec_t val = (c < kn && col < COUT) ? VLOAD(0, w + w_off + (k0 + c) * COUT + col)
                                                      : (vec_t)(0);
             VSTORE(val, e, wl);
@@ -430,7 +439,7 @@ __kernel void sconv_gemm_parts(__global const real_t *x, __global const real_t *
         const int accumulate = first < 0 || kk > 0;
         barrier(CLK_LOCAL_MEM_FENCE); /* the previous offset's tile is consumed */
         for (uint e = lid; e < CIN * CTV; e += lsize) {
-            const uint c = e / CTV, col = ct0 + (e % CTV) * VW;
+            const uint c = e / CTV, col = ct0 + (e - c * CTV) * VW;
             const vec_t val = col < COUT ? VLOAD(0, w + ((size_t)k * CIN + c) * COUT + col)
                                          : (vec_t)(0);
             VSTORE(val, e, wl);
@@ -503,7 +512,7 @@ __kernel void sconv_weight_grad(__global const real_t *x, __global const real_t 
     const uint ci0 = get_global_id(0) * RI, ct0 = get_group_id(1) * CT;
     const uint ks = get_group_id(2);
     const bool active = ci0 < CIN;
-    const uint k = ks / nsplit, split = ks % nsplit;
+    const uint k = ks / nsplit, split = ks - k * nsplit;
     const uint begin = offsets[k], count = offsets[k + 1] - begin;
     const uint chunk = (count + nsplit - 1) / nsplit;
     const uint pb = begin + min(count, split * chunk), pe = begin + min(count, (split + 1) * chunk);
@@ -514,7 +523,7 @@ __kernel void sconv_weight_grad(__global const real_t *x, __global const real_t 
         const uint n = min((uint)PCH, pe - cb);
         barrier(CLK_LOCAL_MEM_FENCE); /* the previous chunk is consumed */
         for (uint e = lid; e < PCH * CTV; e += lsize) {
-            const uint pp = e / CTV, v = e % CTV;
+            const uint pp = e / CTV, v = e - pp * CTV;
             const uint col = ct0 + v * VW; /* VW divides COUT: a vector is wholly in or out */
             const vec_t val = (pp < n && col < COUT)
                 ? VLOAD(0, g + (size_t)pair_out[cb + pp] * COUT + col) : (vec_t)(0);
@@ -552,7 +561,7 @@ __kernel void sconv_reduce_splits(__global const real_t *part, const uint kvol, 
     const uint e = get_global_id(0);
     const uint per = (uint)CIN * COUT;
     if (e >= kvol * per) return;
-    const uint k = e / per, j = e % per;
+    const uint k = e / per, j = e - k * per;
     real_t s = REAL_C(0.0);
     for (uint t = 0; t < nsplit; ++t) s += part[((size_t)k * nsplit + t) * per + j];
     grad_w[e] = s;
