@@ -220,7 +220,7 @@ def sparse_conv_cases(quick: bool) -> List[Case]:
 def rasterize_cases(quick: bool) -> List[Case]:
     from .ops import rasterization
     br = _bench_import("bench_rasterize")
-    shapes = [(2000, 128)] if quick else [(10_000, 256), (30_000, 256)]
+    shapes = [(1000, 64)] if quick else [(10_000, 256), (30_000, 256)]
     cases = []
     for n, res in shapes:
         scene = [t.double() for t in br.make_scene(n, res, res, 1)]
@@ -262,8 +262,10 @@ def _throughput(case: Case, mode: str, ms: float) -> float:
     return case.work_fwd * mult / (ms * 1e-3) / scale
 
 
-def bench_case(case: Case, repeats: int, opencl: bool) -> List[Dict[str, object]]:
-    """Rows for (opencl fp32, opencl fp64, torch fp32) x (fwd, fwd+bwd) of one case."""
+def bench_case(case: Case, repeats: int, opencl: bool,
+               torch_repeats: Optional[int] = None) -> List[Dict[str, object]]:
+    """Rows for (opencl fp32, opencl fp64, torch fp32) x (fwd, fwd+bwd) of one case; the torch
+    backend gets ``torch_repeats`` (default ``repeats``: --quick gives it 1, min = max)."""
     configs = [("torch", torch.float32)]
     if opencl:
         configs = [("opencl", torch.float32), ("opencl", torch.float64)] + configs
@@ -280,7 +282,8 @@ def bench_case(case: Case, repeats: int, opencl: bool) -> List[Dict[str, object]
             got = [t.detach() for t in fn()]  # warm-up (kernel builds) and the result
             abs_err, rel_err = max_errors(got, want)
             mem = peak_rss_growth_mib(fn)
-            t = time_stats(fn, repeats, warmup=0)
+            t = time_stats(fn, repeats if backend == "opencl" else (torch_repeats or repeats),
+                           warmup=0)
             row = {"op": case.op, "size": case.size, "mode": mode, "backend": backend,
                    "dtype": str(dtype).replace("torch.", ""), **t,
                    "max_abs_err": abs_err, "max_rel_err": rel_err,
@@ -397,7 +400,7 @@ def sweep_raster_tiles(quick: bool) -> List[Dict[str, object]]:
     image error against the fp64 torch reference (the culls are conservative: same image)."""
     from .ops import rasterization, rasterization_torch
     br = _bench_import("bench_rasterize")
-    n, res = (3000, 128) if quick else (30_000, 256)
+    n, res = (1000, 96) if quick else (30_000, 256)
     scene = br.make_scene(n, res, res, 1)
     with torch.no_grad():
         ref, _, _ = rasterization_torch(*[t.double() for t in scene], res, res,
@@ -480,12 +483,12 @@ class _StageClock:
 
 def _pipeline_inputs(views: int, size: int):
     scene = _test_scene()
-    idx = torch.linspace(4, 27, views).round().long()
+    idx = 8 + 3 * torch.arange(views)  # neighbours 3 frames apart on the smooth path
     imgs = torch.nn.functional.interpolate(scene.images[idx], size=(size, size),
                                            mode="bilinear", align_corners=False).clamp(0, 1)
     K = scene.Ks[idx].clone()
     K[:, :2] *= size / scene.images.shape[-1]
-    target = torch.tensor([int(idx[0] + idx[1]) // 2])
+    target = idx[:1] + 1
     Kt = scene.Ks[target].clone()
     Kt[:, :2] *= size / scene.images.shape[-1]
     return (imgs[None], K[None], scene.viewmats[idx][None], torch.tensor([0.5]),
@@ -531,18 +534,24 @@ def pipeline_profile(views: int, size: int, backend: Optional[str]) -> Dict[str,
                (volsplat_mod, "rasterization", clock.wrap("render", rasterization,
                                                           lambda o: [o[0], o[1]]))]
     saved = [(obj, attr, getattr(obj, attr)) for obj, attr, _ in patches]
-    scope = use_backend(backend) if backend else contextlib.nullcontext()
+    scope = lambda: use_backend(backend) if backend else contextlib.nullcontext()  # noqa: E731
     try:
         for obj, attr, fn in patches:
             setattr(obj, attr, fn)
-        with scope:
-            t0 = time.perf_counter()
-            g, aux = model(images, Ks, viewmats, near, far, return_aux=True)
-            img, alpha = model.render(g, vm_t, K_t, size, size)
-            loss = img.square().mean() + alpha.mean()
-            t1 = time.perf_counter()
-            loss.backward()
-            t2 = time.perf_counter()
+        for _ in range(2):  # a warm-up (kernel builds, allocator), then the measured pass
+            clock.fwd.clear()
+            clock.arrivals.clear()
+            cv_stats.clear()
+            raster_meta.clear()
+            model.zero_grad(set_to_none=True)
+            with scope():
+                t0 = time.perf_counter()
+                g, aux = model(images, Ks, viewmats, near, far, return_aux=True)
+                img, alpha = model.render(g, vm_t, K_t, size, size)
+                loss = img.square().mean() + alpha.mean()
+                t1 = time.perf_counter()
+                loss.backward()
+                t2 = time.perf_counter()
     finally:
         for obj, attr, fn in saved:
             if obj is enc or obj is tr or obj is model.depth or obj is model.lifter \
@@ -584,7 +593,7 @@ def pipeline_profile(views: int, size: int, backend: Optional[str]) -> Dict[str,
             skipped["render: empty tiles"] = f"{m['empty_tiles']} of {m['tile_width'] * m['tile_height']}"
             skipped["render: pixels stopped early"] = f"{m['pixels_stopped_early']} of {size * size}"
             skipped["render: tile pairs (ellipse test vs box)"] = f"{m['n_pairs']} vs {m['n_pairs_bbox']}"
-    with scope, torch.no_grad():
+    with scope(), torch.no_grad():
         t_inf = time_stats(lambda: model(images, Ks, viewmats, near, far), 1, warmup=0)
     return {"views": views, "size": size, "gaussians": g.num, "fwd_ms": 1e3 * total_fwd,
             "bwd_ms": 1e3 * total_bwd, "inference_ms": t_inf["median_ms"], "stages": rows,
@@ -594,7 +603,7 @@ def pipeline_profile(views: int, size: int, backend: Optional[str]) -> Dict[str,
 def _empty_offsets(coords: torch.Tensor) -> str:
     from .ops import build_kernel_map
     kmap = build_kernel_map(coords, 3, 1)
-    per = kmap.pairs_per_offset
+    per = kmap.pairs_per_offset()
     dense = coords.shape[0] * len(per)
     return (f"{sum(1 for p in per if p == 0)} of {len(per)} offsets empty; "
             f"{kmap.num_pairs} pairs vs {dense} dense (site x offset)")
@@ -697,7 +706,7 @@ def run_bench(ops: Sequence[str], quick: bool, detail: bool = False,
             continue
         for case in CASE_BUILDERS[op](quick):
             log(f"{op} {case.size} ...")
-            results["ops"] += bench_case(case, repeats, have_cl)
+            results["ops"] += bench_case(case, repeats, have_cl, 1 if quick else repeats)
         log(f"sweep for {op} ...")
         if op == "cost_volume":
             results["sweeps"]["cost_volume_D"] = sweep_cost_volume_depths(quick, backend)
