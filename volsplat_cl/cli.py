@@ -52,6 +52,13 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
         p.set_defaults(func=_DELEGATES[name])
+    from . import bench, stress
+    p = sub.add_parser("bench", help="kernel and pipeline benchmarks: run time against error")
+    bench.add_arguments(p)
+    p.set_defaults(func=bench.main_from_args)
+    p = sub.add_parser("stress", help="every kernel under adversarial inputs, vs fp64")
+    stress.add_arguments(p)
+    p.set_defaults(func=stress.main_from_args)
     return parser
 
 
