@@ -26,7 +26,21 @@ def _check(row):
     assert row["ok"]
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
+# Found by this suite (reported to the lead, not fixed here: voxel.py is another issue's file):
+# the OpenCL backward of voxel_scatter_mean returns garbage (up to ~1e15) from the second call
+# on when the upstream gradient is a stride-0 view (out.sum()): _voxel_backward_opencl uploads
+# the temporary grad_out.contiguous() zero-copy and drops the reference before the kernel runs.
+KNOWN_BUGS = {"voxel/4x fwd+bwd, upstream of sum()":
+              "voxel_scatter_mean OpenCL backward reads a freed temporary (see above)"}
+
+
+def _param(name):
+    if name in KNOWN_BUGS and opencl_available():
+        return pytest.param(name, marks=pytest.mark.xfail(reason=KNOWN_BUGS[name], strict=False))
+    return name
+
+
+@pytest.mark.parametrize("name", [_param(n) for n in sorted(CASES)])
 def test_stress_case(name):
     _check(stress.run_case(CASES[name], _backend(), scale="test"))
 

@@ -279,9 +279,11 @@ def bench_case(case: Case, repeats: int, opencl: bool,
         for backend, dtype in configs:
             state = case.prepare(dtype)
             fn = lambda: case.call(state, backend, backward)  # noqa: E731
-            got = [t.detach() for t in fn()]  # warm-up (kernel builds) and the result
+            # the first call: warm-up (kernel builds), the result and the peak memory
+            got: List[torch.Tensor] = []
+            mem = peak_rss_growth_mib(lambda: got.extend(t.detach() for t in fn()))
             abs_err, rel_err = max_errors(got, want)
-            mem = peak_rss_growth_mib(fn)
+            del got
             t = time_stats(fn, repeats if backend == "opencl" else (torch_repeats or repeats),
                            warmup=0)
             row = {"op": case.op, "size": case.size, "mode": mode, "backend": backend,

@@ -64,6 +64,25 @@ def _upstream(shape, dtype, seed=7):
     return torch.randn(shape, generator=_gen(seed), dtype=torch.float64).to(dtype)
 
 
+def _expanded_ones(shape, dtype, seed=None):
+    """The upstream gradient of ``out.sum()``: a stride-0 view, which an op must copy (and
+    keep alive) before a device reads it."""
+    return torch.ones((), dtype=dtype).expand(shape)
+
+
+def _repeated(run, times: int):
+    """Run forward+backward ``times`` times with an expanded upstream gradient and return every
+    call's outputs and gradients: catches buffers reused, or freed, between calls."""
+    def wrapped(inputs, backend):
+        outs, grads = [], []
+        for _ in range(times):
+            o, g = run(inputs, backend, upstream=_expanded_ones)
+            outs += o
+            grads += g
+        return outs, grads
+    return wrapped
+
+
 # -------------------------------------------------------------------------------- cost volume
 
 def _cv_cameras(h: int, w: int):
@@ -93,11 +112,11 @@ def _cv_make(ref_scale: float, src_scale: float, near: float, far: float, b_empt
     return make
 
 
-def _cv_run(inputs, backend):
+def _cv_run(inputs, backend, upstream=None):
     from .ops import plane_sweep_cost_volume
     ref, src = (t.clone().requires_grad_(True) for t in inputs[:2])
     cost = plane_sweep_cost_volume(ref, src, *inputs[2:], backend=backend)
-    cost.backward(_upstream(cost.shape, cost.dtype))
+    cost.backward((upstream or _upstream)(cost.shape, cost.dtype))
     return [cost.detach()], [ref.grad, src.grad]
 
 
@@ -122,13 +141,13 @@ def _vox_make(feat_scale: float, n: int = 5000, empty=False):
     return make
 
 
-def _vox_run(inputs, backend):
+def _vox_run(inputs, backend, upstream=None):
     from .ops import voxel_scatter_mean
     pts, feats, vs = inputs
     f = feats.clone().requires_grad_(True)
     grid = voxel_scatter_mean(pts, f, vs, backend=backend)
     if grid.num_voxels:
-        (grid.feats * _upstream(grid.feats.shape, grid.feats.dtype)).sum().backward()
+        grid.feats.backward((upstream or _upstream)(grid.feats.shape, grid.feats.dtype))
         grad = f.grad
     else:
         grad = torch.zeros_like(feats)
@@ -155,13 +174,13 @@ def _sc_make(feat_scale: float, weight_scale: float, empty=False, dense=False):
     return make
 
 
-def _sc_run(inputs, backend):
+def _sc_run(inputs, backend, upstream=None):
     from .ops import sparse_conv3d
     feats, coords, weight, bias = inputs
     x, w, b = (t.clone().requires_grad_(True) for t in (feats, weight, bias))
     out, _ = sparse_conv3d(x, coords, w, b, 3, 1, backend=backend)
     if out.numel():
-        out.backward(_upstream(out.shape, out.dtype))
+        out.backward((upstream or _upstream)(out.shape, out.dtype))
         grads = [x.grad, w.grad, b.grad]
     else:
         grads = []
@@ -233,13 +252,15 @@ def _rs_make(kind: str):
     return make
 
 
-def _rs_run(inputs, backend):
+def _rs_run(inputs, backend, upstream=None):
     from .ops import rasterization
     *tensors, viewmat, K, kw = inputs
     leaves = [t.clone().requires_grad_(True) for t in tensors]
     img, alpha, _ = rasterization(*leaves, viewmat, K, _RES, _RES, backend=backend, **kw)
     if leaves[0].shape[0]:
-        ((img * _upstream(img.shape, img.dtype)).sum() + alpha.sum()).backward()
+        up = upstream or _upstream
+        torch.autograd.backward([img, alpha], [up(img.shape, img.dtype),
+                                               up(alpha.shape, alpha.dtype, seed=8)])
         grads = [t.grad for t in leaves]
     else:
         grads = []
@@ -311,7 +332,15 @@ def cases() -> List[StressCase]:
                    _rs_make("colors_small"), _rs_run),
         StressCase(rs, "empty", "N = 0 Gaussians", 0.0, 0.0, "nothing to compute",
                    _rs_make("empty"), _rs_run),
-    ]
+    ] + [
+        StressCase(fam, f"{times}x fwd+bwd, upstream of sum()", f"the same call {times} times, each "
+                   "backward fed the stride-0 gradient of out.sum() (pooled and temporary "
+                   "buffers reused between calls)", tol_f, tol_b, why, make, _repeated(run, times))
+        for fam, make, run, tol_f, tol_b, why, times in (
+            (cv, _cv_make(1.0, 1.0, 0.5, 20.0), _cv_run, 1e-4, 1e-4, _CV_TOL, 4),
+            (vox, _vox_make(1.0), _vox_run, 1e-5, 1e-5, _VOX_TOL, 4),
+            (sc, _sc_make(1.0, 1.0), _sc_run, 1e-4, 1e-4, _SC_TOL, 4),
+            (rs, _rs_make("plain"), _rs_run, 4e-3, 2e-2, _RS_TOL, 2))]
 
 
 def _all_finite(tensors: Sequence[torch.Tensor]) -> bool:
