@@ -33,7 +33,9 @@ def _tiny_voxel_case():
             grid = voxel_scatter_mean(state[0], f, 0.1, backend=backend)
             if not backward:
                 return [grid.feats]
-            grid.feats.sum().backward()
+            # a materialised upstream: the stride-0 one of .sum() hits a voxel backward bug
+            # that test_stress.py covers
+            grid.feats.backward(torch.ones(grid.feats.shape, dtype=grid.feats.dtype))
         return [f.grad]
     return bench.Case("voxel", "tiny", prepare, call, 500.0, "Mpoints/s")
 
@@ -58,14 +60,18 @@ def test_cost_volume_depth_sweep_on_packaged_split():
     backend = "opencl" if opencl_available() else "torch"
     rows = bench.sweep_cost_volume_depths(quick=True, backend=backend)
     assert [r["D"] for r in rows] == [16, 32, 64, 128]
+    # the quantisation error of the nearest candidate shrinks as D grows (uniform in 1/depth)
+    quant = [r["quant_abs_rel"] for r in rows]
+    assert quant == sorted(quant, reverse=True) and quant[-1] < 0.5 * quant[0]
     for r in rows:
-        assert 0 <= r["delta_1.25"] <= 1 and math.isfinite(r["abs_rel_mean"])
+        assert 0 <= r["wta_delta_1.25"] <= 1 and math.isfinite(r["wta_abs_rel_mean"])
         assert 0 <= r["skipped_samples"] <= 1
 
 
 def test_plot_writes_a_figure_or_says_why(tmp_path):
-    results = {"sweeps": {"cost_volume_D": [{"D": 16, "median_ms": 1.0, "abs_rel_mean": 0.3},
-                                            {"D": 32, "median_ms": 2.0, "abs_rel_mean": 0.2}]}}
+    results = {"sweeps": {"cost_volume_D": [
+        {"D": 16, "median_ms": 1.0, "wta_abs_rel_median": 0.3},
+        {"D": 32, "median_ms": 2.0, "wta_abs_rel_median": 0.2}]}}
     path = tmp_path / "p.png"
     msg = bench.plot(results, str(path))
     try:

@@ -307,30 +307,26 @@ def _test_scene():
     return load_re10k_chunk(packaged_test_split() / "000000.torch")[0]
 
 
-def _patch_features(images: torch.Tensor) -> torch.Tensor:
-    """[N,3,h,w] -> [N,27,h,w]: each pixel's 3x3 RGB patch, mean-free and unit-norm (a
+def _patch_features(images: torch.Tensor, k: int = 5) -> torch.Tensor:
+    """[N,3,h,w] -> [N,3k^2,h,w]: each pixel's k x k RGB patch, mean-free and unit-norm (a
     hand-made matching feature: the sweep needs no trained network)."""
-    f = torch.nn.functional.unfold(images, 3, padding=1).view(images.shape[0], 27,
-                                                              *images.shape[-2:])
+    f = torch.nn.functional.unfold(images, k, padding=k // 2).view(images.shape[0], 3 * k * k,
+                                                                   *images.shape[-2:])
     f = f - f.mean(1, keepdim=True)
     return f / f.norm(dim=1, keepdim=True).clamp_min(1e-3)
 
 
 def sweep_cost_volume_depths(quick: bool, backend: str) -> List[Dict[str, object]]:
-    """D candidates against depth error: WTA depth of a patch-feature cost volume on the
-    packaged test split (reference frame, two neighbours 3 frames away) vs its true depth."""
+    """D candidates against depth error on the packaged test split (128^2, reference frame 12,
+    sources 3 and 6 frames to either side), against its true depth: ``wta_*`` is the
+    winner-take-all depth of a 5x5-patch-feature cost volume (matching AND quantisation error);
+    ``quant_abs_rel`` the error of the candidate nearest the true depth (what D alone costs)."""
     from .ops import inverse_depth_candidates, plane_sweep_cost_volume
     scene = _test_scene()
-    size = 64
-    ref_i, src_i = 12, (9, 15)
-    imgs = torch.nn.functional.interpolate(scene.images[[ref_i, *src_i]], size=(size, size),
-                                           mode="area")
-    feats = _patch_features(imgs)
-    gt = torch.nn.functional.interpolate(scene.depths[ref_i][None, None], size=(size, size),
-                                         mode="nearest")[0, 0]
-    scale = size / scene.images.shape[-1]
-    K = scene.Ks.clone()
-    K[:, :2] *= scale
+    ref_i, src_i = 12, (9, 15, 6, 18)
+    feats = _patch_features(scene.images[[ref_i, *src_i]])
+    gt = scene.depths[ref_i]
+    K = scene.Ks
     w2c = scene.viewmats.double()
     ref_to_src = torch.stack([w2c[s] @ torch.linalg.inv(w2c[ref_i]) for s in src_i])[None].float()
     near, far = torch.tensor([0.5]), torch.tensor([10.0])
@@ -347,9 +343,13 @@ def sweep_cost_volume_depths(quick: bool, backend: str) -> List[Dict[str, object
         est = depths[0][cost[0].argmax(0)]
         rel = ((est - gt).abs() / gt)[valid]
         ratio = torch.maximum(est / gt, gt / est)[valid]
-        rows.append({"D": d, "backend": backend, **t, "abs_rel_mean": float(rel.mean()),
-                     "abs_rel_median": float(rel.median()),
-                     "delta_1.25": float((ratio < 1.25).float().mean()),
+        nearest = depths[0][(1.0 / depths[0][:, None, None] - 1.0 / gt.clamp_min(1e-3)).abs()
+                            .argmin(0)]
+        quant = ((nearest - gt).abs() / gt)[valid]
+        rows.append({"D": d, "backend": backend, **t, "wta_abs_rel_mean": float(rel.mean()),
+                     "wta_abs_rel_median": float(rel.median()),
+                     "wta_delta_1.25": float((ratio < 1.25).float().mean()),
+                     "quant_abs_rel": float(quant.mean()),
                      "skipped_samples": stats.skipped_sample_fraction,
                      "skipped_candidates": stats.skipped_candidate_fraction})
     return rows
@@ -646,8 +646,8 @@ def plot(results: Dict[str, object], path: str) -> Optional[str]:
     except ImportError:
         return ("--plot skipped: matplotlib is not installed "
                 "(pip install 'volsplat-cl[plot]' or matplotlib)")
-    panels = [("cost_volume_D", "median_ms", "abs_rel_mean", "D", "cost volume: D candidates",
-               "depth abs-rel error"),
+    panels = [("cost_volume_D", "median_ms", "wta_abs_rel_median", "D",
+               "cost volume: D candidates", "WTA depth abs-rel error (median)"),
               ("voxel_size", "voxelize_ms", "psnr_db", "voxel_size", "voxel size",
                "PSNR of the voxel splat (dB)"),
               ("raster_tiles", "median_ms", "pairs", "tile_size", "rasterizer tile size",
@@ -735,7 +735,7 @@ def report(results: Dict[str, object]) -> str:
     if results["ops"]:
         out += ["", "## Kernels", markdown(results["ops"], OP_COLUMNS)]
     titles = {"cost_volume_D": "Sweep: cost-volume candidates D vs depth error (packaged test "
-                               "split, true depth, 3x3 patch features, WTA)",
+                               "split 128^2, true depth, 5x5 patch features, 4 sources)",
               "voxel_size": "Sweep: voxel size vs Gaussians / time / PSNR (non-learned voxel "
                             "splat of true-depth points; no trained checkpoint exists)",
               "raster_tiles": "Sweep: rasterizer tile size x ellipse-vs-tile cull",
