@@ -601,7 +601,7 @@ def pipeline_profile(views: int, size: int, backend: Optional[str]) -> Dict[str,
             skipped["render: pixels stopped early"] = f"{m['pixels_stopped_early']} of {size * size}"
             skipped["render: tile pairs (ellipse test vs box)"] = f"{m['n_pairs']} vs {m['n_pairs_bbox']}"
     with scope(), torch.no_grad():
-        t_inf = time_stats(lambda: model(images, Ks, viewmats, near, far), 1, warmup=0)
+        t_inf = time_stats(lambda: model(images, Ks, viewmats, near, far), 1, warmup=1)
     return {"views": views, "size": size, "gaussians": g.num, "fwd_ms": 1e3 * total_fwd,
             "bwd_ms": 1e3 * total_bwd, "inference_ms": t_inf["median_ms"], "stages": rows,
             "skipped": skipped}
