@@ -56,6 +56,13 @@ def build_parser() -> argparse.ArgumentParser:
                            ("make-data", "render synthetic RealEstate10K-format scenes")):
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.set_defaults(func=_DELEGATES[name], delegate=True)
+    from . import bench, stress
+    p = sub.add_parser("bench", help="kernel and pipeline benchmarks: run time against error")
+    bench.add_arguments(p)
+    p.set_defaults(func=bench.main_from_args)
+    p = sub.add_parser("stress", help="every kernel under adversarial inputs, vs fp64")
+    stress.add_arguments(p)
+    p.set_defaults(func=stress.main_from_args)
     return parser
 
 
