@@ -47,7 +47,7 @@ class TrainConfig:
     max_gap: int = 12
     gap_warm_up_steps: int = 0
     near: float = 0.5
-    far: float = 20.0
+    far: float = 10.0
     voxel_size: Optional[float] = None   # None: the preset's
     batch_size: int = 1                  # per process
     steps: int = 1000
