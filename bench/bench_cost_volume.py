@@ -9,7 +9,7 @@ warm-up, both backends in the same run. Errors are max |opencl - reference| over
 reference, absolute and relative to max |reference| (the float64 reference is the tie-breaker:
 ``err64`` is each fp32 result against it). Peak memory is the growth of the process's peak
 resident set (VmHWM, reset through /proc/self/clear_refs) over one call, measured after the
-OpenCL buffer pool was emptied: it counts torch tensors, OpenCL buffers and driver scratch alike
+OpenCL buffer pool was emptied and malloc_trim handed freed heap memory back: it counts torch tensors, OpenCL buffers and driver scratch alike
 (inputs and the float32 features exist before the call and are not counted).
 
     PYTHONPATH=. python bench/bench_cost_volume.py [--quick]
@@ -17,6 +17,7 @@ OpenCL buffer pool was emptied: it counts torch tensors, OpenCL buffers and driv
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import math
 import statistics
@@ -96,13 +97,17 @@ def _release_pooled_buffers() -> None:
 def _peak_rss_growth(fn: Callable[[], object]) -> float:
     """MiB the process's peak RSS grows by while fn runs (Linux; NaN where unavailable)."""
     _release_pooled_buffers()
+    gc.collect()
+    try:  # hand freed heap memory back too, or new allocations reuse it without growing RSS
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except OSError:
+        pass
     def read(field):
         with open("/proc/self/status") as fh:
             for line in fh:
                 if line.startswith(field):
                     return int(line.split()[1]) / 1024.0
         return float("nan")
-    gc.collect()
     try:
         with open("/proc/self/clear_refs", "w") as fh:
             fh.write("5")
