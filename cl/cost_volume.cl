@@ -18,7 +18,7 @@
  *     at most four slices that overlap every source pixel.
  *
  * The host packs features channels-last with cost_volume_pack (a pooled device buffer, no page
- * faults per call) and the backward writes the NCHW gradients directly.
+ * faults per call); the gradients come back NCHW through cost_volume_unpack.
  *
  * Defines: REAL_IS_DOUBLE (common.h), VEC (1, 2, 4, 8 or 16 channels per vector), NVEC (vectors
  * per padded channel row), NUM_SOURCES, TILE.
@@ -84,8 +84,9 @@ inline real_t hsum(const REALV v) {
  * the input are read contiguously, the output is written in whole aligned vectors. */
 __kernel void cost_volume_pack(__global const real_t *feats, const uint images, const uint c_in,
                                const uint hw, const uint rows, __global real_t *packed) {
-    /* 3D launch (channel block, pixel block, image): no div/rem index arithmetic */
-    const uint cb = get_global_id(0), pb = get_global_id(1), img = get_global_id(2);
+    /* 3D launch (pixel block, channel block, image): neighbouring work-items stream along the
+     * same input rows; no div/rem index arithmetic */
+    const uint pb = get_global_id(0), cb = get_global_id(1), img = get_global_id(2);
     if (cb >= NVEC || pb * VEC >= rows || img >= images) return;
     const uint c0 = cb * VEC, p0 = pb * VEC;
     real_t tile[VEC][VEC]; /* [pixel][channel] */
@@ -104,6 +105,29 @@ __kernel void cost_volume_pack(__global const real_t *feats, const uint images, 
 #else
         VSTORE(CAT(vload, VEC)(0, tile[pi]), dst);
 #endif
+    }
+}
+
+/* The inverse of cost_volume_pack for the gradients: rows [N, hw, CP] -> NCHW [N, c_out, hw],
+ * one VEC x VEC block per work-item (aligned vector reads, contiguous writes per channel). */
+__kernel void cost_volume_unpack(__global const real_t *rows, const uint images, const uint c_out,
+                                 const uint hw, const ulong out_offset, __global real_t *out) {
+    const uint pb = get_global_id(0), cb = get_global_id(1), img = get_global_id(2);
+    if (pb * VEC >= hw || cb >= NVEC || img >= images) return;
+    const uint c0 = cb * VEC, p0 = pb * VEC;
+    real_t tile[VEC][VEC]; /* [channel][pixel] */
+    for (uint pi = 0; pi < VEC; ++pi) {
+        real_t line[VEC];
+        if (p0 + pi < hw) {
+            PSTORE(VLOAD(rows + ((size_t)img * hw + p0 + pi) * CP + c0), line);
+        } else {
+            for (uint ci = 0; ci < VEC; ++ci) line[ci] = REAL_C(0.0);
+        }
+        for (uint ci = 0; ci < VEC; ++ci) tile[ci][pi] = line[ci];
+    }
+    for (uint ci = 0; ci < VEC && c0 + ci < c_out; ++ci) {
+        __global real_t *dst = out + out_offset + ((size_t)img * c_out + c0 + ci) * hw + p0;
+        for (uint pi = 0; pi < VEC && p0 + pi < hw; ++pi) dst[pi] = tile[ci][pi];
     }
 }
 
@@ -342,7 +366,7 @@ inline uint tile_of(const int x0, const int y0, const uint tiles_x) {
     return (uint)((y0 + 1) / TILE) * tiles_x + (uint)((x0 + 1) / TILE);
 }
 
-/* Backward, part 1, for batch element b: grad_ref (a gather, written NCHW to grad_ref[b]) and
+/* Backward, part 1, for batch element b: grad_ref (a gather, rows [hw, CP]) and
  * the binning list. One work-item per reference pixel p = (y, x). offsets[s * hw + p] is the
  * exclusive scan of the forward's valid counts of this b; the samples of (s, p) go to
  * keys/samples[offsets .. + count) with key = s * tiles + tile and sample = the bit fields
@@ -350,12 +374,12 @@ inline uint tile_of(const int x0, const int y0, const uint tiles_x) {
 __kernel void cost_volume_backward_ref(__global const real_t *src, __global const real_t *cams,
                                        __global const real_t *depths, const uint pixel_step,
                                        const uint b, const uint D, const int h, const int w,
-                                       const uint c_out, const real_t scale,
+                                       const real_t scale,
                                        __global const real_t *grad_cost,
                                        __global const uint *counts, __global const uint *offsets,
                                        const uint tiles_x, const uint tiles, const uint x_bits,
                                        const uint d_bits, const int want_ref,
-                                       __global real_t *grad_ref, __global ulong *keys,
+                                       __global real_t *grad_rows, __global ulong *keys,
                                        __global uint *samples, __global int *err) {
     /* 2D launch (x, y) */
     const uint px = get_global_id(0), py = get_global_id(1);
@@ -435,11 +459,9 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
             for (int k = 0; k < NVEC; ++k) acc[k] += c * VLOAD(t + k * VEC);
         }
     }
-    real_t out[CP];
+    __global real_t *dst = grad_rows + (size_t)p * CP;
 #pragma unroll
-    for (int k = 0; k < NVEC; ++k) PSTORE(acc[k], out + k * VEC);
-    __global real_t *dst = grad_ref + (size_t)b * c_out * hw + p;
-    for (uint c = 0; c < c_out; ++c) dst[(size_t)c * hw] = out[c];
+    for (int k = 0; k < NVEC; ++k) VSTORE(acc[k], dst + k * VEC);
 }
 
 /* starts[k] = first position of key k in the sorted keys (lower bound), k in [0, num_keys]. */
@@ -552,12 +574,11 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
     if (bad) err[0] = 1;
 }
 
-/* Backward, part 3: grad_src[b, s, :, pixel] (NCHW) = the sum, in a fixed order, of the slices
+/* Backward, part 3: grad_src rows [S, hw, CP] of b = the sum, in a fixed order, of the slices
  * of the (at most 2 x 2) tiles whose region holds the pixel. One work-item per (pixel, s). */
-__kernel void cost_volume_backward_src_gather(__global const real_t *partial, const uint b,
-                                              const int h, const int w, const uint c_out,
-                                              const uint tiles_x, const uint tiles_y,
-                                              __global real_t *grad_src) {
+__kernel void cost_volume_backward_src_gather(__global const real_t *partial, const int h,
+                                              const int w, const uint tiles_x,
+                                              const uint tiles_y, __global real_t *grad_rows) {
     /* 3D launch (x, y, source) */
     const uint px = get_global_id(0), py = get_global_id(1), s = get_global_id(2);
     if (px >= (uint)w || py >= (uint)h || s >= NUM_SOURCES) return;
@@ -582,9 +603,7 @@ __kernel void cost_volume_backward_src_gather(__global const real_t *partial, co
             for (int k = 0; k < NVEC; ++k) acc[k] += VLOAD(row + k * VEC);
         }
     }
-    real_t out[CP];
+    __global real_t *dst = grad_rows + ((size_t)s * hw + p) * CP;
 #pragma unroll
-    for (int k = 0; k < NVEC; ++k) PSTORE(acc[k], out + k * VEC);
-    __global real_t *dst = grad_src + ((size_t)b * NUM_SOURCES + s) * c_out * hw + p;
-    for (uint c = 0; c < c_out; ++c) dst[(size_t)c * hw] = out[c];
+    for (int k = 0; k < NVEC; ++k) VSTORE(acc[k], dst + k * VEC);
 }

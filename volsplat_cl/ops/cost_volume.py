@@ -254,9 +254,16 @@ def _pack(rt, feats: torch.Tensor, images: int, c: int, hw: int, rows: int, cp: 
     packed = rt.scratch((images, rows, cp), feats.dtype)
     k = rt.kernel(_PROGRAM, "cost_volume_pack", defines)
     vec = int(defines["VEC"])
-    _launch(rt, k, (cp // vec, -(-rows // vec), images), rt.upload(feats).buf, np.uint32(images), np.uint32(c),
+    _launch(rt, k, (-(-rows // vec), cp // vec, images), rt.upload(feats).buf, np.uint32(images), np.uint32(c),
                np.uint32(hw), np.uint32(rows), packed.buf)
     return packed
+
+
+def _unpack(rt, kernel, rows, images: int, c: int, hw: int, out, offset: int, vec: int):
+    """Gradient rows [images, hw, cp] -> NCHW ``out`` from element ``offset`` on."""
+    cp = rows.shape[-1]
+    _launch(rt, kernel, (-(-hw // vec), cp // vec, images), rows.buf, np.uint32(images),
+            np.uint32(c), np.uint32(hw), np.uint64(offset), out.buf)
 
 
 def _forward_opencl(ref_feats, src_feats, cams, depths, dims, defines, cp):
@@ -299,6 +306,9 @@ def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, dims, defin
     k_starts = rt.kernel(_PROGRAM, "cost_volume_segment_starts", defines)
     k_tiles = rt.kernel(_PROGRAM, "cost_volume_backward_src_tiles", defines)
     k_gather = rt.kernel(_PROGRAM, "cost_volume_backward_src_gather", defines)
+    k_unpack = rt.kernel(_PROGRAM, "cost_volume_unpack", defines)
+    vec = int(defines["VEC"])
+    rows = rt.scratch((S * hw, cp), dtype)  # channels-last gradient rows of one batch element
     err = rt.zeros((1,), torch.int32)
     grad_ref = rt.empty((B, C, h, w), dtype) if need_ref else None
     grad_src = rt.empty((B, S, C, h, w), dtype) if need_src else None
@@ -312,9 +322,11 @@ def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, dims, defin
         keys = rt.scratch((max(n, 1),), torch.int64)
         samples = rt.scratch((max(n, 1),), torch.int32)
         _launch(rt, k_ref, (w, h), src_cl.buf, cams_buf, depths_buf, pixel_step, u(b), u(D),
-                   np.int32(h), np.int32(w), u(C), scale, g_buf, valid_buf, offsets.buf,
-                   u(tiles_x), u(tiles), x_bits, d_bits, np.int32(need_ref),
-                   grad_ref.buf if need_ref else partial.buf, keys.buf, samples.buf, err.buf)
+                   np.int32(h), np.int32(w), scale, g_buf, valid_buf, offsets.buf,
+                   u(tiles_x), u(tiles), x_bits, d_bits, np.int32(need_ref), rows.buf, keys.buf,
+                   samples.buf, err.buf)
+        if need_ref:
+            _unpack(rt, k_unpack, rows, 1, C, hw, grad_ref, b * C * hw, vec)
         if not need_src:
             continue
         sorted_keys, sorted_samples = radix_sort_pairs(rt, keys, n, key_bits, values=samples)
@@ -323,8 +335,9 @@ def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, dims, defin
         _launch(rt, k_tiles, (tiles_x, tiles_y, S), ref_cl.buf, cams_buf, depths_buf, pixel_step, u(b),
                    u(D), np.int32(h), np.int32(w), scale, g_buf, sorted_samples.buf, starts.buf,
                    u(tiles_x), u(tiles), x_bits, d_bits, partial.buf, err.buf)
-        _launch(rt, k_gather, (w, h, S), partial.buf, u(b), np.int32(h), np.int32(w), u(C),
-                   u(tiles_x), u(tiles_y), grad_src.buf)
+        _launch(rt, k_gather, (w, h, S), partial.buf, np.int32(h), np.int32(w), u(tiles_x),
+                   u(tiles_y), rows.buf)
+        _unpack(rt, k_unpack, rows, S, C, hw, grad_src, b * S * C * hw, vec)
     if int(err.torch()[0]):
         raise RuntimeError("cost_volume backward: the recomputed samples disagree with the "
                            "forward's (a device that does not honour FP_CONTRACT OFF?)")
