@@ -170,6 +170,8 @@ def plane_sweep_cost_volume_reference(ref_feats, src_feats, K_ref, K_src, ref_to
     sizes = _check_inputs(ref_feats, src_feats, K_ref, K_src, ref_to_src, depths)
     B, C, h, w, S, D = (sizes[k] for k in ("B", "C", "h", "w", "S", "D"))
     dtype = ref_feats.dtype
+    # Gradients flow to the features only, as in the OpenCL backend.
+    K_ref, K_src, ref_to_src, depths = (t.detach() for t in (K_ref, K_src, ref_to_src, depths))
     rays = torch.linalg.inv(K_ref.to(dtype)) @ _pixel_centres(h, w, dtype)  # [B, 3, hw]
     depth = (depths[:, :, None] if depths.dim() == 2 else depths.reshape(B, D, h * w)).to(dtype)
     depth = depth.expand(B, D, h * w)
@@ -379,8 +381,9 @@ def plane_sweep_cost_volume(ref_feats: torch.Tensor, src_feats: torch.Tensor,
     ref_feats [B,C,h,w], src_feats [B,S,C,h,w] (float32 or float64, same dtype; both carry
     gradients), K_ref [B,3,3], K_src [B,S,3,3] pixel intrinsics of the feature maps, ref_to_src
     [B,S,4,4] reference-camera to source-camera transforms (OpenCV axes), depths [B,D] shared
-    per batch or [B,D,h,w] per pixel (> 0). With ``return_stats`` also returns
-    :class:`CostVolumeStats` (how many samples/candidates were skipped).
+    per batch or [B,D,h,w] per pixel (> 0; see :func:`inverse_depth_candidates`). Gradients
+    flow to ref_feats and src_feats (cameras and depths are constants). With ``return_stats``
+    also returns :class:`CostVolumeStats` (how many samples/candidates were skipped).
     """
     tensors = [t for t in (ref_feats, src_feats, K_ref, K_src, ref_to_src, depths)
                if isinstance(t, torch.Tensor)]
