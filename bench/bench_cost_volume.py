@@ -5,9 +5,10 @@ nearest views, as MVSplat flattens (batch, view)):
   * scale 1: C=128, 64x64 features, D=128 candidates shared per view;
   * scale 2: C=128, 128x128 features, D=32 per-pixel candidates around a previous estimate.
 Forward and forward+backward (gradients to both feature tensors), medians over repeats after a
-warm-up, both backends in the same run. Errors are max |opencl - reference| over the float32
-reference, absolute and relative to max |reference| (the float64 reference is the tie-breaker:
-``err64`` is each fp32 result against it). Peak memory is the growth of the process's peak
+warm-up, both backends in the same run. Errors are max |opencl - reference| against the float32
+reference, absolute and relative to max |reference|, for the cost and for the two feature
+gradients; the ``*_fp64`` columns are the relative errors of the OpenCL / the torch float32
+results against the float64 reference (the tie-breaker). Peak memory is the growth of the process's peak
 resident set (VmHWM, reset through /proc/self/clear_refs) over one call, measured after the
 OpenCL buffer pool was emptied and malloc_trim handed freed heap memory back: it counts torch tensors, OpenCL buffers and driver scratch alike
 (inputs and the float32 features exist before the call and are not counted).
@@ -171,9 +172,14 @@ def run(quick: bool = False) -> List[Dict]:
         out_ref = _fwd_bwd(reference, args, grad)
         out_64 = _fwd_bwd(reference, args64, grad.double())
         _, stats = _fwd(opencl, args, return_stats=True)
-        abs_err, rel_err = _errors(out_cl, out_ref)
-        _, rel_cl64 = _errors([o.double() for o in out_cl], out_64)
-        _, rel_ref64 = _errors([o.double() for o in out_ref], out_64)
+        # the cost ([0]) and the two gradients ([1:]) separately: the gradients sum D*S (ref) or
+        # up to thousands (src) of products per element, the cost C*S
+        cost_abs, cost_rel = _errors(out_cl[:1], out_ref[:1])
+        grad_abs, grad_rel = _errors(out_cl[1:], out_ref[1:])
+        _, cost_cl64 = _errors([out_cl[0].double()], out_64[:1])
+        _, cost_ref64 = _errors([out_ref[0].double()], out_64[:1])
+        _, grad_cl64 = _errors([o.double() for o in out_cl[1:]], out_64[1:])
+        _, grad_ref64 = _errors([o.double() for o in out_ref[1:]], out_64[1:])
         del out_cl, out_ref, out_64
         for mode in ("fwd", "fwd+bwd"):
             if mode == "fwd":
@@ -191,8 +197,10 @@ def run(quick: bool = False) -> List[Dict]:
                              speedup=t_ref / t_cl, opencl_peak_mib=mem_cl,
                              reference_peak_mib=mem_ref,
                              memory_ratio=mem_ref / mem_cl if mem_cl > 0 else float("inf"),
-                             max_abs_err=abs_err, max_rel_err=rel_err,
-                             rel_err_opencl_vs_fp64=rel_cl64, rel_err_reference_vs_fp64=rel_ref64,
+                             cost_abs_err=cost_abs, cost_rel_err=cost_rel,
+                             grad_abs_err=grad_abs, grad_rel_err=grad_rel,
+                             cost_rel_err_fp64=(cost_cl64, cost_ref64),
+                             grad_rel_err_fp64=(grad_cl64, grad_ref64),
                              skipped_samples=stats.skipped_sample_fraction,
                              skipped_candidates=stats.skipped_candidate_fraction))
     return rows
@@ -207,8 +215,9 @@ def main() -> None:
     cols = [("setting", "{}"), ("shape", "{}"), ("mode", "{}"), ("opencl_ms", "{:.1f}"),
             ("reference_ms", "{:.1f}"), ("speedup", "{:.2f}x"), ("opencl_peak_mib", "{:.0f}"),
             ("reference_peak_mib", "{:.0f}"), ("memory_ratio", "{:.1f}x"),
-            ("max_abs_err", "{:.2e}"), ("max_rel_err", "{:.2e}"),
-            ("rel_err_opencl_vs_fp64", "{:.2e}"), ("rel_err_reference_vs_fp64", "{:.2e}"),
+            ("cost_abs_err", "{:.1e}"), ("cost_rel_err", "{:.1e}"), ("grad_abs_err", "{:.1e}"),
+            ("grad_rel_err", "{:.1e}"), ("cost_rel_err_fp64", "{0[0]:.1e} / {0[1]:.1e}"),
+            ("grad_rel_err_fp64", "{0[0]:.1e} / {0[1]:.1e}"),
             ("skipped_samples", "{:.1%}"), ("skipped_candidates", "{:.1%}")]
     print("| " + " | ".join(c for c, _ in cols) + " |")
     print("|" + "---|" * len(cols))
