@@ -16,7 +16,13 @@ z <= 1e-6 in the source view contributes 0; the cost is averaged over the S sour
 Skipping: a *sample* (b, s, d, pixel) whose point is behind source s or whose four taps all miss
 its image costs no channel work in either direction; a *candidate* (b, d, pixel) whose samples
 are all skipped lands in no source view. ``return_stats=True`` returns a
-:class:`CostVolumeStats` with both counts next to the cost.
+:class:`CostVolumeStats` with both counts next to the cost. Consecutive candidates of a pixel
+mostly share bilinear taps, so the kernels also do the C-wide work once per distinct tap
+(a dot product in the forward, one multiply-add of summed weights in the backward).
+
+Known limit: the src-gradient tile pass gives each source tile to one work-item, so a scene
+that maps most samples into a few tiles (a strongly zoomed-out source) runs that pass on few
+threads.
 """
 from __future__ import annotations
 
