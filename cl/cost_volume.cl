@@ -21,7 +21,7 @@
  * faults per call); the gradients come back NCHW through cost_volume_unpack.
  *
  * Defines: REAL_IS_DOUBLE (common.h), VEC (1, 2, 4, 8 or 16 channels per vector), NVEC (vectors
- * per padded channel row), NUM_SOURCES, TILE, GEOM_IS_DOUBLE (cameras and depths in double).
+ * per padded channel row), NUM_SOURCES, TILE.
  */
 #include "common.h"
 
@@ -52,21 +52,7 @@
 #define VSTORE(val, ptr) (*(__global REALV *)(ptr) = (val))
 
 #define CP (NVEC * VEC)
-
-/* Geometry (cameras, depths, sample positions) runs in double wherever the device has fp64
- * (GEOM_IS_DOUBLE): float32 positions are off by a few ulp of the pixel coordinate, which on
- * high-frequency features is the largest error of a float32 cost volume. */
-#ifdef GEOM_IS_DOUBLE
-#pragma OPENCL EXTENSION cl_khr_fp64 : enable
-typedef double geom_t;
-#define GEOM_NAME double
-#define GEOM_C(x) (x)
-#else
-typedef float geom_t;
-#define GEOM_NAME float
-#define GEOM_C(x) (x##f)
-#endif
-#define Z_MIN GEOM_C(1e-6)
+#define Z_MIN REAL_C(1e-6)
 
 inline real_t hsum(const REALV v) {
 #if VEC == 1
@@ -147,7 +133,7 @@ __kernel void cost_volume_unpack(__global const real_t *rows, const uint images,
 
 /* cam (16 reals per (b, s)): P = K_src R K_ref^-1 row-major [0..8], q = K_src t [9..11], the
  * third row of R K_ref^-1 [12..14] and t_z [15]. ray = (P u, row3 . u) for u = (u, v, 1). */
-inline void ray_terms(__global const geom_t *cam, const geom_t u, const geom_t v, geom_t *ray) {
+inline void ray_terms(__global const real_t *cam, const real_t u, const real_t v, real_t *ray) {
 #pragma OPENCL FP_CONTRACT OFF
     ray[0] = cam[0] * u + cam[1] * v + cam[2];
     ray[1] = cam[3] * u + cam[4] * v + cam[5];
@@ -158,39 +144,39 @@ inline void ray_terms(__global const geom_t *cam, const geom_t u, const geom_t v
 /* The point at `depth` along the ray lands at (x, y) in index space (the centre of pixel j is
  * at j). Returns 1 for a valid sample: camera depth z > 1e-6 and at least one tap inside the
  * image with non-zero weight, i.e. x in (-1, w), y in (-1, h). NaN fails every comparison. */
-inline int project(__global const geom_t *cam, const geom_t *ray, const geom_t depth,
-                   const int w, const int h, geom_t *x, geom_t *y) {
+inline int project(__global const real_t *cam, const real_t *ray, const real_t depth,
+                   const int w, const int h, real_t *x, real_t *y) {
 #pragma OPENCL FP_CONTRACT OFF
     const real_t z = depth * ray[3] + cam[15];
     const real_t pz = depth * ray[2] + cam[11];
-    *x = (depth * ray[0] + cam[9]) / pz - GEOM_C(0.5);
-    *y = (depth * ray[1] + cam[10]) / pz - GEOM_C(0.5);
+    *x = (depth * ray[0] + cam[9]) / pz - REAL_C(0.5);
+    *y = (depth * ray[1] + cam[10]) / pz - REAL_C(0.5);
     /* bitwise & keeps this branch-free, so loops over candidates vectorise */
-    return (z > Z_MIN) & (*x > GEOM_C(-1.0)) & (*x < (geom_t)w) & (*y > GEOM_C(-1.0))
-        & (*y < (geom_t)h);
+    return (z > Z_MIN) & (*x > REAL_C(-1.0)) & (*x < (real_t)w) & (*y > REAL_C(-1.0))
+        & (*y < (real_t)h);
 }
 
 /* Candidates per geometry chunk: project_chunk() is project() on 16 candidates at once in
  * explicit 16-wide vectors (element for element the same IEEE operations, so the same bits as
  * the scalar project() that the tile pass uses); the channel work follows per valid sample. */
 #define CHUNK 16
-typedef CAT(GEOM_NAME, 16) chunk_t;
-#ifdef GEOM_IS_DOUBLE
+typedef CAT(REAL_NAME, 16) chunk_t;
+#ifdef REAL_IS_DOUBLE
 #define CHUNK_MASK(m) convert_int16(m)
 #else
 #define CHUNK_MASK(m) (m)
 #endif
 
-inline void project_chunk(__global const geom_t *cam, const geom_t *ray, const geom_t *dep,
-                          const int w, const int h, geom_t *xs, geom_t *ys, int *ok) {
+inline void project_chunk(__global const real_t *cam, const real_t *ray, const real_t *dep,
+                          const int w, const int h, real_t *xs, real_t *ys, int *ok) {
 #pragma OPENCL FP_CONTRACT OFF
     const chunk_t depth = vload16(0, dep);
     const chunk_t z = depth * ray[3] + cam[15];
     const chunk_t pz = depth * ray[2] + cam[11];
-    const chunk_t x = (depth * ray[0] + cam[9]) / pz - GEOM_C(0.5);
-    const chunk_t y = (depth * ray[1] + cam[10]) / pz - GEOM_C(0.5);
-    const int16 valid = CHUNK_MASK((z > Z_MIN) & (x > GEOM_C(-1.0)) & (x < (geom_t)w)
-                                   & (y > GEOM_C(-1.0)) & (y < (geom_t)h));
+    const chunk_t x = (depth * ray[0] + cam[9]) / pz - REAL_C(0.5);
+    const chunk_t y = (depth * ray[1] + cam[10]) / pz - REAL_C(0.5);
+    const int16 valid = CHUNK_MASK((z > Z_MIN) & (x > REAL_C(-1.0)) & (x < (real_t)w)
+                                   & (y > REAL_C(-1.0)) & (y < (real_t)h));
     vstore16(x, 0, xs);
     vstore16(y, 0, ys);
     vstore16(valid, 0, ok);
@@ -198,11 +184,11 @@ inline void project_chunk(__global const geom_t *cam, const geom_t *ray, const g
 
 /* Taps of a valid sample: rows (x0,y0) (x0+1,y0) (x0,y0+1) (x0+1,y0+1) of the packed image
  * (hw = the zero row for a tap outside) and their bilinear weights. */
-inline void bilinear_taps(const geom_t x, const geom_t y, const int w, const int h, int *x0,
+inline void bilinear_taps(const real_t x, const real_t y, const int w, const int h, int *x0,
                           int *y0, uint *row, real_t *wt) {
 #pragma OPENCL FP_CONTRACT OFF
-    const geom_t xf = floor(x), yf = floor(y);
-    const real_t fx = (real_t)(x - xf), fy = (real_t)(y - yf);
+    const real_t xf = floor(x), yf = floor(y);
+    const real_t fx = x - xf, fy = y - yf;
     *x0 = (int)xf;
     *y0 = (int)yf;
     const int in_x0 = *x0 >= 0, in_x1 = *x0 + 1 < w, in_y0 = *y0 >= 0, in_y1 = *y0 + 1 < h;
@@ -219,7 +205,7 @@ inline void bilinear_taps(const geom_t x, const geom_t y, const int w, const int
 }
 
 /* Depth of candidate d at pixel p: depths is [B, D, hw] (pixel_step 1) or [B, D] (0). */
-inline geom_t depth_at(__global const geom_t *depths, const uint b, const uint d, const uint D,
+inline real_t depth_at(__global const real_t *depths, const uint b, const uint d, const uint D,
                        const uint p, const uint hw, const uint pixel_step) {
     const size_t plane = pixel_step ? (size_t)hw : 1;
     return depths[((size_t)b * D + d) * plane + (size_t)p * pixel_step];
@@ -249,7 +235,7 @@ inline real_t dot_row(const REALV *r, __global const real_t *row) {
 
 /* One work-item per (b, p): its reference row stays in registers over all D x S samples. */
 __kernel void cost_volume_forward(__global const real_t *ref, __global const real_t *src,
-                                  __global const geom_t *cams, __global const geom_t *depths,
+                                  __global const real_t *cams, __global const real_t *depths,
                                   const uint pixel_step, const uint B, const uint D,
                                   const int h, const int w, const real_t scale,
                                   __global real_t *cost, __global uint *valid_counts,
@@ -258,13 +244,13 @@ __kernel void cost_volume_forward(__global const real_t *ref, __global const rea
     const uint px = get_global_id(0), py = get_global_id(1), b = get_global_id(2);
     if (px >= (uint)w || py >= (uint)h || b >= B) return;
     const uint hw = (uint)(h * w), p = py * (uint)w + px;
-    const geom_t u = (geom_t)px + GEOM_C(0.5);
-    const geom_t v = (geom_t)py + GEOM_C(0.5);
+    const real_t u = (real_t)px + REAL_C(0.5);
+    const real_t v = (real_t)py + REAL_C(0.5);
     REALV r[NVEC];
     __global const real_t *ref_row = ref + ((size_t)b * hw + p) * CP;
 #pragma unroll
     for (int k = 0; k < NVEC; ++k) r[k] = VLOAD(ref_row + k * VEC);
-    geom_t ray[NUM_SOURCES][4];
+    real_t ray[NUM_SOURCES][4];
     uint valid[NUM_SOURCES];
     uint seen_row[NUM_SOURCES][4]; /* the previous sample's taps and their dot products */
     real_t seen_dot[NUM_SOURCES][4];
@@ -280,8 +266,7 @@ __kernel void cost_volume_forward(__global const real_t *ref, __global const rea
     uint empty = 0;
     for (uint d0 = 0; d0 < D; d0 += CHUNK) {
         const uint n = min((uint)CHUNK, D - d0);
-        geom_t dep[CHUNK];
-        real_t total[CHUNK];
+        real_t dep[CHUNK], total[CHUNK];
         int any[CHUNK];
         for (int i = 0; i < CHUNK; ++i) {
             dep[i] = depth_at(depths, b, min(d0 + i, D - 1), D, p, hw, pixel_step);
@@ -292,8 +277,8 @@ __kernel void cost_volume_forward(__global const real_t *ref, __global const rea
 #pragma unroll
         for (int s = 0; s < NUM_SOURCES; ++s) {
             const size_t bs = (size_t)b * NUM_SOURCES + s;
-            __global const geom_t *cam = cams + 16 * bs;
-            geom_t xs[CHUNK], ys[CHUNK];
+            __global const real_t *cam = cams + 16 * bs;
+            real_t xs[CHUNK], ys[CHUNK];
             int ok[CHUNK];
             project_chunk(cam, ray[s], dep, w, h, xs, ys, ok);
             __global const real_t *img = src + bs * (hw + 1) * CP;
@@ -386,8 +371,8 @@ inline uint tile_of(const int x0, const int y0, const uint tiles_x) {
  * exclusive scan of the forward's valid counts of this b; the samples of (s, p) go to
  * keys/samples[offsets .. + count) with key = s * tiles + tile and sample = the bit fields
  * y | x (x_bits) | d (d_bits), which sort like p * D + d. */
-__kernel void cost_volume_backward_ref(__global const real_t *src, __global const geom_t *cams,
-                                       __global const geom_t *depths, const uint pixel_step,
+__kernel void cost_volume_backward_ref(__global const real_t *src, __global const real_t *cams,
+                                       __global const real_t *depths, const uint pixel_step,
                                        const uint b, const uint D, const int h, const int w,
                                        const real_t scale,
                                        __global const real_t *grad_cost,
@@ -400,12 +385,12 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
     const uint px = get_global_id(0), py = get_global_id(1);
     if (px >= (uint)w || py >= (uint)h) return;
     const uint hw = (uint)(h * w), p = py * (uint)w + px;
-    const geom_t u = (geom_t)px + GEOM_C(0.5);
-    const geom_t v = (geom_t)py + GEOM_C(0.5);
+    const real_t u = (real_t)px + REAL_C(0.5);
+    const real_t v = (real_t)py + REAL_C(0.5);
     REALV acc[NVEC];
 #pragma unroll
     for (int k = 0; k < NVEC; ++k) acc[k] = (REALV)(REAL_C(0.0));
-    geom_t ray[NUM_SOURCES][4];
+    real_t ray[NUM_SOURCES][4];
     uint pos[NUM_SOURCES], end[NUM_SOURCES];
     pending_t pend[NUM_SOURCES]; /* tag = source row, none = hw (the zero row) */
     for (int s = 0; s < NUM_SOURCES; ++s) {
@@ -417,8 +402,7 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
     int mismatch = 0;
     for (uint d0 = 0; d0 < D; d0 += CHUNK) {
         const uint n = min((uint)CHUNK, D - d0);
-        geom_t dep[CHUNK];
-        real_t gs[CHUNK];
+        real_t dep[CHUNK], gs[CHUNK];
         for (int i = 0; i < CHUNK; ++i) {
             const uint d = min(d0 + i, D - 1);
             dep[i] = depth_at(depths, b, d, D, p, hw, pixel_step);
@@ -427,8 +411,8 @@ __kernel void cost_volume_backward_ref(__global const real_t *src, __global cons
 #pragma unroll
         for (int s = 0; s < NUM_SOURCES; ++s) {
             const size_t bs = (size_t)b * NUM_SOURCES + s;
-            __global const geom_t *cam = cams + 16 * bs;
-            geom_t xs[CHUNK], ys[CHUNK];
+            __global const real_t *cam = cams + 16 * bs;
+            real_t xs[CHUNK], ys[CHUNK];
             int ok[CHUNK];
             project_chunk(cam, ray[s], dep, w, h, xs, ys, ok);
             __global const real_t *img = src + bs * (hw + 1) * CP;
@@ -500,8 +484,8 @@ __kernel void cost_volume_segment_starts(__global const ulong *sorted_keys, cons
  * partial[key] of (TILE+1)^2 taps x CP channels; slice tap (ly, lx) is source pixel
  * (ty*TILE - 1 + ly, tx*TILE - 1 + lx). */
 __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
-                                             __global const geom_t *cams,
-                                             __global const geom_t *depths,
+                                             __global const real_t *cams,
+                                             __global const real_t *depths,
                                              const uint pixel_step, const uint b, const uint D,
                                              const int h, const int w, const real_t scale,
                                              __global const real_t *grad_cost,
@@ -520,7 +504,7 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
     __global real_t *slice = partial + (size_t)key * SLICE_SIDE * SLICE_SIDE * CP;
     for (uint i = 0; i < SLICE_SIDE * SLICE_SIDE * NVEC; ++i)
         VSTORE((REALV)(REAL_C(0.0)), slice + (size_t)i * VEC);
-    __global const geom_t *cam = cams + 16 * ((size_t)b * NUM_SOURCES + s);
+    __global const real_t *cam = cams + 16 * ((size_t)b * NUM_SOURCES + s);
     int bad = 0;
     /* Samples come sorted by (pixel, candidate) within the tile: weights of the current pixel
      * pile up per slice tap (tag = slice tap index, none = SLICE_SIDE^2) and are flushed as
@@ -543,9 +527,9 @@ __kernel void cost_volume_backward_src_tiles(__global const real_t *ref,
             const uint px = (sample >> d_bits) & ((1u << x_bits) - 1u);
             const uint py = sample >> (d_bits + x_bits);
             p = py * (uint)w + px;
-            const geom_t u = (geom_t)px + GEOM_C(0.5);
-            const geom_t v = (geom_t)py + GEOM_C(0.5);
-            geom_t ray[4], x, y;
+            const real_t u = (real_t)px + REAL_C(0.5);
+            const real_t v = (real_t)py + REAL_C(0.5);
+            real_t ray[4], x, y;
             ray_terms(cam, u, v, ray);
             int x0, y0;
             uint row[4];

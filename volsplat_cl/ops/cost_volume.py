@@ -240,15 +240,8 @@ def _defines(rt, dtype, channels: int, sources: int):
     """Program specialisation: one build per (dtype, padded C, S); sizes are kernel arguments."""
     vec = _vector_width(rt, dtype)
     nvec = -(-channels // vec)
-    defines = dict(rt.real_defines(dtype), VEC=vec, NVEC=nvec, NUM_SOURCES=sources, TILE=TILE)
-    if rt.limits.fp64:
-        defines["GEOM_IS_DOUBLE"] = 1
-    return defines, nvec * vec
-
-
-def _geom_dtype(rt) -> torch.dtype:
-    """Cameras and depths travel in double where the device has fp64 (see cl/cost_volume.cl)."""
-    return torch.float64 if rt.limits.fp64 else torch.float32
+    return dict(rt.real_defines(dtype), VEC=vec, NVEC=nvec, NUM_SOURCES=sources, TILE=TILE), \
+        nvec * vec
 
 
 def _local_size(rt, kernel) -> int:
@@ -415,9 +408,8 @@ def plane_sweep_cost_volume(ref_feats: torch.Tensor, src_feats: torch.Tensor,
         cost = ref_feats.new_zeros(B, D, h, w) + 0 * (ref_feats.sum() + src_feats.sum())
         stats = CostVolumeStats(0, 0, 0, 0)
         return (cost, stats) if return_stats else cost
-    geom = _geom_dtype(get_runtime())
-    cams = _camera_params(K_ref, K_src, ref_to_src).to(geom).contiguous()
-    depths_real = depths.detach().to(geom).contiguous()
+    cams = _camera_params(K_ref, K_src, ref_to_src).to(dtype).contiguous()
+    depths_real = depths.detach().to(dtype).contiguous()
     cost, valid, empty = _PlaneSweepCostVolumeOpenCL.apply(ref_feats, src_feats, cams,
                                                            depths_real, (B, S, C, D, h, w))
     if not return_stats:
