@@ -156,13 +156,16 @@ inline int project(__global const real_t *cam, const real_t *ray, const real_t d
         & (*y < (real_t)h);
 }
 
-/* Candidates per geometry chunk: project_chunk() is project() on 16 candidates at once in
- * explicit 16-wide vectors (element for element the same IEEE operations, so the same bits as
+/* Candidates per geometry chunk: project_chunk() is project() on CHUNK candidates at once in
+ * explicit CHUNK-wide vectors (element for element the same IEEE operations, so the same bits as
  * the scalar project() that the tile pass uses); the channel work follows per valid sample. */
-#define CHUNK 16
-typedef CAT(REAL_NAME, 16) chunk_t;
+#ifndef CHUNK
+#define CHUNK 16 /* the host passes 8 where the compiler has no 16-wide vectors (see runtime) */
+#endif
+typedef CAT(REAL_NAME, CHUNK) chunk_t;
+typedef CAT(int, CHUNK) chunk_mask_t;
 #ifdef REAL_IS_DOUBLE
-#define CHUNK_MASK(m) convert_int16(m)
+#define CHUNK_MASK(m) CAT(convert_int, CHUNK)(m)
 #else
 #define CHUNK_MASK(m) (m)
 #endif
@@ -170,16 +173,16 @@ typedef CAT(REAL_NAME, 16) chunk_t;
 inline void project_chunk(__global const real_t *cam, const real_t *ray, const real_t *dep,
                           const int w, const int h, real_t *xs, real_t *ys, int *ok) {
 #pragma OPENCL FP_CONTRACT OFF
-    const chunk_t depth = vload16(0, dep);
+    const chunk_t depth = CAT(vload, CHUNK)(0, dep);
     const chunk_t z = depth * ray[3] + cam[15];
     const chunk_t pz = depth * ray[2] + cam[11];
     const chunk_t x = (depth * ray[0] + cam[9]) / pz - REAL_C(0.5);
     const chunk_t y = (depth * ray[1] + cam[10]) / pz - REAL_C(0.5);
-    const int16 valid = CHUNK_MASK((z > Z_MIN) & (x > REAL_C(-1.0)) & (x < (real_t)w)
-                                   & (y > REAL_C(-1.0)) & (y < (real_t)h));
-    vstore16(x, 0, xs);
-    vstore16(y, 0, ys);
-    vstore16(valid, 0, ok);
+    const chunk_mask_t valid = CHUNK_MASK((z > Z_MIN) & (x > REAL_C(-1.0)) & (x < (real_t)w)
+                                          & (y > REAL_C(-1.0)) & (y < (real_t)h));
+    CAT(vstore, CHUNK)(x, 0, xs);
+    CAT(vstore, CHUNK)(y, 0, ys);
+    CAT(vstore, CHUNK)(valid, 0, ok);
 }
 
 /* Taps of a valid sample: rows (x0,y0) (x0+1,y0) (x0,y0+1) (x0+1,y0+1) of the packed image

@@ -540,8 +540,13 @@ HOT inline int row_span(const real_t mx, const real_t dy, __local const real_t *
 #endif
 
 /* One-work-item path, TILE a multiple of 8: eight columns at a time in OpenCL vector types
- * (CPU drivers map them to SIMD registers). Per lane the arithmetic is the scalar path's. */
-#if LOCAL == 1 && (TILE % 8) == 0
+ * (CPU drivers map them to SIMD registers). Per lane the arithmetic is the scalar path's.
+ * The host sets WIDE_VECTORS=0 where the compiler lacks 8-wide vectors of real_t (double8 on
+ * a CPU driver without AVX-512 aborts its LLVM; see runtime). */
+#ifndef WIDE_VECTORS
+#define WIDE_VECTORS 1
+#endif
+#if LOCAL == 1 && (TILE % 8) == 0 && WIDE_VECTORS
 #define VEC_PATH 1
 #ifdef REAL_IS_DOUBLE
 typedef double8 realv_t;

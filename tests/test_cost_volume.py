@@ -16,6 +16,7 @@ import torch
 from volsplat_cl.ops import (CostVolumeStats, inverse_depth_candidates, plane_sweep_cost_volume,
                              plane_sweep_cost_volume_reference, soft_argmax_depth)
 from volsplat_cl.runtime import opencl_available
+from conftest import requires_fp64
 
 needs_opencl = pytest.mark.skipif(not opencl_available(), reason="no OpenCL device found")
 TOL = 1e-4
@@ -206,6 +207,7 @@ def test_single_feature_input_needs_grad():
 @needs_opencl
 @pytest.mark.parametrize("per_pixel", [False, True])
 def test_gradcheck_float64(per_pixel):
+    requires_fp64()
     args = make_case(B=1, S=2, C=3, h=5, w=6, D=3, per_pixel=per_pixel, seed=12)
     ref = args[0].clone().requires_grad_(True)
     src = args[1].clone().requires_grad_(True)
@@ -215,6 +217,7 @@ def test_gradcheck_float64(per_pixel):
 
 @needs_opencl
 def test_float64_matches_reference_tightly():
+    requires_fp64()
     (c1, r1, s1, _), (c2, r2, s2, _) = run_both(make_case(seed=13), dtype=torch.float64)
     for got, want, what in ((c1, c2, "cost"), (r1, r2, "grad ref"), (s1, s2, "grad src")):
         assert_close_scaled(got, want, 1e-10, what)

@@ -12,6 +12,7 @@ import torch
 import volsplat_cl
 from volsplat_cl.ops import rasterization, rasterization_reference, rasterization_torch
 from volsplat_cl.runtime import opencl_available
+from conftest import requires_fp64
 
 needs_opencl = pytest.mark.skipif(not opencl_available(), reason="no OpenCL device")
 
@@ -198,6 +199,7 @@ def test_gpu_shaped_work_groups_match(work_items, tile):
 @needs_opencl
 @pytest.mark.parametrize("covars", [False, True])
 def test_gradcheck_fp64(covars):
+    requires_fp64()
     # SH degree 3 with quats+scales over two cameras, checked along random directions (fast
     # mode: one backward per check); plain colours with covars on one small camera, full
     # Jacobian. Opacities stay in (0.05, 0.95): no alpha clamp or threshold within eps.
@@ -360,8 +362,11 @@ def test_stress_1e5_gaussians_on_one_pixel():
     a_max = float(a.detach().max())
     assert 0.99 < a_max <= 1 - 1e-4 + 1e-6
     # every box spans <= 4 x 4 pixels (eps2d blur, sqrt(2 ln 255 * 0.3) < 2 px): without early
-    # termination each pair would cost up to 16 evaluations
-    assert meta["gaussian_pixel_evals"] < 0.5 * 16 * meta["n_pairs"]
+    # termination each pair would cost up to 16 evaluations (the one-work-item CPU path walks
+    # each box; the GPU-shaped path evaluates whole tiles, so the bound is for the former)
+    from volsplat_cl.runtime import get_runtime
+    if get_runtime().limits.is_cpu:
+        assert meta["gaussian_pixel_evals"] < 0.5 * 16 * meta["n_pairs"]
 
 
 # ---------------------------------------------------------------------------------------------

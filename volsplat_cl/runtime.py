@@ -147,6 +147,8 @@ class DeviceLimits:
     int64_atomics: bool
     host_unified_memory: bool
     is_cpu: bool
+    vector_width_float: int = 1   # widest float vector kernels should use (native width)
+    vector_width_double: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,10 +173,26 @@ def _import_cl():
     return cl
 
 
+def _native_vector_widths(dev) -> Tuple[int, int]:
+    """The device's native float/double vector widths, trusted only as far as its compiler goes.
+
+    PoCL reports the host CPU's widths (16 floats on an AVX-512 CPU) even when its LLVM target
+    lacks AVX-512 (pip's PoCL 3.0 builds for "znver3" on Zen 4); LLVM 14 then aborts the whole
+    process compiling some 16-wide operations ("Do not know how to scalarize this operator's
+    operand"). Its version string names the target CPU: without "avx512" in it, cap at 256 bits.
+    """
+    wf, wd = int(dev.native_vector_width_float), int(dev.native_vector_width_double)
+    version = dev.version.lower()
+    if "pocl" in version and "avx512" not in version and ("x86_64" in version or "i386" in version):
+        wf, wd = min(wf, 8), min(wd, 4)
+    return max(1, wf), max(1, wd)
+
+
 def _device_limits(dev) -> DeviceLimits:
     cl = _import_cl()
     ext = dev.extensions.split()
     fp64 = "cl_khr_fp64" in ext or getattr(dev, "double_fp_config", 0) != 0
+    vwf, vwd = _native_vector_widths(dev)
     return DeviceLimits(
         max_work_group_size=int(dev.max_work_group_size),
         local_mem_size=int(dev.local_mem_size),
@@ -184,13 +202,16 @@ def _device_limits(dev) -> DeviceLimits:
         int64_atomics="cl_khr_int64_base_atomics" in ext,
         host_unified_memory=bool(dev.host_unified_memory),
         is_cpu=bool(dev.type & cl.device_type.CPU),
+        vector_width_float=vwf,
+        vector_width_double=vwd,
     )
 
 
 # is_cpu=0 makes kernels take the launch shapes they use on GPUs (a way to test those paths
 # on a CPU driver or under Oclgrind); every other key can only make the device smaller.
 _LIMIT_FIELDS = {"max_work_group_size": int, "local_mem_size": int, "compute_units": int,
-                 "fp64": bool, "fp16": bool, "int64_atomics": bool, "is_cpu": bool}
+                 "fp64": bool, "fp16": bool, "int64_atomics": bool, "is_cpu": bool,
+                 "vector_width_float": int, "vector_width_double": int}
 
 
 def _apply_limit_overrides(limits: DeviceLimits, spec: str) -> DeviceLimits:

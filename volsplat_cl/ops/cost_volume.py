@@ -220,8 +220,8 @@ def plane_sweep_cost_volume_reference(ref_feats, src_feats, K_ref, K_src, ref_to
 
 def _vector_width(rt, dtype) -> int:
     """Channels per vector: the device's native width (16 floats with AVX-512), at most 16."""
-    native = (rt.device.native_vector_width_double if dtype == torch.float64
-              else rt.device.native_vector_width_float)
+    native = (rt.limits.vector_width_double if dtype == torch.float64
+              else rt.limits.vector_width_float)
     vec = 1
     while vec * 2 <= min(16, max(1, int(native))):
         vec *= 2
@@ -240,8 +240,13 @@ def _defines(rt, dtype, channels: int, sources: int):
     """Program specialisation: one build per (dtype, padded C, S); sizes are kernel arguments."""
     vec = _vector_width(rt, dtype)
     nvec = -(-channels // vec)
-    return dict(rt.real_defines(dtype), VEC=vec, NVEC=nvec, NUM_SOURCES=sources, TILE=TILE), \
-        nvec * vec
+    # 16 candidates per geometry chunk where the compiler has 512-bit vectors, else one
+    # 256-bit vector's worth (a wider vector aborts some CPU drivers' LLVM; see runtime)
+    wide = (rt.limits.vector_width_double >= 8 if dtype == torch.float64
+            else rt.limits.vector_width_float >= 16)
+    chunk = 16 if wide else (4 if dtype == torch.float64 else 8)
+    return dict(rt.real_defines(dtype), VEC=vec, NVEC=nvec, NUM_SOURCES=sources, TILE=TILE,
+                CHUNK=chunk), nvec * vec
 
 
 def _local_size(rt, kernel) -> int:

@@ -497,8 +497,9 @@ def _launch_shape(rt, cfg: RasterConfig, channels: int, dtype) -> Tuple[int, int
 
 
 def _defines(rt, cfg: RasterConfig, channels: int, dtype, local: int, batch: int):
+    width = rt.limits.vector_width_double if dtype == torch.float64 else rt.limits.vector_width_float
     d = dict(rt.real_defines(dtype), CHANNELS=channels, DEPTH_CHANNEL=int(cfg.with_depth),
-             TILE=cfg.tile_size, LOCAL=local, BATCH=batch)
+             TILE=cfg.tile_size, LOCAL=local, BATCH=batch, WIDE_VECTORS=int(width >= 8))
     if local == 1 and rt.limits.fp64 and cfg.row_spans:
         d["ROW_SPANS"] = 1  # per-row ellipse spans, solved in double (see cl/rasterize.cl)
     return d

@@ -516,6 +516,13 @@ class GemmConfig:
 FUSED_GATHER = True
 
 
+def _native_width(rt, dtype: torch.dtype) -> int:
+    """Widest vector of ``dtype`` for the device, at most 512 bits."""
+    if dtype == torch.float64:
+        return max(1, min(8, rt.limits.vector_width_double))
+    return max(1, min(16, rt.limits.vector_width_float))
+
+
 def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[bool] = None
                 ) -> GemmConfig:
     """Tile shapes from the device's limits: CPU drivers get wide vectors and many pairs per
@@ -523,8 +530,9 @@ def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[boo
     elem = 8 if dtype == torch.float64 else 4
     if rt.limits.is_cpu:
         # a 512-bit register file: R pairs x CT channels of accumulators stay in registers
-        # (double: 8-wide vectors, still 16 accumulator registers)
-        ct_max, vw_max, rows, blocks, local, ri = 64, 64 // elem, 4, 16, 8, 4
+        # (double: 8-wide vectors, still 16 accumulator registers); vectors no wider than the
+        # device's compiler takes (256 bits where it lacks AVX-512, see runtime)
+        ct_max, vw_max, rows, blocks, local, ri = 64, _native_width(rt, dtype), 4, 16, 8, 4
     else:
         ct_max, vw_max, rows, blocks, local, ri = 32, 4, 4, 1, 64, 4
     ct = min(ct_max, cout)
@@ -556,7 +564,7 @@ def _real(dtype):
 def _padded_channels(rt, channels: int, dtype: torch.dtype) -> int:
     """Output channels rounded up so that whole native vectors cover them (164 -> 176 rather
     than 4-wide vectors for all of them); small counts go to the next power of two."""
-    cap = (64 // (8 if dtype == torch.float64 else 4)) if rt.limits.is_cpu else 4
+    cap = _native_width(rt, dtype) if rt.limits.is_cpu else 4
     if channels == 0 or channels % cap == 0:
         return channels
     if channels >= cap:
