@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from volsplat_cl.ops.sparse_conv import (_conv_opencl, build_kernel_map,
                                          build_kernel_map_opencl, build_kernel_map_reference,
                                          sparse_conv3d, sparse_conv3d_reference)
+from volsplat_cl.bench import time_stats
 from volsplat_cl.runtime import get_runtime, opencl_available
 
 
@@ -50,17 +51,6 @@ def surface_coords(n_sites: int, grid: int = 128, seed: int = 0) -> torch.Tensor
     ijk = ijk[torch.randperm(ijk.shape[0], generator=g)[:n_sites]]
     ijk = torch.unique(ijk, dim=0)  # sorted (b, i, j, k) like voxel_scatter_mean's output
     return torch.cat([torch.zeros(ijk.shape[0], 1, dtype=torch.long), ijk], 1).to(torch.int32)
-
-
-def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
 
 
 def _interleaved_medians(fns: Dict[str, Callable[[], object]], repeats: int
@@ -158,8 +148,8 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
         dense_ms = float("nan")
         if cin <= 64:  # the dense 164-channel grid alone would take 1.4 GB
             with torch.no_grad():
-                dense_ms = _median_ms(lambda: _dense(feats, coords, weight, ks, stride, grid), 1,
-                                      warmup=0)
+                dense_ms = time_stats(lambda: _dense(feats, coords, weight, ks, stride, grid), 1,
+                                      warmup=0)["median_ms"]
         out_cl = fwd_cl()
         ref = fwd_ref()
         abs_err, rel_err = _errors(out_cl, ref)

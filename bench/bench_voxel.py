@@ -14,7 +14,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from bench.common import rows_to_markdown, time_call  # noqa: E402
+from bench.common import rows_to_markdown, time_stats  # noqa: E402
 from volsplat_cl.ops import voxel_scatter_mean, voxel_scatter_mean_reference  # noqa: E402
 
 
@@ -62,10 +62,10 @@ def run(quick: bool = False):
                 (g.feats * up).sum().backward()
                 feats_g.grad = None
 
-            t_ref = time_call(lambda: voxel_scatter_mean_reference(pts, feats, vs), repeats)
-            t_cl = time_call(lambda: voxel_scatter_mean(pts, feats, vs, backend="opencl"), repeats)
-            tb_ref = time_call(lambda: fwd_bwd("torch"), repeats)
-            tb_cl = time_call(lambda: fwd_bwd("opencl"), repeats)
+            t_ref = time_stats(lambda: voxel_scatter_mean_reference(pts, feats, vs), repeats)
+            t_cl = time_stats(lambda: voxel_scatter_mean(pts, feats, vs, backend="opencl"), repeats)
+            tb_ref = time_stats(lambda: fwd_bwd("torch"), repeats)
+            tb_cl = time_stats(lambda: fwd_bwd("opencl"), repeats)
             rows.append({
                 "points": layout, "P": n, "C": c, "voxels": ref.num_voxels,
                 "ref fwd ms": t_ref["median_ms"], "cl fwd ms": t_cl["median_ms"],

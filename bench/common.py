@@ -1,21 +1,10 @@
-"""Timing helpers shared by the benchmarks: medians after warm-up, markdown tables."""
+"""Helpers shared by the benchmark scripts: the package's timer (volsplat_cl.bench.time_stats)
+and markdown tables."""
 from __future__ import annotations
 
-import statistics
-import time
-from typing import Callable, Dict, List, Sequence
+from typing import Dict, List, Sequence
 
-
-def time_call(fn: Callable[[], object], repeats: int = 5, warmup: int = 1) -> Dict[str, float]:
-    """Median and spread (min, max) of ``fn``'s wall time in milliseconds."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return {"median_ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times)}
+from volsplat_cl.bench import time_stats  # noqa: F401  (re-exported for the scripts)
 
 
 def markdown_table(rows: Sequence[Dict[str, object]], columns: Sequence[str]) -> str:

@@ -12,7 +12,7 @@ from typing import Optional, Tuple
 import numpy as np
 import torch
 
-from ..runtime import get_runtime, resolve_backend, round_up
+from ..runtime import get_runtime, resolve_backend
 from .checks import FLOAT_DTYPES, check_positive, check_tensor
 from .primitives import bits_needed, exclusive_scan, radix_sort_pairs, _chunking
 
