@@ -13,12 +13,10 @@ import contextlib
 import dataclasses
 import json
 import os
-import pathlib
 import random
 import tempfile
 import time
 import warnings
-from collections import OrderedDict
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
@@ -27,9 +25,8 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
-from .data import (DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig,
-                   load_scene_frames, read_index, read_raw_chunk)
-from .data.dataset import scene_views
+from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig, read_index
+from .data.dataset import ChunkCache, _example
 from .model.volsplat import VolSplat, VolSplatConfig
 from .runtime import use_backend
 
@@ -92,20 +89,11 @@ class StepExamples(Dataset):
             initial_min_distance_between_context_views=max(cfg.context_views - 1, cfg.min_gap // 2),
             initial_max_distance_between_context_views=max(cfg.min_gap, cfg.max_gap // 2)), stage)
         self.flip = cfg.flip and stage == "train"
-        self._cache: "OrderedDict[pathlib.Path, Dict[str, dict]]" = OrderedDict()
-        self._cache_size = cache_chunks
+        self._chunks = ChunkCache(cache_chunks)
         self.examples_per_step = 1
 
     def __len__(self):  # examples are addressed by number; the sampler bounds them
         return 2 ** 62
-
-    def _raw(self, key: str, path: pathlib.Path) -> dict:
-        if path not in self._cache:
-            self._cache[path] = {str(r["key"]): r for r in read_raw_chunk(path)}
-            while len(self._cache) > self._cache_size:
-                self._cache.popitem(last=False)
-        self._cache.move_to_end(path)
-        return self._cache[path][key]
 
     def __getitem__(self, e: int) -> dict:
         if self.cfg.overfit:
@@ -114,7 +102,7 @@ class StepExamples(Dataset):
         self.sampler.global_step = int(e) // max(1, self.examples_per_step)
         for _ in range(len(self.index)):
             key, path = self.index[int(torch.randint(len(self.index), (), generator=gen))]
-            raw = self._raw(key, path)
+            raw = self._chunks.scene(path, key)
             try:
                 context, target = self.sampler.sample(len(raw["images"]), gen, scene=key)
             except NotEnoughFrames:
@@ -123,15 +111,9 @@ class StepExamples(Dataset):
         else:
             raise ValueError(f"{self.cfg.data}: no scene has enough frames for a context gap "
                              f"of {self.cfg.min_gap}")
-        wanted = sorted(set(context.tolist()) | set(target.tolist()))
-        scene = load_scene_frames(raw, path, frames=wanted, with_depth=self.cfg.depth_weight > 0)
-        pos = {f: i for i, f in enumerate(wanted)}
-        out = {"scene": key}
-        flip = self.flip and bool(torch.rand((), generator=gen) < 0.5)
-        for name, idx in (("context", context), ("target", target)):
-            views = scene_views(scene, self.dataset_config,
-                                torch.tensor([pos[int(i)] for i in idx], dtype=torch.long))
-            out[name] = flip_views(views) if flip else views
+        out = _example(raw, path, self.dataset_config, context, target, 0)
+        if self.flip and bool(torch.rand((), generator=gen) < 0.5):
+            out["context"], out["target"] = flip_views(out["context"]), flip_views(out["target"])
         return out
 
 

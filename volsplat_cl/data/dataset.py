@@ -31,7 +31,7 @@ from .sampling import NotEnoughFrames, ViewSampler, ViewSamplerConfig, read_eval
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DatasetConfig", "Re10kDataset", "Re10kEvalDataset", "list_chunks", "scene_views"]
+__all__ = ["ChunkCache", "DatasetConfig", "Re10kDataset", "Re10kEvalDataset", "list_chunks", "scene_views"]
 
 
 @dataclass
@@ -168,6 +168,25 @@ class Re10kDataset(IterableDataset):
                         worker, pending)
 
 
+class ChunkCache:
+    """The raw scenes of the last few chunks read (LRU): scenes are looked up by (chunk, key)."""
+
+    def __init__(self, size: int = 2):
+        self._chunks: "OrderedDict[pathlib.Path, Dict[str, dict]]" = OrderedDict()
+        self._size = max(1, int(size))
+
+    def scene(self, path: pathlib.Path, key: str) -> dict:
+        if path not in self._chunks:
+            self._chunks[path] = {str(r["key"]): r for r in read_raw_chunk(path)}
+            while len(self._chunks) > self._size:
+                self._chunks.popitem(last=False)
+        self._chunks.move_to_end(path)
+        scenes = self._chunks[path]
+        if key not in scenes:
+            raise ChunkError(f"{path}: scene {key!r} listed in index.json is not in the chunk")
+        return scenes[key]
+
+
 class Re10kEvalDataset(Dataset):
     """The examples of an evaluation index (``{scene: {"context": [...], "target": [...]}}``).
     ``skipped`` lists (scene, reason) for null entries and scenes absent from the dataset."""
@@ -186,26 +205,14 @@ class Re10kEvalDataset(Dataset):
             self.items.append((key, index[key], entries[key]))
         for key, reason in self.skipped:
             log.warning("evaluation skips scene %r: %s", key, reason)
-        self._cache: "OrderedDict[pathlib.Path, Dict[str, dict]]" = OrderedDict()
-        self._cache_size = max(1, int(cache_chunks))
+        self._chunks = ChunkCache(cache_chunks)
 
     def __len__(self) -> int:
         return len(self.items)
 
-    def _raw_scene(self, path: pathlib.Path, key: str) -> dict:
-        if path not in self._cache:
-            self._cache[path] = {str(r["key"]): r for r in read_raw_chunk(path)}
-            while len(self._cache) > self._cache_size:
-                self._cache.popitem(last=False)
-        self._cache.move_to_end(path)
-        scenes = self._cache[path]
-        if key not in scenes:
-            raise ChunkError(f"{path}: scene {key!r} listed in index.json is not in the chunk")
-        return scenes[key]
-
     def __getitem__(self, i: int) -> dict:
         key, path, entry = self.items[i]
-        raw = self._raw_scene(path, key)
+        raw = self._chunks.scene(path, key)
         t = len(raw["images"])
         bad = [j for j in entry.context + entry.target if j >= t]
         if bad:
