@@ -18,8 +18,6 @@ OpenCL buffer pool was emptied and malloc_trim handed freed heap memory back: it
 from __future__ import annotations
 
 import argparse
-import ctypes
-import gc
 import math
 import statistics
 import time
@@ -27,6 +25,7 @@ from typing import Callable, Dict, List
 
 import torch
 
+from volsplat_cl.bench import peak_rss_growth_mib
 from volsplat_cl.ops.cost_volume import (inverse_depth_candidates, plane_sweep_cost_volume,
                                          plane_sweep_cost_volume_reference)
 
@@ -84,41 +83,6 @@ def make_setting(name: str, views: int, sources: int, channels: int, h: int, w: 
 
 def _as(args, dtype):
     return tuple(a.to(dtype) for a in args)
-
-
-def _release_pooled_buffers() -> None:
-    """Return the OpenCL runtime's pooled buffers to the system, so that the peak measured next
-    includes the device buffers the call allocates instead of reusing (hiding) earlier ones."""
-    from volsplat_cl.runtime import get_runtime
-    pool = getattr(get_runtime(), "_pool", None)
-    if pool is not None:
-        pool.free_held()
-
-
-def _peak_rss_growth(fn: Callable[[], object]) -> float:
-    """MiB the process's peak RSS grows by while fn runs (Linux; NaN where unavailable)."""
-    _release_pooled_buffers()
-    gc.collect()
-    try:  # hand freed heap memory back too, or new allocations reuse it without growing RSS
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except OSError:
-        pass
-    def read(field):
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith(field):
-                    return int(line.split()[1]) / 1024.0
-        return float("nan")
-    try:
-        with open("/proc/self/clear_refs", "w") as fh:
-            fh.write("5")
-    except OSError:
-        return float("nan")
-    base = read("VmRSS:")
-    result = fn()
-    peak = read("VmHWM:")
-    del result
-    return peak - base
 
 
 def _median_time(fn: Callable[[], object], repeats: int) -> float:
@@ -188,8 +152,8 @@ def run(quick: bool = False) -> List[Dict]:
             else:
                 run_cl = lambda: _fwd_bwd(opencl, args, grad)  # noqa: E731
                 run_ref = lambda: _fwd_bwd(reference, args, grad)  # noqa: E731
-            mem_cl = _peak_rss_growth(run_cl)
-            mem_ref = _peak_rss_growth(run_ref)
+            mem_cl = peak_rss_growth_mib(run_cl)
+            mem_ref = peak_rss_growth_mib(run_ref)
             t_cl = _median_time(run_cl, repeats)
             t_ref = _median_time(run_ref, repeats)
             rows.append(dict(setting=st["name"], shape=st["shape"], mode=mode,

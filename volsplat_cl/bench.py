@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import gc
 import json
 import math
@@ -70,6 +71,10 @@ def peak_rss_growth_mib(fn: Callable[[], object]) -> float:
         return float("nan")
     _release_pooled_buffers()
     gc.collect()
+    try:  # hand freed heap memory back too, or new allocations reuse it without growing RSS
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
     try:
         with open("/proc/self/clear_refs", "w") as fh:
             fh.write("5")
