@@ -15,6 +15,12 @@ def test_cameras_json(tmp_path):
     (tmp_path / "c.json").write_text(json.dumps({"frames": cams}))
     out = read_cameras_json(str(tmp_path / "c.json"))
     assert out[0]["image"] == "a.png" and out[0]["K"][0, 0] == 50
+    assert "width" not in out[0]
+    (tmp_path / "sized.json").write_text(json.dumps([dict(cams[0], width=32, height=24)]))
+    assert read_cameras_json(str(tmp_path / "sized.json"))[0]["height"] == 24
+    (tmp_path / "badsize.json").write_text(json.dumps([dict(cams[0], width=-3)]))
+    with pytest.raises(ValueError, match="width must be a positive integer"):
+        read_cameras_json(str(tmp_path / "badsize.json"))
     (tmp_path / "bad.json").write_text(json.dumps([{"K": [[1, 0], [0, 1]], "viewmat": cams[0]["viewmat"]}]))
     with pytest.raises(ValueError, match="3x3"):
         read_cameras_json(str(tmp_path / "bad.json"))
@@ -29,6 +35,7 @@ def test_colmap_text(tmp_path):
         "# i\n1 {} {} {} {} 0.1 0.2 0.3 1 img0.png\n\n".format(*q.tolist()))
     out = read_colmap_text(str(tmp_path))
     assert out[0]["image"] == "img0.png"
+    assert (out[0]["width"], out[0]["height"]) == (64, 48)
     torch.testing.assert_close(out[0]["K"], torch.tensor([[60.0, 0, 32], [0, 61, 24], [0, 0, 1]]))
     torch.testing.assert_close(out[0]["viewmat"][:3, :3], quat_to_rotmat(q), atol=1e-6, rtol=0)
     torch.testing.assert_close(out[0]["viewmat"][:3, 3], torch.tensor([0.1, 0.2, 0.3]))

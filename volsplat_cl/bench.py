@@ -510,7 +510,7 @@ def _pipeline_inputs(views: int, size: int):
 def pipeline_profile(views: int, size: int, backend: Optional[str]) -> Dict[str, object]:
     """One forward+backward of VolSplat cpu-small (untrained, seeded) plus render of one target
     view; per stage time and share, and what skipping saved; then a no-grad forward (inference)."""
-    from .model import depth as depth_mod, lifting as lifting_mod, volsplat as volsplat_mod
+    from .model import depth as depth_mod, volsplat as volsplat_mod
     from .runtime import use_backend
     torch.manual_seed(0)
     model = volsplat_mod.VolSplat.from_preset("cpu-small")
@@ -518,7 +518,7 @@ def pipeline_profile(views: int, size: int, backend: Optional[str]) -> Dict[str,
     clock = _StageClock()
     first = lambda o: [o] if isinstance(o, torch.Tensor) else list(o)  # noqa: E731
     cv_stats, raster_meta = [], []
-    orig_cv, orig_vox = depth_mod.plane_sweep_cost_volume, lifting_mod.voxel_scatter_mean
+    orig_cv = depth_mod.plane_sweep_cost_volume
     orig_raster = volsplat_mod.rasterization
 
     def cost_volume(*a, **k):

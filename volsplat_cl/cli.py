@@ -56,6 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
                            ("make-data", "render synthetic RealEstate10K-format scenes")):
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.set_defaults(func=_DELEGATES[name], delegate=True)
+    _add_inference_commands(sub)
     from . import bench, stress
     p = sub.add_parser("bench", help="kernel and pipeline benchmarks: run time against error")
     bench.add_arguments(p)
@@ -64,6 +65,204 @@ def build_parser() -> argparse.ArgumentParser:
     stress.add_arguments(p)
     p.set_defaults(func=stress.main_from_args)
     return parser
+
+
+def _backend_options(p: argparse.ArgumentParser) -> None:
+    """--backend/--device after the sub-command too (SUPPRESS: an absent option leaves the
+    value given before the sub-command in place)."""
+    p.add_argument("--backend", choices=["auto", "opencl", "torch"], default=argparse.SUPPRESS,
+                   help="kernel backend (default: $VOLSPLAT_BACKEND or auto)")
+    p.add_argument("--device", default=argparse.SUPPRESS,
+                   help="OpenCL device index or name substring (default: $VOLSPLAT_CL_DEVICE)")
+
+
+def _checkpoint_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", default=None,
+                   help="a checkpoint of `volsplat-cl train` (default: the shipped one)")
+
+
+def _size(text: str):
+    parts = text.lower().replace("x", " ").split()
+    try:
+        size = tuple(int(v) for v in parts)
+    except ValueError:
+        size = ()
+    if len(size) == 1:
+        size = (size[0], size[0])
+    if len(size) != 2 or min(size) < 1:
+        raise argparse.ArgumentTypeError(f"expected N or HxW (pixels), got {text!r}")
+    return size
+
+
+def _add_inference_commands(sub) -> None:
+    p = sub.add_parser("demo", help="reconstruct the bundled test scene with the shipped "
+                       "checkpoint: PLY, target renders, fly-through video, metrics")
+    _backend_options(p)
+    _checkpoint_option(p)
+    p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    p.add_argument("--data", default=None, help="dataset directory (default: the packaged test split)")
+    p.add_argument("--context-views", type=int, choices=[2, 6], default=2,
+                   help="context views (the index evaluation_index_ctxN.json; default 2)")
+    p.add_argument("--scene", default=None, help="scene key (default: the index's first)")
+    p.add_argument("--video-frames", type=int, default=48)
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("reconstruct", help="posed images -> scene.ply (3DGS layout)")
+    _backend_options(p)
+    _checkpoint_option(p)
+    p.add_argument("--images", nargs="+", required=True, help="two or more image files")
+    p.add_argument("--cameras", required=True,
+                   help="cameras.json (per image K in pixels and world-to-camera 4x4 viewmat, "
+                   "OpenCV axes) or a COLMAP text model directory")
+    p.add_argument("--out", required=True, help="output PLY path")
+    p.add_argument("--near", type=float, default=None, help="nearest depth (default: the checkpoint's)")
+    p.add_argument("--far", type=float, default=None, help="farthest depth (default: the checkpoint's)")
+    p.add_argument("--voxel-size", type=float, default=None,
+                   help="voxel edge in world units (default: the checkpoint's)")
+    p.add_argument("--size", type=_size, default=None,
+                   help="resize the images to N or HxW first, K with them (default: the "
+                   "checkpoint's training size)")
+    p.add_argument("--native-size", action="store_true",
+                   help="keep the images' own size (H and W multiples of 4)")
+    p.set_defaults(func=_cmd_reconstruct)
+
+    p = sub.add_parser("render", help="render a 3DGS PLY into cameras: PNGs and an optional video")
+    _backend_options(p)
+    p.add_argument("ply", help="a 3DGS PLY (INRIA layout)")
+    p.add_argument("--cameras", required=True, help="cameras.json or a COLMAP text model directory")
+    p.add_argument("--out", required=True, help="output directory for the PNGs")
+    p.add_argument("--size", type=_size, default=None,
+                   help="image size N or HxW (default: each camera's width/height)")
+    p.add_argument("--video", default=None,
+                   help="also write a fly-through MP4 along the cameras to this path")
+    p.add_argument("--video-frames", type=int, default=48)
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_render)
+
+    p = sub.add_parser("eval", help="metrics per scene of an evaluation index, JSON + markdown")
+    _backend_options(p)
+    _checkpoint_option(p)
+    p.add_argument("--data", default=None, help="dataset directory (default: the packaged test split)")
+    p.add_argument("--index", default=None,
+                   help="evaluation index JSON (default: DATA/evaluation_index_ctx2.json)")
+    p.add_argument("--out", default=None, help="directory for metrics.json and metrics.md")
+    p.add_argument("--size", type=_size, default=None,
+                   help="image size N or HxW (default: the checkpoint's training size)")
+    p.add_argument("--near", type=float, default=None)
+    p.add_argument("--far", type=float, default=None)
+    p.add_argument("--lpips-net", choices=["vgg", "alex"], default="vgg")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_eval)
+
+
+def _fmt_metric(v, spec: str) -> str:
+    return "n/a (no LPIPS weights: python tools/fetch_lpips_weights.py)" if v is None \
+        else format(v, spec)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .inference import DemoConfig, demo
+
+    s = demo(DemoConfig(out=args.out, checkpoint=args.checkpoint, data=args.data,
+                        context_views=args.context_views, scene=args.scene,
+                        video_frames=args.video_frames, backend=args.backend,
+                        progress=not args.quiet))
+    h, w = s["image_size"]
+    print(f"scene {s['scene']}: {s['context_views']} context views at {h}x{w} "
+          f"-> {s['gaussians']} Gaussians (from {s['pixels_in_context']} context pixels)")
+    print(f"targets ({len(s['files']['targets'])} views): PSNR {s['psnr']:.2f} dB, "
+          f"SSIM {s['ssim']:.4f}, LPIPS ({s['lpips_net']}) {_fmt_metric(s['lpips'], '.4f')}")
+    print("time per stage:")
+    print(s["timer"].table())
+    print(f"wrote {s['files']['ply']}")
+    print(f"      {os.path.dirname(s['files']['targets'][0])}/ (target_XX.png, "
+          "target_XX_vs_gt.png: ground truth | render)")
+    print(f"      {s['files']['video']}")
+    print(f"      {os.path.join(args.out, 'summary.json')}")
+    return 0
+
+
+def _cmd_reconstruct(args: argparse.Namespace) -> int:
+    from .inference import StageTimer, load_model, load_posed_images, reconstruct, resize_views
+
+    timer = StageTimer()
+    with timer("load checkpoint"):
+        loaded = load_model(args.checkpoint)
+    with timer("load images"):
+        images, Ks, viewmats = load_posed_images(args.images, args.cameras)
+        size = None if args.native_size else (args.size or loaded.image_size)
+        images, Ks = resize_views(images, Ks, size)
+    near = loaded.near if args.near is None else args.near
+    far = loaded.far if args.far is None else args.far
+    if args.voxel_size is not None:
+        if not args.voxel_size > 0:
+            raise ValueError(f"--voxel-size must be > 0, got {args.voxel_size}")
+        loaded.model.lifter.cfg.voxel_size = float(args.voxel_size)
+    g = reconstruct(loaded.model, images, Ks, viewmats, near, far, timer=timer,
+                    backend=args.backend)
+    with timer("export PLY"):
+        g.save_ply(args.out)
+    h, w = images.shape[-2:]
+    print(f"{len(args.images)} views at {h}x{w}, depth {near}..{far} -> {g.num} Gaussians")
+    print(timer.table())
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    import torch
+
+    from .inference import fly_through_cameras, load_cameras, render_views
+    from .io import save_image, save_video
+    from .model.gaussians import Gaussians
+
+    if not os.path.isfile(args.ply):
+        raise FileNotFoundError(f"PLY {args.ply} does not exist")
+    g = Gaussians.load_ply(args.ply)
+    cams = load_cameras(args.cameras)
+    if args.size is not None:
+        h, w = args.size
+    else:
+        sizes = {(c.get("height"), c.get("width")) for c in cams}
+        if len(sizes) != 1 or None in sizes.pop():
+            raise ValueError(f"--cameras {args.cameras}: cameras give no single width/height; "
+                             "pass --size HxW")
+        h, w = cams[0]["height"], cams[0]["width"]
+    viewmats = torch.stack([c["viewmat"] for c in cams])
+    Ks = torch.stack([c["K"] for c in cams])
+    images = render_views(g, viewmats, Ks, h, w, backend=args.backend,
+                          progress=None if args.quiet else "render")
+    for i, (img, cam) in enumerate(zip(images, cams)):
+        stem = os.path.splitext(os.path.basename(str(cam["image"])))[0] if cam.get("image") \
+            else f"view_{i:04d}"
+        save_image(os.path.join(args.out, stem + ".png"), img)
+    print(f"{g.num} Gaussians -> {len(cams)} images of {h}x{w} in {args.out}")
+    if args.video:
+        path = fly_through_cameras(viewmats, args.video_frames)
+        frames = render_views(g, path, Ks[:1].expand(path.shape[0], 3, 3), h, w,
+                              backend=args.backend, progress=None if args.quiet else "video")
+        save_video(args.video, list(frames))
+        print(f"wrote {args.video} ({args.video_frames} frames)")
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from .data import packaged_test_split
+    from .inference import evaluate, load_model, metrics_markdown, save_eval
+
+    data = args.data or str(packaged_test_split())
+    index = args.index or os.path.join(data, "evaluation_index_ctx2.json")
+    loaded = load_model(args.checkpoint)
+    result = evaluate(loaded, data, index, image_size=args.size, near=args.near, far=args.far,
+                      lpips_net=args.lpips_net, backend=args.backend, progress=not args.quiet)
+    print(metrics_markdown(result))
+    if result["skipped"]:
+        print(f"skipped: {result['skipped']}")
+    if args.out:
+        paths = save_eval(result, args.out)
+        print(f"wrote {paths['json']} and {paths['markdown']}")
+    return 0
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -77,6 +276,7 @@ def _cmd_make_data(args: argparse.Namespace) -> int:
 
 
 _DELEGATES = {"train": _cmd_train, "make-data": _cmd_make_data}
+_USER_ERRORS_REPORTED = ("demo", "reconstruct", "render", "eval")
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -92,7 +292,14 @@ def main(argv: Optional[List[str]] = None) -> int:
         os.environ["VOLSPLAT_BACKEND"] = args.backend
     if args.device is not None:
         os.environ["VOLSPLAT_CL_DEVICE"] = args.device
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except (FileNotFoundError, ValueError) as exc:
+        if args.command not in _USER_ERRORS_REPORTED:
+            raise
+        # Bad input to a user-facing command: one line naming what was wrong, no traceback.
+        print(f"volsplat-cl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

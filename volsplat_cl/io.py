@@ -2,22 +2,40 @@
 reader never sees a half-written file."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
 import tempfile
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
 
-def _atomic_target(path: str, suffix: str):
+@contextlib.contextmanager
+def atomic_output(path: str, suffix: Optional[str] = None) -> Iterator[str]:
+    """A temp file name beside ``path`` to write to; on a clean exit it is renamed over ``path``
+    (a reader never sees a half-written file), on an error removed. The file gets the mode a
+    plain ``open`` would give it (mkstemp's is 0600)."""
     directory = os.path.dirname(os.path.abspath(path)) or "."
     os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=directory)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix or pathlib.Path(path).suffix,
+                               dir=directory)
     os.close(fd)
-    return tmp
+    try:
+        os.chmod(tmp, 0o666 & ~_umask())
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def _to_uint8(image: torch.Tensor) -> np.ndarray:
@@ -31,14 +49,9 @@ def _to_uint8(image: torch.Tensor) -> np.ndarray:
 def save_image(path: str, image: torch.Tensor) -> None:
     import cv2
 
-    tmp = _atomic_target(path, pathlib.Path(path).suffix or ".png")
-    try:
+    with atomic_output(path, pathlib.Path(path).suffix or ".png") as tmp:
         if not cv2.imwrite(tmp, _to_uint8(image)):
             raise OSError(f"could not encode {path}")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def read_image(path: str) -> torch.Tensor:
@@ -60,34 +73,29 @@ def save_video(path: str, frames: Sequence[torch.Tensor], fps: float = 24.0) -> 
     if not frames:
         raise ValueError("save_video: no frames")
     h, w = frames[0].shape[:2]
-    tmp = _atomic_target(path, ".mp4")
-    try:
+    with atomic_output(path, ".mp4") as tmp:
         writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
         if not writer.isOpened():
             raise OSError(f"OpenCV cannot write MP4 video {path}")
         for f in frames:
             writer.write(_to_uint8(f))
         writer.release()
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def write_json(path: str, obj) -> None:
-    tmp = _atomic_target(path, ".json")
-    try:
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=1)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_output(path, ".json") as tmp, open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+
+
+def write_text(path: str, text: str) -> None:
+    with atomic_output(path, pathlib.Path(path).suffix or ".txt") as tmp, open(tmp, "w") as f:
+        f.write(text)
 
 
 def read_cameras_json(path: str) -> List[Dict[str, object]]:
     """cameras.json: ``[{"image": name, "K": 3x3 pixels, "viewmat": 4x4 world-to-camera}, ...]``
-    (OpenCV axes) or ``{"frames": [...]}``; each entry becomes {"image", "K", "viewmat"}."""
+    (OpenCV axes) or ``{"frames": [...]}``; each entry becomes {"image", "K", "viewmat"} plus
+    "width" and "height" (pixels) where the entry gives them."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"cameras file {path} does not exist")
     try:
@@ -106,7 +114,14 @@ def read_cameras_json(path: str) -> List[Dict[str, object]]:
         if K.shape != (3, 3) or vm.shape != (4, 4):
             raise ValueError(f"{path}: camera #{i}: K must be 3x3 and viewmat 4x4, got "
                              f"{list(K.shape)} and {list(vm.shape)}")
-        out.append({"image": fr.get("image"), "K": K, "viewmat": vm})
+        size = {}
+        for key in ("width", "height"):
+            if key in fr:
+                if not isinstance(fr[key], int) or fr[key] < 1:
+                    raise ValueError(f"{path}: camera #{i}: {key} must be a positive integer, "
+                                     f"got {fr[key]!r}")
+                size[key] = fr[key]
+        out.append({"image": fr.get("image"), "K": K, "viewmat": vm, **size})
     return out
 
 
@@ -116,7 +131,8 @@ def _qvec_to_rotmat(q: Sequence[float]) -> torch.Tensor:
 
 
 def read_colmap_text(model_dir: str) -> List[Dict[str, object]]:
-    """A COLMAP text model (cameras.txt + images.txt) as {"image", "K", "viewmat"} entries.
+    """A COLMAP text model (cameras.txt + images.txt) as {"image", "K", "viewmat", "width",
+    "height"} entries.
 
     COLMAP's camera frame is OpenCV's (x right, y down, z forward) and its pose is
     world-to-camera, so R, t map directly; pixel coordinates put the first pixel's centre at
@@ -133,6 +149,7 @@ def read_colmap_text(model_dir: str) -> List[Dict[str, object]]:
             continue
         parts = line.split()
         cam_id, model, params = int(parts[0]), parts[1], [float(x) for x in parts[4:]]
+        width, height = int(parts[2]), int(parts[3])
         if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
             fx = fy = params[0]
             cx, cy = params[1], params[2]
@@ -140,7 +157,8 @@ def read_colmap_text(model_dir: str) -> List[Dict[str, object]]:
             fx, fy, cx, cy = params[:4]
         else:
             raise ValueError(f"{cams_path}: camera model {model} is not supported")
-        cameras[cam_id] = torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float32)
+        cameras[cam_id] = (torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float32),
+                           width, height)
     out = []
     lines = [ln for ln in pathlib.Path(imgs_path).read_text().splitlines() if not ln.startswith("#")]
     # images.txt alternates a pose line and a 2D-points line (possibly empty)
@@ -158,7 +176,8 @@ def read_colmap_text(model_dir: str) -> List[Dict[str, object]]:
         vm = torch.eye(4)
         vm[:3, :3] = _qvec_to_rotmat(q)
         vm[:3, 3] = t
-        out.append({"image": name, "K": cameras[cam_id], "viewmat": vm})
+        K, width, height = cameras[cam_id]
+        out.append({"image": name, "K": K, "viewmat": vm, "width": width, "height": height})
         i += 2
     if not out:
         raise ValueError(f"{imgs_path}: no images")

@@ -14,7 +14,6 @@ import dataclasses
 import json
 import os
 import random
-import tempfile
 import time
 import warnings
 from typing import Dict, List, Optional, Sequence
@@ -27,6 +26,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig, read_index
 from .data.dataset import ChunkCache, _example
+from .io import atomic_output, write_json
 from .model.volsplat import VolSplat, VolSplatConfig
 from .runtime import use_backend
 
@@ -227,17 +227,8 @@ def save_checkpoint(path: str, model, opt, sched, step: int, cfg: TrainConfig) -
              "scheduler": sched.state_dict(), "step": step, "rng": _rng_state(),
              "train_config": dataclasses.asdict(cfg),
              "model_config": dataclasses.asdict(net.config)}
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=directory)
-    os.close(fd)
-    try:
+    with atomic_output(path, ".pt") as tmp:
         torch.save(state, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def load_model_config(d: dict) -> VolSplatConfig:
@@ -252,12 +243,24 @@ def load_model_config(d: dict) -> VolSplatConfig:
                           unet_channels=tuple(d.pop("unet_channels")), **d)
 
 
-def load_checkpoint_model(path: str) -> VolSplat:
-    """The model of a checkpoint (for inference)."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    model = VolSplat(load_model_config(state["model_config"]))
-    model.load_state_dict(state["model"])
-    return model
+def export_checkpoint(src: str, dst: str, command: Optional[str] = None) -> Dict[str, object]:
+    """The inference part of a training checkpoint: weights, model and train configs, step (no
+    optimizer, scheduler or RNG state), at ``dst``; beside it ``<dst stem>.json`` records the
+    configs, the parameter count and ``command`` (how the run was made). Both written
+    atomically. Returns the JSON record."""
+    state = torch.load(src, map_location="cpu", weights_only=False)
+    missing = {"model", "model_config", "train_config", "step"} - set(state)
+    if missing:
+        raise ValueError(f"{src}: not a volsplat-cl training checkpoint (missing {sorted(missing)})")
+    slim = {k: state[k] for k in ("model", "model_config", "train_config", "step")}
+    with atomic_output(dst, ".pt") as tmp:
+        torch.save(slim, tmp)
+    record = {"checkpoint": os.path.basename(dst), "step": int(state["step"]),
+              "parameters": int(sum(v.numel() for v in state["model"].values())),
+              "command": command, "train_config": state["train_config"],
+              "model_config": state["model_config"]}
+    write_json(os.path.splitext(dst)[0] + ".json", record)
+    return record
 
 
 # --------------------------------------------------------------------------------------------

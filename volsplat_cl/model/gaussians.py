@@ -8,12 +8,12 @@ is the logit, scales are log scales, rot is the quaternion w x y z.
 from __future__ import annotations
 
 import dataclasses
-import os
-import tempfile
 from typing import List, Optional
 
 import numpy as np
 import torch
+
+from ..io import atomic_output
 
 SH_C0 = 0.28209479177387814
 
@@ -147,17 +147,9 @@ class Gaussians:
                  + [f"scale_{i}" for i in range(3)] + [f"rot_{i}" for i in range(4)])
         header = "ply\nformat binary_little_endian 1.0\n" + f"element vertex {n}\n"
         header += "".join(f"property float {name}\n" for name in names) + "end_header\n"
-        directory = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".ply", dir=directory)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(header.encode("ascii"))
-                f.write(np.ascontiguousarray(data).tobytes())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_output(path, ".ply") as tmp, open(tmp, "wb") as f:
+            f.write(header.encode("ascii"))
+            f.write(np.ascontiguousarray(data).tobytes())
 
     @staticmethod
     def load_ply(path: str) -> "Gaussians":

@@ -4,7 +4,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import warnings
-from typing import Dict, Optional, Tuple
+from typing import Callable, ContextManager, Dict, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -105,41 +105,55 @@ class VolSplat(nn.Module):
     def _backend_scope(self):
         return use_backend(self.config.backend) if self.config.backend else contextlib.nullcontext()
 
-    def forward(self, images, Ks, viewmats, near, far, return_aux: bool = False):
+    def forward(self, images, Ks, viewmats, near, far, return_aux: bool = False,
+                stage_timer: Optional[Callable[[str], ContextManager]] = None):
         """images [B,V,3,H,W] in [0,1], Ks [B,V,3,3] pixels, viewmats [B,V,4,4] world-to-camera,
-        near/far [B] -> Gaussians (and, with ``return_aux``, a dict of intermediate results)."""
+        near/far [B] -> Gaussians (and, with ``return_aux``, a dict of intermediate results).
+
+        ``stage_timer(name)``, if given, is entered around each stage (backbone, depth, lifting,
+        U-Net, head): the inference commands report time per stage with it."""
         _check_inputs(images, Ks, viewmats, near, far)
         with self._backend_scope():
-            return self._forward(images, Ks, viewmats, near, far, return_aux)
+            return self._forward(images, Ks, viewmats, near, far, return_aux,
+                                 stage_timer or _no_timer)
 
-    def _forward(self, images, Ks, viewmats, near, far, return_aux):
+    def _forward(self, images, Ks, viewmats, near, far, return_aux, stage):
         b, v, _, H, W = images.shape
-        half, mono, fused = self.backbone(images, viewmats)
-        d = self.depth(images, half, mono, fused, Ks, viewmats, near, far)
+        with stage("backbone"):
+            half, mono, fused = self.backbone(images, viewmats)
+        with stage("depth"):
+            d = self.depth(images, half, mono, fused, Ks, viewmats, near, far)
         aux: Dict[str, object] = dict(d)
         if self.config.head.kind == "pixel_aligned":
-            pix = self.lifter.pixel_features(images, d["depth"], d["confidence"], fused, near, far)
-            depth = d["depth"].flatten(0, 1)
-            points = unproject_depth(d["depth"], Ks, viewmats).flatten(0, 1)
-            cam_centre = torch.linalg.inv(viewmats)[..., :3, 3].flatten(0, 1)
-            dirs = F.normalize(points - cam_centre[:, None, None], dim=-1)
-            focal = Ks[..., 0, 0].flatten(0, 1)[:, None, None]
-            out = self.head(pix, images.flatten(0, 1), depth, points, dirs, depth / focal)
-            batch = torch.arange(b).repeat_interleave(v * H * W)
-            g = Gaussians(batch_index=batch, batch_size=b, **out)
+            with stage("lifting"):
+                pix = self.lifter.pixel_features(images, d["depth"], d["confidence"], fused,
+                                                 near, far)
+                depth = d["depth"].flatten(0, 1)
+                points = unproject_depth(d["depth"], Ks, viewmats).flatten(0, 1)
+                cam_centre = torch.linalg.inv(viewmats)[..., :3, 3].flatten(0, 1)
+                dirs = F.normalize(points - cam_centre[:, None, None], dim=-1)
+                focal = Ks[..., 0, 0].flatten(0, 1)[:, None, None]
+            with stage("head"):
+                out = self.head(pix, images.flatten(0, 1), depth, points, dirs, depth / focal)
+                batch = torch.arange(b).repeat_interleave(v * H * W)
+                g = Gaussians(batch_index=batch, batch_size=b, **out)
         else:
-            grid = self.lifter(images, d["depth"], d["confidence"], fused, Ks, viewmats, near, far)
+            with stage("lifting"):
+                grid = self.lifter(images, d["depth"], d["confidence"], fused, Ks, viewmats,
+                                   near, far)
             aux["voxels"] = grid
             if grid.num_voxels == 0:
                 warnings.warn("VolSplat: the voxel grid is empty; no Gaussians", RuntimeWarning)
                 g = _empty_gaussians(b, self.config.head, images.dtype)
             else:
-                refined = self.unet.refine(grid.feats, grid.coords)
-                c = self.lifter.cfg.channels
-                voxel_rgb = grid.feats[:, c:c + 3]
-                out = self.head(refined, grid.centers().to(refined.dtype), voxel_rgb,
-                                grid.voxel_size)
-                g = Gaussians(batch_index=grid.coords[:, 0].long(), batch_size=b, **out)
+                with stage("U-Net"):
+                    refined = self.unet.refine(grid.feats, grid.coords)
+                with stage("head"):
+                    c = self.lifter.cfg.channels
+                    voxel_rgb = grid.feats[:, c:c + 3]
+                    out = self.head(refined, grid.centers().to(refined.dtype), voxel_rgb,
+                                    grid.voxel_size)
+                    g = Gaussians(batch_index=grid.coords[:, 0].long(), batch_size=b, **out)
         return (g, aux) if return_aux else g
 
     def render(self, gaussians: Gaussians, viewmats, Ks, height: int, width: int,
@@ -148,6 +162,10 @@ class VolSplat(nn.Module):
         -> (images [B,C,H,W,3], alphas [B,C,H,W,1])."""
         with self._backend_scope():
             return render(gaussians, viewmats, Ks, height, width, backgrounds)
+
+
+def _no_timer(name: str) -> ContextManager:
+    return contextlib.nullcontext()
 
 
 def _empty_gaussians(b: int, head: HeadConfig, dtype) -> Gaussians:

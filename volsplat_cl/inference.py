@@ -1,0 +1,360 @@
+"""Inference: reconstruct a scene from posed images, render a 3DGS PLY, evaluate a checkpoint on
+an evaluation index, and the demo that strings them together on the bundled test scene.
+
+The commands of :mod:`volsplat_cl.cli` (``demo``, ``reconstruct``, ``render``, ``eval``) are thin
+argument parsers over the functions here."""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import pathlib
+import time
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+
+from .io import (image_size_of, interpolate_cameras, read_cameras_json, read_colmap_text,
+                 read_image, save_image, save_video, write_json)
+from .model.gaussians import Gaussians
+from .model.volsplat import VolSplat, render
+from .runtime import use_backend
+
+SHIPPED_CHECKPOINT = "volsplat-cpu-small-seed18.pt"
+_ASSETS = pathlib.Path(__file__).resolve().parent / "assets"
+
+
+class StageTimer:
+    """Wall time per named stage, in first-entry order; re-entering a stage adds to it."""
+
+    def __init__(self):
+        self.times: Dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+
+    def table(self) -> str:
+        total = sum(self.times.values())
+        width = max([len(k) for k in self.times] + [5])
+        lines = [f"  {k:<{width}}  {1e3 * v:9.1f} ms" for k, v in self.times.items()]
+        lines.append(f"  {'total':<{width}}  {1e3 * total:9.1f} ms")
+        return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ checkpoints
+
+def shipped_checkpoint() -> pathlib.Path:
+    """The checkpoint bundled with the package (cpu-small, voxel-aligned; see
+    ``assets/checkpoints/README.md`` for how it was trained)."""
+    path = _ASSETS / "checkpoints" / SHIPPED_CHECKPOINT
+    if not path.is_file():
+        raise FileNotFoundError(f"the shipped checkpoint is missing at {path}")
+    return path
+
+
+@dataclasses.dataclass
+class LoadedModel:
+    model: VolSplat
+    path: str
+    near: float                     # the depth range and image size it was trained with
+    far: float
+    image_size: Tuple[int, int]
+    step: int
+
+
+def load_model(checkpoint: Optional[str] = None) -> LoadedModel:
+    """A checkpoint written by ``volsplat-cl train`` (or the shipped one when ``None``), in eval
+    mode, with the near/far and image size of its training run as inference defaults."""
+    from .train import load_model_config
+
+    path = str(shipped_checkpoint()) if checkpoint is None else checkpoint
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # pickle/zip errors carry no file name
+        raise ValueError(f"checkpoint {path} could not be read ({exc})") from None
+    if not isinstance(state, dict) or "model" not in state or "model_config" not in state:
+        raise ValueError(f"checkpoint {path} is not a volsplat-cl checkpoint "
+                         "(needs 'model' and 'model_config')")
+    model = VolSplat(load_model_config(state["model_config"]))
+    model.load_state_dict(state["model"])
+    model.eval()
+    tc = state.get("train_config", {})
+    return LoadedModel(model=model, path=path, near=float(tc.get("near", 0.5)),
+                       far=float(tc.get("far", 10.0)),
+                       image_size=tuple(tc.get("image_size", (64, 64))), step=int(state.get("step", 0)))
+
+
+# ------------------------------------------------------------------------------ views
+
+def resize_views(images: torch.Tensor, Ks: torch.Tensor, size: Optional[Sequence[int]]):
+    """images [V,3,H,W] and Ks [V,3,3] -> both at ``size`` (h, w): area filter for
+    downscaling, bilinear for upscaling; K scales with the image (pixel edges at 0 and W keep
+    the first pixel's centre at (0.5, 0.5))."""
+    if size is None or tuple(images.shape[-2:]) == tuple(size):
+        return images, Ks
+    h, w = int(size[0]), int(size[1])
+    H, W = images.shape[-2:]
+    mode = "area" if h <= H and w <= W else "bilinear"
+    kw = {} if mode == "area" else {"align_corners": False}
+    out = F.interpolate(images, size=(h, w), mode=mode, **kw).clamp(0, 1)
+    Ks = Ks.clone()
+    Ks[:, 0] *= w / W
+    Ks[:, 1] *= h / H
+    Ks[:, 2] = torch.tensor([0.0, 0.0, 1.0], dtype=Ks.dtype)
+    return out, Ks
+
+
+def load_cameras(cameras: str) -> List[Dict[str, object]]:
+    """cameras.json or a COLMAP text model directory (cameras.txt + images.txt)."""
+    if os.path.isdir(cameras):
+        return read_colmap_text(cameras)
+    return read_cameras_json(cameras)
+
+
+def load_posed_images(images: Sequence[str], cameras: str):
+    """Image files + their cameras -> (images [V,3,H,W], Ks [V,3,3], viewmats [V,4,4]).
+
+    Cameras are matched to images by file name where the camera file names images, else by
+    order (then the counts must agree)."""
+    if len(images) < 2:
+        raise ValueError(f"--images: VolSplat needs at least 2 posed images, got {len(images)}")
+    for p in images:
+        if not os.path.isfile(p):
+            raise FileNotFoundError(f"--images: image {p} does not exist")
+    cams = load_cameras(cameras)
+    by_name = {os.path.basename(str(c["image"])): c for c in cams if c.get("image")}
+    if by_name:
+        missing = [os.path.basename(p) for p in images if os.path.basename(p) not in by_name]
+        if missing:
+            raise ValueError(f"--cameras {cameras}: no camera for image(s) {missing}; it names "
+                             f"{sorted(by_name)[:8]}{'...' if len(by_name) > 8 else ''}")
+        chosen = [by_name[os.path.basename(p)] for p in images]
+    else:
+        if len(cams) != len(images):
+            raise ValueError(f"--cameras {cameras}: {len(cams)} unnamed cameras for "
+                             f"{len(images)} images (match by order needs equal counts)")
+        chosen = cams
+    loaded = [read_image(p) for p in images]
+    h, w = image_size_of(loaded)
+    for p, c in zip(images, chosen):
+        if ("width" in c and c["width"] != w) or ("height" in c and c["height"] != h):
+            raise ValueError(f"--cameras {cameras}: camera of {os.path.basename(p)} is "
+                             f"{c.get('width')}x{c.get('height')} but the image is {w}x{h}")
+    return (torch.stack(loaded), torch.stack([c["K"] for c in chosen]),
+            torch.stack([c["viewmat"] for c in chosen]))
+
+
+# ------------------------------------------------------------------------------ the model
+
+def _scope(backend: Optional[str]):
+    return use_backend(backend) if backend and backend != "auto" else contextlib.nullcontext()
+
+
+def reconstruct(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor,
+                near: float, far: float, timer: Optional[StageTimer] = None,
+                backend: Optional[str] = None) -> Gaussians:
+    """One scene: images [V,3,H,W] in [0, 1] -> its Gaussians (no gradients); ``timer``
+    receives the time of each model stage."""
+    model.eval()
+    with torch.no_grad(), _scope(backend):
+        return model(images[None].float(), Ks[None].float(), viewmats[None].float(),
+                     torch.tensor([float(near)]), torch.tensor([float(far)]),
+                     stage_timer=timer)
+
+
+def render_views(gaussians: Gaussians, viewmats: torch.Tensor, Ks: torch.Tensor, height: int,
+                 width: int, backend: Optional[str] = None, batch: int = 8,
+                 progress: Optional[str] = None) -> torch.Tensor:
+    """Gaussians of one scene into C cameras (viewmats [C,4,4], Ks [C,3,3]) -> [C,H,W,3] in
+    [0, 1], ``batch`` cameras per rasterizer call; ``progress`` names a progress bar."""
+    from tqdm import tqdm
+
+    out = []
+    starts = range(0, viewmats.shape[0], batch)
+    with torch.no_grad(), _scope(backend):
+        for s in tqdm(starts, desc=progress, disable=progress is None, leave=False):
+            vm, K = viewmats[s:s + batch].float(), Ks[s:s + batch].float()
+            img, _ = render(gaussians, vm[None], K[None], height, width)
+            out.append(img[0].clamp(0, 1))
+    return torch.cat(out)
+
+
+def fly_through_cameras(viewmats: torch.Tensor, frames: int) -> torch.Tensor:
+    """A there-and-back path through ``viewmats`` (ordered as given): ``frames`` poses."""
+    if frames < 2:
+        raise ValueError(f"frames: a fly-through needs at least 2 frames, got {frames}")
+    n = frames // 2 + 1
+    there = interpolate_cameras(viewmats, n)
+    return torch.cat([there, there.flip(0)[1:frames - n + 1]])
+
+
+# ------------------------------------------------------------------------------ evaluation
+
+def image_metrics(pred: torch.Tensor, gt: torch.Tensor, lpips_net: str = "vgg") -> Dict[str, float]:
+    """pred, gt [N,H,W,3] in [0, 1] -> mean PSNR, SSIM and LPIPS (None without LPIPS weights)."""
+    from .metrics import LPIPSWeightsMissing, lpips, psnr, ssim
+
+    out = {"psnr": float(psnr(pred, gt).mean()), "ssim": float(ssim(pred, gt).mean())}
+    try:
+        with torch.no_grad():
+            out["lpips"] = float(lpips(pred, gt, net=lpips_net).mean())
+    except LPIPSWeightsMissing:
+        out["lpips"] = None
+    return out
+
+
+def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Sequence[int]] = None,
+             near: Optional[float] = None, far: Optional[float] = None, lpips_net: str = "vgg",
+             backend: Optional[str] = None, progress: bool = True) -> Dict[str, object]:
+    """Metrics per scene of an evaluation index (``{scene: {"context": [...], "target": [...]}}``)
+    and their mean. Images come at ``image_size`` (default: the checkpoint's training size)."""
+    from tqdm import tqdm
+
+    from .data import DatasetConfig, Re10kEvalDataset
+
+    if not os.path.isdir(data):
+        raise FileNotFoundError(f"--data {data} is not a directory")
+    if not os.path.isfile(index):
+        raise FileNotFoundError(f"--index {index} does not exist")
+    size = tuple(image_size) if image_size else loaded.image_size
+    cfg = DatasetConfig(root=data, image_size=size, with_depth=False,
+                        near=loaded.near if near is None else near,
+                        far=loaded.far if far is None else far)
+    ds = Re10kEvalDataset(cfg, index)
+    rows = []
+    for i in tqdm(range(len(ds)), desc="eval", disable=not progress):
+        ex = ds[i]
+        ctx, tgt = ex["context"], ex["target"]
+        timer = StageTimer()
+        with timer("encode"):
+            g = reconstruct(loaded.model, ctx["images"], ctx["Ks"], ctx["viewmats"],
+                            float(ctx["near"][0]), float(ctx["far"][0]), backend=backend)
+        h, w = tgt["images"].shape[-2:]
+        with timer("render"):
+            pred = render_views(g, tgt["viewmats"], tgt["Ks"], h, w, backend=backend)
+        gt = tgt["images"].permute(0, 2, 3, 1)
+        rows.append({"scene": ex["scene"], **image_metrics(pred, gt, lpips_net),
+                     "gaussians": g.num, "context_views": int(ctx["images"].shape[0]),
+                     "encode_s": timer.times["encode"],
+                     "render_s_per_view": timer.times["render"] / pred.shape[0]})
+    keys = ("psnr", "ssim", "lpips", "gaussians", "encode_s", "render_s_per_view")
+    mean = {}
+    for k in keys:
+        vals = [r[k] for r in rows if r[k] is not None]
+        mean[k] = sum(vals) / len(vals) if vals and len(vals) == len(rows) else None
+    return {"checkpoint": loaded.path, "data": str(data), "index": str(index),
+            "image_size": list(size), "near": cfg.near, "far": cfg.far, "lpips_net": lpips_net,
+            "scenes": rows, "mean": mean, "skipped": [list(s) for s in ds.skipped]}
+
+
+def metrics_markdown(result: Dict[str, object]) -> str:
+    cols = [("scene", "scene"), ("psnr", "PSNR ↑"), ("ssim", "SSIM ↑"), ("lpips", "LPIPS ↓"),
+            ("gaussians", "Gaussians"), ("encode_s", "encode s"),
+            ("render_s_per_view", "render s/view")]
+    fmt = {"psnr": "{:.2f}", "ssim": "{:.4f}", "lpips": "{:.4f}", "gaussians": "{:.0f}",
+           "encode_s": "{:.3f}", "render_s_per_view": "{:.4f}"}
+    lines = ["| " + " | ".join(c[1] for c in cols) + " |", "|" + "---|" * len(cols)]
+    for r in list(result["scenes"]) + [dict(result["mean"], scene="**mean**")]:
+        cells = []
+        for key, _ in cols:
+            v = r[key]
+            cells.append("–" if v is None else (fmt[key].format(v) if key in fmt else str(v)))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def save_eval(result: Dict[str, object], out_dir: str) -> Dict[str, str]:
+    """metrics.json and metrics.md in ``out_dir`` (each written atomically)."""
+    from .io import write_text
+
+    paths = {"json": os.path.join(out_dir, "metrics.json"),
+             "markdown": os.path.join(out_dir, "metrics.md")}
+    write_json(paths["json"], result)
+    write_text(paths["markdown"], metrics_markdown(result) + "\n")
+    return paths
+
+
+# ------------------------------------------------------------------------------ demo
+
+@dataclasses.dataclass
+class DemoConfig:
+    out: str = "runs/demo"
+    checkpoint: Optional[str] = None      # None: the shipped checkpoint
+    data: Optional[str] = None            # None: the packaged synthetic test split
+    context_views: int = 2                # picks evaluation_index_ctx{N}.json
+    scene: Optional[str] = None           # None: the first scene of that index
+    video_frames: int = 48
+    video_scale: int = 2                  # fly-through at this multiple of the model's size
+    fps: float = 24.0
+    lpips_net: str = "vgg"
+    backend: Optional[str] = None
+    progress: bool = True
+
+
+def demo(cfg: DemoConfig) -> Dict[str, object]:
+    """Reconstruct one scene of the bundled test split from its context views, write scene.ply,
+    render the target views (PNG, with the ground truth beside them) and a fly-through MP4,
+    and measure PSNR/SSIM/LPIPS; returns the summary also written to summary.json."""
+    from .data import DatasetConfig, Re10kEvalDataset, packaged_test_split
+
+    timer = StageTimer()
+    with timer("load checkpoint"):
+        loaded = load_model(cfg.checkpoint)
+    data = pathlib.Path(cfg.data) if cfg.data else packaged_test_split()
+    index = data / f"evaluation_index_ctx{cfg.context_views}.json"
+    if not index.is_file():
+        raise FileNotFoundError(f"{data} has no evaluation index for {cfg.context_views} "
+                                f"context views ({index.name})")
+    with timer("load views"):
+        ds = Re10kEvalDataset(DatasetConfig(root=data, image_size=loaded.image_size,
+                                            with_depth=False, near=loaded.near,
+                                            far=loaded.far), index)
+        names = [item[0] for item in ds.items]
+        if cfg.scene is not None and cfg.scene not in names:
+            raise ValueError(f"scene {cfg.scene!r} is not in {index}; it lists {names}")
+        ex = ds[names.index(cfg.scene) if cfg.scene else 0]
+    ctx, tgt = ex["context"], ex["target"]
+    g = reconstruct(loaded.model, ctx["images"], ctx["Ks"], ctx["viewmats"], loaded.near,
+                    loaded.far, timer=timer, backend=cfg.backend)
+    os.makedirs(cfg.out, exist_ok=True)
+    ply = os.path.join(cfg.out, "scene.ply")
+    with timer("export PLY"):
+        g.save_ply(ply)
+    h, w = tgt["images"].shape[-2:]
+    with timer("render targets"):
+        pred = render_views(g, tgt["viewmats"], tgt["Ks"], h, w, backend=cfg.backend)
+    gt = tgt["images"].permute(0, 2, 3, 1)
+    with timer("metrics"):
+        metrics = image_metrics(pred, gt, cfg.lpips_net)
+    target_dir = os.path.join(cfg.out, "targets")
+    pngs = []
+    for i in range(pred.shape[0]):
+        path = os.path.join(target_dir, f"target_{i:02d}.png")
+        save_image(path, pred[i])
+        save_image(os.path.join(target_dir, f"target_{i:02d}_vs_gt.png"),
+                   torch.cat([gt[i], pred[i]], 1))
+        pngs.append(path)
+    vh, vw = h * cfg.video_scale, w * cfg.video_scale
+    with timer("fly-through"):
+        path_vm = fly_through_cameras(ctx["viewmats"], cfg.video_frames)
+        K = ctx["Ks"][:1].clone()
+        K[:, :2] *= cfg.video_scale
+        frames = render_views(g, path_vm, K.expand(path_vm.shape[0], 3, 3), vh, vw,
+                              backend=cfg.backend, progress="video" if cfg.progress else None)
+    video = os.path.join(cfg.out, "flythrough.mp4")
+    save_video(video, list(frames), fps=cfg.fps)
+    summary = {"scene": ex["scene"], "checkpoint": loaded.path, "context_views": cfg.context_views,
+               "image_size": [h, w], "gaussians": g.num, "pixels_in_context": int(ctx["images"][:, 0].numel()),
+               **metrics, "lpips_net": cfg.lpips_net, "times_s": dict(timer.times),
+               "files": {"ply": ply, "targets": pngs, "video": video}}
+    write_json(os.path.join(cfg.out, "summary.json"), summary)
+    summary["timer"] = timer
+    return summary
