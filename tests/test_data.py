@@ -458,3 +458,31 @@ def test_packaged_split_is_small_and_consistent():
     err, visible = reprojection_error(s.images[0].permute(1, 2, 0), s.depths[0], cams[0],
                                       s.images[1].permute(1, 2, 0), s.depths[1], cams[1])
     assert float(visible.float().mean()) > 0.2 and float(err.median()) < 0.04
+
+
+def test_merge_datasets_tool(tmp_path):
+    """tools/merge_datasets.py: the training set of the shipped checkpoint is three make-data
+    runs merged; the merged index reads back every scene of every source."""
+    import importlib.util
+    import pathlib
+
+    from volsplat_cl.data import load_re10k_chunk, make_data_main, read_index
+
+    for seed in (1, 2):
+        assert make_data_main(["--scenes", "2", "--frames", "8", "--size", "16", "--seed",
+                               str(seed), "--out", str(tmp_path / f"s{seed}"),
+                               "--scenes-per-chunk", "1", "--quiet", "--supersample", "1",
+                               "--eval-contexts", "2"]) == 0
+    spec = importlib.util.spec_from_file_location(
+        "merge_datasets", pathlib.Path(__file__).resolve().parents[1] / "tools" / "merge_datasets.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    assert tool.main([str(tmp_path / "s1"), str(tmp_path / "s2"), "--out", str(tmp_path / "m")]) == 0
+    merged = read_index(tmp_path / "m")
+    want = {**read_index(tmp_path / "s1"), **read_index(tmp_path / "s2")}
+    assert sorted(merged) == sorted(want) and len(merged) == 4
+    for key, path in merged.items():
+        scenes = {s.key: s for s in load_re10k_chunk(path)}
+        assert key in scenes
+    with pytest.raises(ValueError, match="already holds a dataset"):
+        tool.merge(tmp_path / "m", [str(tmp_path / "s1")])
