@@ -276,6 +276,25 @@ def test_deterministic():
 
 
 @needs_opencl
+def test_forward_state_is_freed_with_the_graph():
+    """The device buffers of a forward live exactly as long as its autograd graph: without gc
+    (a cycle through the C++ graph is invisible to it), dropping the outputs after the
+    backward frees them. Training leaked a few MB per step before this held."""
+    import weakref
+
+    scene = make_scene(300, 1, 32, 32, seed=5, sh_degree=1)
+    params = {k: scene[k].clone().requires_grad_() for k in
+              ("means", "quats", "scales", "opacities", "colors")}
+    img, alpha, _ = rasterization(**params, viewmats=scene["viewmats"], Ks=scene["Ks"], width=32,
+                                  height=32, sh_degree=1, backend="opencl")
+    state = weakref.ref(img.grad_fn.f)
+    (img.sum() + alpha.sum()).backward()
+    assert state() is not None  # until the outputs go
+    del img, alpha
+    assert state() is None
+
+
+@needs_opencl
 @pytest.mark.parametrize("n", [0, 7])
 def test_nothing_visible(n):
     """No Gaussians, or all behind the camera: background image, zero alpha, zero gradients."""

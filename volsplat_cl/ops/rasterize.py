@@ -680,10 +680,15 @@ class _RasterizeOpenCL(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, f, means, quats, scales, covars6, opacities, colors, backgrounds):
+        # The outputs must not stay reachable from ctx: output -> grad_fn -> ctx -> output is
+        # a cycle through the C++ autograd graph that Python's gc cannot see, and it would
+        # keep every forward's buffers alive (a leak of a few MB per training step).
+        render, alphas = f.render, f.alphas
+        f.render = f.alphas = None
         ctx.f = f
         ctx.has = (quats is not None, scales is not None, covars6 is not None,
                    backgrounds is not None)
-        return f.render, f.alphas
+        return render, alphas
 
     @staticmethod
     def backward(ctx, grad_render, grad_alphas):
