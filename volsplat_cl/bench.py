@@ -747,7 +747,7 @@ def report(results: Dict[str, object]) -> str:
     titles = {"cost_volume_D": "Sweep: cost-volume candidates D vs depth error (packaged test "
                                "split 128^2, true depth, 5x5 patch features, 4 sources)",
               "voxel_size": "Sweep: voxel size vs Gaussians / time / PSNR (non-learned voxel "
-                            "splat of true-depth points; no trained checkpoint exists)",
+                            "splat of true-depth points, isolating the voxel size from the learned model)",
               "raster_tiles": "Sweep: rasterizer tile size x ellipse-vs-tile cull",
               "fp32_vs_fp64": "Sweep: fp32 vs fp64 (OpenCL)"}
     for key, rows in results["sweeps"].items():

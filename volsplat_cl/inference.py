@@ -21,7 +21,7 @@ from .model.gaussians import Gaussians
 from .model.volsplat import VolSplat, render
 from .runtime import use_backend
 
-SHIPPED_CHECKPOINT = "volsplat-cpu-small-seed18.pt"
+SHIPPED_CHECKPOINT = "volsplat-cpu-small.pt"
 _ASSETS = pathlib.Path(__file__).resolve().parent / "assets"
 
 
@@ -229,6 +229,10 @@ def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Se
                         near=loaded.near if near is None else near,
                         far=loaded.far if far is None else far)
     ds = Re10kEvalDataset(cfg, index)
+    if len(ds):  # untimed warm-up: kernel builds and first allocations are not scene time
+        ex = ds[0]
+        reconstruct(loaded.model, ex["context"]["images"], ex["context"]["Ks"],
+                    ex["context"]["viewmats"], cfg.near, cfg.far, backend=backend)
     rows = []
     for i in tqdm(range(len(ds)), desc="eval", disable=not progress):
         ex = ds[i]
