@@ -213,7 +213,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
 def _cmd_render(args: argparse.Namespace) -> int:
     import torch
 
-    from .inference import fly_through_cameras, load_cameras, render_views
+    from .inference import load_cameras, render_fly_through, render_views
     from .io import save_image, save_video
     from .model.gaussians import Gaussians
 
@@ -239,9 +239,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
         save_image(os.path.join(args.out, stem + ".png"), img)
     print(f"{g.num} Gaussians -> {len(cams)} images of {h}x{w} in {args.out}")
     if args.video:
-        path = fly_through_cameras(viewmats, args.video_frames)
-        frames = render_views(g, path, Ks[:1].expand(path.shape[0], 3, 3), h, w,
-                              backend=args.backend, progress=None if args.quiet else "video")
+        frames = render_fly_through(g, viewmats, Ks[0], h, w, args.video_frames,
+                                    backend=args.backend, progress=None if args.quiet else "video")
         save_video(args.video, list(frames))
         print(f"wrote {args.video} ({args.video_frames} frames)")
     return 0

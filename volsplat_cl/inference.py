@@ -126,9 +126,7 @@ def load_posed_images(images: Sequence[str], cameras: str):
     order (then the counts must agree)."""
     if len(images) < 2:
         raise ValueError(f"--images: VolSplat needs at least 2 posed images, got {len(images)}")
-    for p in images:
-        if not os.path.isfile(p):
-            raise FileNotFoundError(f"--images: image {p} does not exist")
+    loaded = [read_image(p) for p in images]  # a missing or undecodable file says so first
     cams = load_cameras(cameras)
     by_name = {os.path.basename(str(c["image"])): c for c in cams if c.get("image")}
     if by_name:
@@ -142,7 +140,6 @@ def load_posed_images(images: Sequence[str], cameras: str):
             raise ValueError(f"--cameras {cameras}: {len(cams)} unnamed cameras for "
                              f"{len(images)} images (match by order needs equal counts)")
         chosen = cams
-    loaded = [read_image(p) for p in images]
     h, w = image_size_of(loaded)
     for p, c in zip(images, chosen):
         if ("width" in c and c["width"] != w) or ("height" in c and c["height"] != h):
@@ -194,6 +191,16 @@ def fly_through_cameras(viewmats: torch.Tensor, frames: int) -> torch.Tensor:
     n = frames // 2 + 1
     there = interpolate_cameras(viewmats, n)
     return torch.cat([there, there.flip(0)[1:frames - n + 1]])
+
+
+def render_fly_through(gaussians: Gaussians, viewmats: torch.Tensor, K: torch.Tensor,
+                       height: int, width: int, frames: int, backend: Optional[str] = None,
+                       progress: Optional[str] = None) -> torch.Tensor:
+    """:func:`fly_through_cameras` through ``viewmats``, all frames seen with intrinsics ``K``
+    [3,3] -> [frames,H,W,3]."""
+    path = fly_through_cameras(viewmats, frames)
+    return render_views(gaussians, path, K.expand(path.shape[0], 3, 3), height, width,
+                        backend=backend, progress=progress)
 
 
 # ------------------------------------------------------------------------------ evaluation
@@ -348,11 +355,11 @@ def demo(cfg: DemoConfig) -> Dict[str, object]:
         pngs.append(path)
     vh, vw = h * cfg.video_scale, w * cfg.video_scale
     with timer("fly-through"):
-        path_vm = fly_through_cameras(ctx["viewmats"], cfg.video_frames)
-        K = ctx["Ks"][:1].clone()
-        K[:, :2] *= cfg.video_scale
-        frames = render_views(g, path_vm, K.expand(path_vm.shape[0], 3, 3), vh, vw,
-                              backend=cfg.backend, progress="video" if cfg.progress else None)
+        K = ctx["Ks"][0].clone()
+        K[:2] *= cfg.video_scale
+        frames = render_fly_through(g, ctx["viewmats"], K, vh, vw, cfg.video_frames,
+                                    backend=cfg.backend,
+                                    progress="video" if cfg.progress else None)
     video = os.path.join(cfg.out, "flythrough.mp4")
     save_video(video, list(frames), fps=cfg.fps)
     summary = {"scene": ex["scene"], "checkpoint": loaded.path, "context_views": cfg.context_views,
