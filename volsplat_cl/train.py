@@ -203,8 +203,11 @@ def compute_loss(cfg: TrainConfig, pred: torch.Tensor, batch: dict, aux: dict):
 
 def make_optimizer(cfg: TrainConfig, model):
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(2, cfg.steps),
-                                                pct_start=0.05, anneal_strategy="cos",
+    total = max(2, cfg.steps)
+    # OneCycleLR divides by its warm-up length in steps: keep it at least 2 steps long
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=total,
+                                                pct_start=max(0.05, 2.5 / total),
+                                                anneal_strategy="cos",
                                                 cycle_momentum=False)
     return opt, sched
 
