@@ -10,8 +10,10 @@ import torch.multiprocessing as mp
 
 from volsplat_cl.data import packaged_test_split, read_raw_chunk, write_index, write_re10k_chunk
 from volsplat_cl.model.geometry import unproject_depth
-from volsplat_cl.train import (StepExamples, TrainConfig, _collate, _RankSlots, build_model,
-                               compute_loss, flip_views, render_targets, train)
+from volsplat_cl.model.volsplat import VolSplatConfig
+from volsplat_cl.train import (StepExamples, TrainConfig, _collate, _RankSlots, apply_overrides,
+                               build_model, compute_loss, flip_views, photometric_jitter,
+                               render_targets, train)
 
 
 def _tiny(**overrides) -> TrainConfig:
@@ -37,8 +39,11 @@ def test_overfit_one_scene_lowers_loss(one_scene, tmp_path):
     # One fixed example, lr 1e-3. Measured here the MSE falls ~3x (0.0079 -> 0.0028) once the
     # depth locks in, which took 8 steps in one run and longer in another (the voxel set jumps
     # as the depth moves), so the run is 30 steps and the bound a 40% drop of the means.
+    # Without the NCC prior: at 32x32 its 7x7 patches at stride 2 span half the image, and the
+    # prior moves the depth (and the voxel set) for longer than 30 steps.
     cfg = _tiny(data=one_scene, out=str(tmp_path), steps=30, lr=1e-3, checkpoint_every=1000,
-                flip=False, seed=1, overfit=True, voxel_size=0.1)
+                flip=False, seed=1, overfit=True, voxel_size=0.1,
+                model_overrides="depth.ncc_prior=false")
     hist = train(cfg)
     first = sum(h["mse"] for h in hist[:3]) / 3
     last = sum(h["mse"] for h in hist[-5:]) / 5
@@ -120,3 +125,60 @@ def test_ddp_two_processes_average_gradients(tmp_path):
     for a, b in zip(ddp, single):
         # the same sums in another order (all-reduce) and per-scene rendering: fp32 rounding only
         assert float((a - b).abs().max()) <= 1e-4 * scale
+
+
+def test_context_view_count_is_drawn_per_example_and_reproducible(one_scene):
+    ds = StepExamples(_tiny(data=one_scene, context_views=2, context_views_max=4, min_gap=4,
+                            max_gap=8))
+    counts = [len(ds[e]["context"]["index"]) for e in range(24)]
+    assert set(counts) == {2, 3, 4}
+    again = StepExamples(_tiny(data=one_scene, context_views=2, context_views_max=4, min_gap=4,
+                               max_gap=8))
+    for e in (0, 5, 11):
+        assert torch.equal(ds[e]["context"]["index"], again[e]["context"]["index"])
+        assert torch.equal(ds[e]["context"]["images"], again[e]["context"]["images"])
+
+
+def test_photometric_jitter_is_bounded_per_view_and_reproducible():
+    g = torch.Generator().manual_seed(0)
+    images = 0.1 + 0.8 * torch.rand(6, 3, 16, 16, generator=g)
+    a = photometric_jitter(images, torch.Generator().manual_seed(5))
+    b = photometric_jitter(images, torch.Generator().manual_seed(5))
+    assert torch.equal(a, b) and a.shape == images.shape
+    assert float(a.min()) >= 0 and float(a.max()) <= 1
+    # each view its own exposure: the mean brightness ratios differ between views, within the
+    # gain (0.7-1.3), white balance (±8%) and gamma (0.8-1.25) ranges
+    ratio = a.mean((1, 2, 3)) / images.mean((1, 2, 3))
+    assert float(ratio.std()) > 0.01
+    assert bool(((ratio > 0.4) & (ratio < 1.8)).all())
+
+
+def test_depth_stage_then_full_stage_from_its_weights(one_scene, tmp_path):
+    depth_cfg = _tiny(data=one_scene, out=str(tmp_path / "depth"), steps=3, stage="depth",
+                      eval_every=3, eval_examples=1, photometric_aug=True)
+    hist = train(depth_cfg)
+    assert [h["step"] for h in hist] == [1, 2, 3]
+    assert all(h["gaussians"] == 0 and h["depth"] > 0 for h in hist)
+    assert 0 < hist[-1]["val_abs_rel"] < 10
+    full_cfg = _tiny(data=one_scene, out=str(tmp_path / "full"), steps=1, head="pixel_aligned",
+                     init_from=str(tmp_path / "depth" / "checkpoint.pt"), lr=1e-12)
+    model = build_model(full_cfg)
+    from volsplat_cl.train import init_weights
+    left = init_weights(model, full_cfg.init_from)
+    depth_state = torch.load(tmp_path / "depth" / "checkpoint.pt", weights_only=False)["model"]
+    assert torch.equal(model.state_dict()["depth.regressor.out.weight"],
+                       depth_state["depth.regressor.out.weight"])
+    assert left and all(not k.startswith(("backbone.", "depth.")) for k in left)
+    with pytest.raises(ValueError, match="stage"):
+        train(_tiny(data=one_scene, out=str(tmp_path / "x"), steps=1, stage="gaussians"))
+
+
+def test_model_overrides_set_typed_nested_fields():
+    cfg = VolSplatConfig.preset("cpu-small", "sh38")
+    apply_overrides(cfg, "depth.ncc_prior=false, depth.num_depths=48,lift.voxel_size=0.08")
+    assert cfg.depth.ncc_prior is False and cfg.depth.num_depths == 48
+    assert cfg.lift.voxel_size == 0.08
+    for bad, match in (("depth.nope=1", "no field"), ("depth.num_depths=many", "takes a int"),
+                       ("depth.ncc_prior=maybe", "true or false"), ("depth", "field=value")):
+        with pytest.raises(ValueError, match=match):
+            apply_overrides(cfg, bad)

@@ -155,6 +155,13 @@ def _add_inference_commands(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_eval)
 
+    from . import stereo_eval
+    p = sub.add_parser("stereo-eval", help="zero-shot depth on a rectified stereo pair with "
+                       "known calibration, beside a no-learning patch matcher")
+    _backend_options(p)
+    stereo_eval.build_parser(p)
+    p.set_defaults(func=_cmd_stereo_eval)
+
 
 def _fmt_metric(v, spec: str) -> str:
     return "n/a (no LPIPS weights: python tools/fetch_lpips_weights.py)" if v is None \
@@ -264,6 +271,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_stereo_eval(args: argparse.Namespace) -> int:
+    from . import stereo_eval
+    result = stereo_eval.run(args, backend=args.backend)
+    print(stereo_eval.table(result))
+    if args.out:
+        print(f"wrote {args.out}/stereo_eval.json and {args.out}/depth.png")
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .train import train_main
     return train_main(args.rest)
@@ -275,7 +291,7 @@ def _cmd_make_data(args: argparse.Namespace) -> int:
 
 
 _DELEGATES = {"train": _cmd_train, "make-data": _cmd_make_data}
-_USER_ERRORS_REPORTED = ("demo", "reconstruct", "render", "eval")
+_USER_ERRORS_REPORTED = ("demo", "reconstruct", "render", "eval", "stereo-eval")
 
 
 def main(argv: Optional[List[str]] = None) -> int:

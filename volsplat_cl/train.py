@@ -39,6 +39,7 @@ class TrainConfig:
     head: str = "seed18"
     image_size: Sequence[int] = (64, 64)
     context_views: int = 2
+    context_views_max: int = 0           # > context_views: each example draws V in [context_views, this]
     target_views: int = 2
     min_gap: int = 4
     max_gap: int = 12
@@ -46,6 +47,7 @@ class TrainConfig:
     near: float = 0.5
     far: float = 10.0
     voxel_size: Optional[float] = None   # None: the preset's
+    model_overrides: str = ""            # "depth.ncc_prior=false,lift.channels=48": model config fields
     batch_size: int = 1                  # per process
     steps: int = 1000
     lr: float = 2e-4
@@ -55,6 +57,9 @@ class TrainConfig:
     lpips_net: str = "alex"
     depth_weight: float = 0.0            # L1 on inverse depth against ground truth, if present
     flip: bool = True
+    photometric_aug: bool = False        # per context view: exposure, white balance, gamma, noise, blur
+    stage: str = "full"                  # "full": Gaussians and renders; "depth": depth stages alone
+    init_from: str = ""                  # start from this checkpoint's weights (matching names)
     overfit: bool = False                # repeat example 0 at every step (debugging, tests)
     eval_every: int = 0                  # 0: never
     eval_examples: int = 4
@@ -80,15 +85,18 @@ class StepExamples(Dataset):
             raise ValueError(f"{cfg.data}: index.json lists no scenes")
         self.dataset_config = DatasetConfig(root=cfg.data, image_size=tuple(cfg.image_size),
                                             near=cfg.near, far=cfg.far,
-                                            with_depth=cfg.depth_weight > 0)
-        self.sampler = ViewSampler(ViewSamplerConfig(
-            num_context_views=cfg.context_views, num_target_views=cfg.target_views,
+                                            with_depth=cfg.depth_weight > 0 or cfg.stage == "depth")
+        views = range(cfg.context_views, max(cfg.context_views, cfg.context_views_max) + 1)
+        self.samplers = [ViewSampler(ViewSamplerConfig(
+            num_context_views=v, num_target_views=cfg.target_views,
             min_distance_between_context_views=cfg.min_gap,
             max_distance_between_context_views=cfg.max_gap,
             warm_up_steps=cfg.gap_warm_up_steps,
-            initial_min_distance_between_context_views=max(cfg.context_views - 1, cfg.min_gap // 2),
+            initial_min_distance_between_context_views=max(v - 1, cfg.min_gap // 2),
             initial_max_distance_between_context_views=max(cfg.min_gap, cfg.max_gap // 2)), stage)
+            for v in views]
         self.flip = cfg.flip and stage == "train"
+        self.augment = cfg.photometric_aug and stage == "train"
         self._chunks = ChunkCache(cache_chunks)
         self.examples_per_step = 1
 
@@ -99,12 +107,15 @@ class StepExamples(Dataset):
         if self.cfg.overfit:
             e = 0
         gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + int(e))
-        self.sampler.global_step = int(e) // max(1, self.examples_per_step)
+        sampler = self.samplers[0]
+        if len(self.samplers) > 1:
+            sampler = self.samplers[int(torch.randint(len(self.samplers), (), generator=gen))]
+        sampler.global_step = int(e) // max(1, self.examples_per_step)
         for _ in range(len(self.index)):
             key, path = self.index[int(torch.randint(len(self.index), (), generator=gen))]
             raw = self._chunks.scene(path, key)
             try:
-                context, target = self.sampler.sample(len(raw["images"]), gen, scene=key)
+                context, target = sampler.sample(len(raw["images"]), gen, scene=key)
             except NotEnoughFrames:
                 continue
             break
@@ -114,7 +125,38 @@ class StepExamples(Dataset):
         out = _example(raw, path, self.dataset_config, context, target, 0)
         if self.flip and bool(torch.rand((), generator=gen) < 0.5):
             out["context"], out["target"] = flip_views(out["context"]), flip_views(out["target"])
+        if self.augment:
+            out["context"]["images"] = photometric_jitter(out["context"]["images"], gen)
         return out
+
+
+def photometric_jitter(images: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Each of [V,3,H,W] as another camera and exposure might have taken it: gain 0.7-1.3,
+    white balance ±8% per channel, gamma 0.8-1.25, sensor noise σ ≤ 0.02, and for a third of
+    the views a Gaussian blur (σ 0.3-1 px). Photographs differ between views like this; the
+    renders, and so the targets, do not."""
+    v = images.shape[0]
+
+    def u(lo, hi, *shape):
+        return lo + (hi - lo) * torch.rand(shape or (v,), generator=gen, dtype=images.dtype)
+
+    x = images.clamp(0, 1) ** torch.exp(u(-0.22, 0.22))[:, None, None, None]
+    x = x * (u(0.7, 1.3)[:, None] * u(0.92, 1.08, v, 3))[:, :, None, None]
+    blur = torch.rand(v, generator=gen) < 1 / 3
+    sigma = u(0.3, 1.0)
+    out = []
+    for i in range(v):
+        xi = x[i]
+        if bool(blur[i]):
+            r = torch.arange(-2, 3, dtype=x.dtype)
+            k = torch.exp(-0.5 * (r / sigma[i]) ** 2)
+            k = k / k.sum()
+            xi = F.conv2d(F.pad(xi[:, None], (2, 2, 0, 0), mode="replicate"), k.view(1, 1, 1, 5))
+            xi = F.conv2d(F.pad(xi, (0, 0, 2, 2), mode="replicate"), k.view(1, 1, 5, 1))[:, 0]
+        out.append(xi)
+    x = torch.stack(out)
+    noise = torch.randn(x.shape, generator=gen, dtype=x.dtype) * u(0.0, 0.02)[:, None, None, None]
+    return (x + noise).clamp(0, 1)
 
 
 def flip_views(views: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
@@ -163,8 +205,41 @@ def build_model(cfg: TrainConfig) -> VolSplat:
     mcfg = VolSplatConfig.preset(cfg.preset, cfg.head)
     if cfg.voxel_size is not None:
         mcfg.lift.voxel_size = float(cfg.voxel_size)
+    apply_overrides(mcfg, cfg.model_overrides)
     mcfg.backend = cfg.backend
     return VolSplat(mcfg)
+
+
+def apply_overrides(config, text: str) -> None:
+    """Set dotted fields of a (nested) dataclass config from "a.b=value,c=value" (the ablation
+    switch); each value is parsed as the type of the field's current value."""
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        path, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--model-overrides: expected field=value, got {item!r}")
+        *parents, name = path.strip().split(".")
+        node = config
+        for part in parents:
+            node = getattr(node, part, None)
+        if node is None or not dataclasses.is_dataclass(node) or not hasattr(node, name):
+            raise ValueError(f"--model-overrides: the model config has no field {path!r}")
+        current = getattr(node, name)
+        v = value.strip()
+        if isinstance(current, bool):
+            if v.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"--model-overrides: {path} takes true or false, got {v!r}")
+            parsed = v.lower() in ("true", "1")
+        elif isinstance(current, (int, float)):
+            try:
+                parsed = type(current)(v)
+            except ValueError:
+                raise ValueError(f"--model-overrides: {path} takes a {type(current).__name__}, "
+                                 f"got {v!r}") from None
+        elif isinstance(current, str):
+            parsed = v
+        else:
+            raise ValueError(f"--model-overrides: {path} is not a number, bool or string field")
+        setattr(node, name, parsed)
 
 
 def render_targets(model: VolSplat, batch: dict):
@@ -189,16 +264,35 @@ def compute_loss(cfg: TrainConfig, pred: torch.Tensor, batch: dict, aux: dict):
         loss = loss + cfg.lpips_weight * lp
         parts["lpips"] = lp.detach()
     if cfg.depth_weight > 0 and "depths" in batch["context"]:
-        gt_depth = batch["context"]["depths"]
-        valid = gt_depth > 0
-        inv_pred = 1.0 / aux["depth"]
-        inv_gt = 1.0 / gt_depth.clamp_min(1e-6)
-        dl = (inv_pred - inv_gt).abs()[valid].mean() if bool(valid.any()) else inv_pred.sum() * 0
+        dl, _ = inverse_depth_l1(aux["depth"], batch["context"]["depths"])
         loss = loss + cfg.depth_weight * dl
         parts["depth"] = dl.detach()
     with torch.no_grad():
         parts["psnr"] = -10 * torch.log10(F.mse_loss(pred.clamp(0, 1), gt).clamp_min(1e-10))
     return loss, parts
+
+
+def inverse_depth_l1(pred: torch.Tensor, gt: torch.Tensor):
+    """(mean |1/pred - 1/gt| in 1/m, mean AbsRel) over pixels with ground truth (gt > 0)."""
+    valid = gt > 0
+    if not bool(valid.any()):
+        zero = pred.sum() * 0
+        return zero, zero.detach()
+    p, g = pred[valid], gt[valid]
+    l1 = (1.0 / p - 1.0 / g).abs().mean()
+    return l1, ((p - g).abs() / g).mean().detach()
+
+
+def depth_stage_loss(model, batch: dict):
+    """The depth-first stage: L1 on inverse depth of every context view against ground truth."""
+    ctx = batch["context"]
+    if "depths" not in ctx:
+        raise ValueError("--stage depth needs ground-truth depth in the data (make-data writes it)")
+    net = model.module if hasattr(model, "module") else model
+    d = net.predict_depth(ctx["images"], ctx["Ks"], ctx["viewmats"], ctx["near"][:, 0],
+                          ctx["far"][:, 0])
+    loss, abs_rel = inverse_depth_l1(d["depth"], ctx["depths"])
+    return loss, {"depth": loss.detach(), "abs_rel": abs_rel}
 
 
 def make_optimizer(cfg: TrainConfig, model):
@@ -270,6 +364,28 @@ def export_checkpoint(src: str, dst: str, command: Optional[str] = None) -> Dict
 # the loop
 
 
+TRAIN_STAGES = ("full", "depth")
+
+
+def init_weights(model: VolSplat, path: str) -> List[str]:
+    """Copy the weights of the checkpoint at ``path`` whose names and shapes match ``model``'s
+    (a depth-stage run into a full model, for one); returns the names left at initialisation."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    weights = state.get("model") if isinstance(state, dict) else None
+    if not isinstance(weights, dict):
+        raise ValueError(f"--init-from {path}: not a volsplat-cl checkpoint (no 'model' weights)")
+    own = model.state_dict()
+    mismatched = [k for k, v in weights.items() if k in own and own[k].shape != v.shape]
+    if mismatched:
+        raise ValueError(f"--init-from {path}: shapes differ for {mismatched[:3]} (another "
+                         "model configuration)")
+    taken = {k: v for k, v in weights.items() if k in own}
+    if not taken:
+        raise ValueError(f"--init-from {path}: no weight matches this model")
+    model.load_state_dict(taken, strict=False)
+    return sorted(set(own) - set(taken))
+
+
 def _distributed() -> bool:
     return int(os.environ.get("WORLD_SIZE", "1")) > 1
 
@@ -288,14 +404,19 @@ def evaluate(model, cfg: TrainConfig, examples: int) -> Dict[str, float]:
     net = model.module if hasattr(model, "module") else model
     was_training = net.training
     net.eval()
-    psnrs = []
+    psnrs, abs_rels = [], []
     with torch.no_grad():
         for e in range(examples):
             batch = _collate([ds[e]])
+            if cfg.stage == "depth":
+                abs_rels.append(float(depth_stage_loss(net, batch)[1]["abs_rel"]))
+                continue
             pred, _, _ = render_targets(net, batch)
             gt = batch["target"]["images"].permute(0, 1, 3, 4, 2)
             psnrs.append(float(-10 * torch.log10(F.mse_loss(pred.clamp(0, 1), gt))))
     net.train(was_training)
+    if cfg.stage == "depth":
+        return {"val_abs_rel": float(np.mean(abs_rels))}
     return {"val_psnr": float(np.mean(psnrs))}
 
 
@@ -306,11 +427,17 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None)
     still spans ``cfg.steps``)."""
     if not cfg.data:
         raise ValueError("TrainConfig.data: a dataset directory is required")
+    if cfg.stage not in TRAIN_STAGES:
+        raise ValueError(f"--stage must be one of {TRAIN_STAGES}, got {cfg.stage!r}")
     rank, world = _init_distributed()
+    if cfg.stage == "depth" and world > 1:
+        raise ValueError("--stage depth runs in one process (it calls the depth stages directly)")
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
     model = build_model(cfg)
+    if cfg.init_from and not (resume and os.path.exists(os.path.join(cfg.out, "checkpoint.pt"))):
+        init_weights(model, cfg.init_from)
     opt, sched = make_optimizer(cfg, model)
     ckpt = os.path.join(cfg.out, "checkpoint.pt")
     start = 0
@@ -341,24 +468,31 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None)
     scope = use_backend(cfg.backend) if cfg.backend else contextlib.nullcontext()
     with scope:
         for batch in loader:
-            pred, gaussians, aux = render_targets(model, batch)
-            loss, parts = compute_loss(cfg, pred, batch, aux)
+            if cfg.stage == "depth":
+                loss, parts = depth_stage_loss(model, batch)
+                num_gaussians, images = 0.0, batch["context"]["images"].shape[:2]
+            else:
+                pred, gaussians, aux = render_targets(model, batch)
+                loss, parts = compute_loss(cfg, pred, batch, aux)
+                num_gaussians = gaussians.num / max(1, gaussians.batch_size)
+                images = pred.shape[:2]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
             sched.step()
             step += 1
-            images_since += pred.shape[0] * pred.shape[1] * world
+            images_since += images[0] * images[1] * world
             record = {"step": step, "loss": float(loss.detach()), "grad_norm": float(grad_norm),
-                      "gaussians": gaussians.num / max(1, gaussians.batch_size),
+                      "gaussians": num_gaussians,
                       "lr": sched.get_last_lr()[0], **{k: float(v) for k, v in parts.items()}}
             if cfg.eval_every and step % cfg.eval_every == 0 and rank == 0:
                 record.update(evaluate(model, cfg, cfg.eval_examples))
             history.append(record)
             if bar is not None:
                 now = time.perf_counter()
-                bar.set_postfix(loss=f"{record['loss']:.4f}", psnr=f"{record['psnr']:.2f}",
+                bar.set_postfix(loss=f"{record['loss']:.4f}",
+                                psnr=f"{record.get('psnr', float('nan')):.2f}",
                                 img_s=f"{images_since / max(1e-9, now - t_last):.1f}")
                 bar.update(1)
                 if step % cfg.log_every == 0:

@@ -15,6 +15,7 @@ from ..ops.cost_volume import (inverse_depth_candidates, plane_sweep_cost_volume
                                soft_argmax_depth)
 from .backbone import _norm
 from .geometry import nearest_views, relative_pose
+from .matching import ncc_cost_volume
 
 
 @dataclasses.dataclass
@@ -28,6 +29,11 @@ class DepthConfig:
     second_range: float = 2.0        # +- this many first-scale candidate steps (in inverse depth)
     refine_channels: int = 32
     norm_groups: int = 8
+    # The NCC of raw grey patches (model/matching.py) as a second, fixed cost beside the learned
+    # one: a matching signal that holds on photographs, where the learned features do not.
+    ncc_prior: bool = False
+    ncc_patch: int = 7               # patch side in pixels of the stride-``ncc_stride`` image
+    ncc_stride: int = 2              # computed at this stride, then averaged to the features'
     backend: Optional[str] = None    # cost-volume backend (None: the global default)
 
 
@@ -44,23 +50,30 @@ class _ResBlock(nn.Module):
 class CostRegressor(nn.Module):
     """[cost volume, image features] -> per-candidate logits."""
 
-    def __init__(self, num_depths: int, feat_channels: int, cfg: DepthConfig):
+    def __init__(self, num_depths: int, feat_channels: int, cfg: DepthConfig,
+                 prior: bool = False):
         super().__init__()
         c = cfg.cnn_channels
-        self.inp = nn.Conv2d(num_depths + feat_channels, c, 3, 1, 1)
+        self.inp = nn.Conv2d(num_depths * (2 if prior else 1) + feat_channels, c, 3, 1, 1)
         self.blocks = nn.Sequential(*[_ResBlock(c, cfg.norm_groups) for _ in range(cfg.cnn_blocks)])
         self.out = nn.Conv2d(c, num_depths, 3, 1, 1)
+        # NCC is in [-1, 1]; a temperature of 10 makes its softmax about as peaked as a
+        # winner-take-all matcher at the start, and training sets the balance.
+        self.prior_scale = nn.Parameter(torch.tensor(10.0)) if prior else None
 
-    def forward(self, cost, feats):
-        x = F.gelu(self.inp(torch.cat([cost, feats], 1)))
-        return cost + self.out(self.blocks(x))  # a residual on the matching cost itself
+    def forward(self, cost, feats, prior=None):
+        if self.prior_scale is None:
+            x = F.gelu(self.inp(torch.cat([cost, feats], 1)))
+            return cost + self.out(self.blocks(x))  # a residual on the matching cost itself
+        x = F.gelu(self.inp(torch.cat([cost, prior, feats], 1)))
+        return cost + self.prior_scale * prior + self.out(self.blocks(x))
 
 
 class DepthPredictor(nn.Module):
     def __init__(self, feat_channels: int, half_channels: int, cfg: DepthConfig):
         super().__init__()
         self.cfg = cfg
-        self.regressor = CostRegressor(cfg.num_depths, feat_channels, cfg)
+        self.regressor = CostRegressor(cfg.num_depths, feat_channels, cfg, prior=cfg.ncc_prior)
         if cfg.second_scale:
             self.half_proj = nn.Conv2d(half_channels + feat_channels, feat_channels, 1)
             self.regressor2 = CostRegressor(cfg.second_num_depths, feat_channels, cfg)
@@ -98,7 +111,14 @@ class DepthPredictor(nn.Module):
         depths = inverse_depth_candidates(near, far, cfg.num_depths).to(fused.dtype)
         depths = depths.repeat_interleave(v, 0)  # [B*V, D]
         cost = self._cost(fused, Ks_low, viewmats, depths, neighbours)
-        logits = self.regressor(cost, fused.flatten(0, 1))
+        prior = None
+        if cfg.ncc_prior:
+            ref_to_src = relative_pose(viewmats, neighbours).reshape(b * v, k, 4, 4)
+            prior = ncc_cost_volume(images, neighbours, Ks, ref_to_src, depths, cfg.ncc_patch,
+                                    cfg.ncc_stride)
+            if prior.shape[-2:] != (h, w):
+                prior = F.adaptive_avg_pool2d(prior, (h, w))
+        logits = self.regressor(cost, fused.flatten(0, 1), prior)
         depth = soft_argmax_depth(logits, depths)
         prob = torch.softmax(logits, 1)
         conf = prob.max(1).values

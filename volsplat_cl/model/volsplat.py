@@ -41,7 +41,10 @@ class VolSplatConfig:
         if head not in HEAD_KINDS:
             raise ValueError(f"head must be one of {HEAD_KINDS}, got {head!r}")
         if name == "cpu-small":
-            return cls(head=HeadConfig(kind=head))
+            # 64 candidates and the NCC prior: depth that holds on photographs (README,
+            # "what moved the numbers"); 0.05 voxels: ~2 pixels of a 128² view at 2.5 m.
+            return cls(depth=DepthConfig(num_depths=64, ncc_prior=True),
+                       lift=LiftConfig(voxel_size=0.05), head=HeadConfig(kind=head))
         # the public VolSplat code's widths
         return cls(backbone=BackboneConfig(stem_channels=64, stage_channels=(64, 96, 128),
                                            feature_channels=128, attention_layers=6,
@@ -116,6 +119,14 @@ class VolSplat(nn.Module):
         with self._backend_scope():
             return self._forward(images, Ks, viewmats, near, far, return_aux,
                                  stage_timer or _no_timer)
+
+    def predict_depth(self, images, Ks, viewmats, near, far) -> Dict[str, torch.Tensor]:
+        """Backbone and depth stages only: depth [B,V,H,W], confidence, coarse depth (the
+        depth-first training stage and depth evaluation need no Gaussians)."""
+        _check_inputs(images, Ks, viewmats, near, far)
+        with self._backend_scope():
+            half, mono, fused = self.backbone(images, viewmats)
+            return self.depth(images, half, mono, fused, Ks, viewmats, near, far)
 
     def _forward(self, images, Ks, viewmats, near, far, return_aux, stage):
         b, v, _, H, W = images.shape

@@ -1,0 +1,150 @@
+"""The no-learning matching cost (normalised patches, NCC plane sweep) and the stereo depth
+evaluation built on it, on a textured fronto-parallel plane whose depth is known exactly."""
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from volsplat_cl.model.matching import ncc_cost_volume, normalized_patches
+from volsplat_cl.model.geometry import nearest_views, relative_pose
+from volsplat_cl.ops.cost_volume import inverse_depth_candidates
+from volsplat_cl.runtime import opencl_available, use_backend
+from volsplat_cl.stereo_eval import (depth_metrics, load_middlebury, patch_matcher_depth,
+                                     read_pfm, resize_pair)
+
+BACKENDS = ["torch"] + (["opencl"] if opencl_available() else [])
+
+
+def _texture(h, w, seed=0):
+    """Smooth random texture in [0.1, 0.9] (no flat patches, no clipping under gain 1.1)."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(1, 3, h // 4 + 1, w // 4 + 1, generator=g)
+    x = torch.nn.functional.interpolate(x, size=(h, w), mode="bicubic", align_corners=False)
+    x = x + 0.3 * torch.rand(1, 3, h, w, generator=g)
+    x = (x - x.min()) / (x.max() - x.min())
+    return (0.1 + 0.8 * x)[0]
+
+
+def test_patches_are_normalised_and_invariant_to_gain_and_offset():
+    img = _texture(32, 40)[None]
+    d = normalized_patches(img, 5, 1)
+    assert d.shape == (1, 25, 32, 40)
+    assert torch.allclose(d.mean(1), torch.zeros(1, 32, 40), atol=1e-6)
+    assert torch.allclose(d.norm(dim=1), torch.ones(1, 32, 40), atol=1e-5)
+    # gain 0.8 and offset +0.05 on the grey values: NCC descriptors do not change (float32
+    # round-off of values near 1 only)
+    d2 = normalized_patches(img * 0.8 + 0.05, 5, 1)
+    assert (d2 - d).abs().max() < 1e-4
+    # a flat image has no descriptor at all (it must match nothing, not everything)
+    flat = normalized_patches(torch.full((1, 3, 16, 16), 0.5), 5, 1)
+    assert flat.abs().max() == 0
+    with pytest.raises(ValueError, match="odd"):
+        normalized_patches(img, 4, 1)
+
+
+def _plane_pair(h=64, w=96, disparity=4, f=80.0, baseline=0.1):
+    """Left/right views of a textured plane parallel to the image: x_right = x_left - d."""
+    tex = _texture(h, w + disparity, seed=3)
+    left, right = tex[:, :, :w], tex[:, :, disparity:disparity + w]
+    K = torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    return left, right, K, f * baseline / disparity, baseline
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_ncc_cost_volume_peaks_at_the_true_depth(backend):
+    left, right, K, depth, baseline = _plane_pair()
+    images = torch.stack([left, right])[None]
+    Ks = K.repeat(1, 2, 1, 1)
+    viewmats = torch.eye(4).repeat(1, 2, 1, 1)
+    viewmats[0, 1, 0, 3] = -baseline
+    src = nearest_views(viewmats, 1)
+    ref_to_src = relative_pose(viewmats, src).reshape(2, 1, 4, 4)
+    depths = inverse_depth_candidates(torch.tensor([0.5]), torch.tensor([10.0]), 128).repeat(2, 1)
+    with use_backend(backend):
+        cost = ncc_cost_volume(images, src, Ks, ref_to_src, depths, 7, 2)
+    assert cost.shape == (2, 128, 32, 48)
+    assert float(cost.max()) <= 1.0 + 1e-4 and float(cost.min()) >= -1.0 - 1e-4
+    # Interior of the left view (its source sees it): the best candidate is the nearest one
+    # to the plane's depth (candidates are 0.015 apart in inverse depth: <= 1.6% off at 2 m).
+    inner = cost[0, :, 4:-4, 6:-8]  # the 7x7 patch of the match stays off the padded border
+    best = depths[0][inner.argmax(0)]
+    nearest = depths[0][(1 / depths[0] - 1 / depth).abs().argmin()]
+    assert bool((best == nearest).float().mean() > 0.99)
+    assert float(inner.max(0).values.min()) > 0.98  # a perfect match up to resampling: NCC 1
+
+
+def _write_pfm(path, a):
+    with open(path, "wb") as f:
+        f.write(b"Pf\n%d %d\n-1.0\n" % (a.shape[1], a.shape[0]))
+        f.write(np.ascontiguousarray(a[::-1], dtype="<f4").tobytes())
+
+
+def _middlebury_dir(root, disparity=4, doffs=2.0, f=80.0, baseline_mm=100.0):
+    """A Middlebury-layout scene of the plane: im0/im1, calib.txt, disp0.pfm (with a strip of
+    unknown disparity, as Middlebury marks occlusions with inf)."""
+    left, right, _, _, _ = _plane_pair(disparity=disparity, f=f)
+    h, w = left.shape[-2:]
+    for name, img in (("im0.png", left), ("im1.png", right)):
+        a = (img.permute(1, 2, 0).numpy()[..., ::-1] * 255).round().astype(np.uint8)
+        cv2.imwrite(str(root / name), a)
+    # Middlebury's principal point is in pixel-centre-at-integer coordinates; doffs shifts the
+    # right camera's principal point: the images are ``disparity`` apart, depth f·B/(d + doffs).
+    (root / "calib.txt").write_text(
+        f"cam0=[{f} 0 {w / 2 - 0.5}; 0 {f} {h / 2 - 0.5}; 0 0 1]\n"
+        f"cam1=[{f} 0 {w / 2 - 0.5 + doffs}; 0 {f} {h / 2 - 0.5}; 0 0 1]\n"
+        f"doffs={doffs}\nbaseline={baseline_mm}\nwidth={w}\nheight={h}\nndisp=64\n")
+    disp = np.full((h, w), disparity, np.float32)
+    disp[:, :3] = np.inf
+    _write_pfm(root / "disp0.pfm", disp)
+    return f * baseline_mm / 1000 / (disparity + doffs)
+
+
+def test_pfm_reader_round_trip_and_errors(tmp_path):
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    _write_pfm(tmp_path / "a.pfm", a)
+    assert np.array_equal(read_pfm(str(tmp_path / "a.pfm")), a)
+    (tmp_path / "bad.pfm").write_bytes(b"P6\n1 1\n255\n\x00\x00\x00")
+    with pytest.raises(ValueError, match="not a PFM"):
+        read_pfm(str(tmp_path / "bad.pfm"))
+    (tmp_path / "short.pfm").write_bytes(b"Pf\n100 100\n-1.0\n" + b"\x00" * 16)
+    with pytest.raises(ValueError, match="holds 4 values"):
+        read_pfm(str(tmp_path / "short.pfm"))
+
+
+def test_middlebury_pair_and_patch_matcher_recover_the_plane(tmp_path):
+    depth = _middlebury_dir(tmp_path)
+    pair = load_middlebury(str(tmp_path))
+    known = pair.depth > 0
+    assert float(known.float().mean()) == pytest.approx(1 - 3 / 96)
+    assert torch.allclose(pair.depth[known], torch.full_like(pair.depth[known], depth), rtol=1e-5)
+    small = resize_pair(pair, (32, 48))
+    assert small.K_left[0, 0] == pytest.approx(40.0) and small.depth.shape == (32, 48)
+    m = depth_metrics(patch_matcher_depth(pair, 0.5, 10.0), pair.depth)
+    # 4 image borders' worth of pixels see outside the source view; the rest is the plane
+    assert m["delta_1.25"] > 0.9 and m["abs_rel"] < 0.08, m
+
+
+def test_stereo_eval_command(tmp_path):
+    (tmp_path / "scene").mkdir()
+    _middlebury_dir(tmp_path / "scene")
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "volsplat_cl.cli", "stereo-eval", "--middlebury",
+           str(tmp_path / "scene"), "--size", "32x48", "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "AbsRel" in r.stdout
+    rec = json.loads((out / "stereo_eval.json").read_text())
+    assert rec["size"] == [32, 48] and rec["patch_matcher"]["delta_1.25"] > 0.5
+    assert cv2.imread(str(out / "depth.png")).shape == (32, 4 * 48, 3)
+    bad = subprocess.run(cmd[:-4] + ["--size", "30x48"], capture_output=True, text=True,
+                         timeout=600)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--size" in bad.stderr
+    missing = subprocess.run(cmd[:4] + ["--middlebury", str(tmp_path / "nope")],
+                             capture_output=True, text=True, timeout=600)
+    assert missing.returncode == 2 and "calib.txt" in missing.stderr
+    assert not os.path.exists(tmp_path / "nope")

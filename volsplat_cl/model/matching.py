@@ -1,0 +1,68 @@
+"""A matching cost that needs no learning: normalised grey patches correlated by the plane-sweep
+op, i.e. zero-mean normalised cross-correlation (NCC) per depth candidate.
+
+Features learned on synthetic rooms do not transfer to photographs; NCC of raw patches does
+(it is invariant to gain and offset of the image intensities between views). The depth network
+takes it as a prior beside its learned cost, and `volsplat-cl stereo-eval` reports it alone,
+winner-take-all, as the no-learning baseline."""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from ..ops.cost_volume import plane_sweep_cost_volume
+from .geometry import scale_intrinsics
+
+_LUMA = (0.299, 0.587, 0.114)
+
+
+def grey(images: torch.Tensor) -> torch.Tensor:
+    """[N, 3, H, W] RGB -> [N, 1, H, W] luma."""
+    w = images.new_tensor(_LUMA).view(1, 3, 1, 1)
+    return (images * w).sum(1, keepdim=True)
+
+
+def normalized_patches(images: torch.Tensor, patch: int, stride: int) -> torch.Tensor:
+    """Per-pixel descriptors of [N, 3, H, W] images at 1/``stride`` resolution:
+    the ``patch``² grey values around each pixel, minus their mean, divided by their norm
+    (flat patches, whose norm is below the noise of 8-bit images, become 0 and match nothing).
+    Returns [N, patch², H/stride, W/stride]; the dot product of two is their NCC in [-1, 1]."""
+    if patch < 1 or patch % 2 == 0:
+        raise ValueError(f"patch must be a positive odd size, got {patch}")
+    g = grey(images)
+    if stride > 1:
+        g = F.avg_pool2d(g, stride)
+    n, _, h, w = g.shape
+    cols = F.unfold(F.pad(g, [patch // 2] * 4, mode="replicate"), patch)  # [N, p², h*w]
+    cols = cols - cols.mean(1, keepdim=True)
+    norm = cols.norm(dim=1, keepdim=True)
+    flat = norm < 1e-3 * patch  # an 8-bit quantisation step per pixel, over p² pixels
+    cols = torch.where(flat, torch.zeros_like(cols), cols / norm.clamp_min(1e-12))
+    return cols.view(n, patch * patch, h, w)
+
+
+def ncc_cost_volume(images: torch.Tensor, src_index: torch.Tensor, Ks: torch.Tensor,
+                    ref_to_src: torch.Tensor, depths: torch.Tensor, patch: int,
+                    stride: int) -> torch.Tensor:
+    """NCC cost volume [B*V, D, H/stride, W/stride] of each view against its sources.
+
+    images [B, V, 3, H, W]; src_index [B, V, S] source views; Ks [B, V, 3, 3] full-resolution
+    pixels; ref_to_src [B*V, S, 4, 4]; depths [B*V, D] (or per pixel at this resolution).
+    The mean NCC over sources of each candidate (0 where a source does not see it). No gradient:
+    it is a function of the input images alone."""
+    b, v, _, H, W = images.shape
+    s = src_index.shape[-1]
+    with torch.no_grad():
+        desc = normalized_patches(images.flatten(0, 1), patch, stride)
+        c, h, w = desc.shape[1:]
+        desc = desc.view(b, v, c, h, w)
+        idx = src_index.reshape(b, v * s, 1, 1, 1).expand(b, v * s, c, h, w)
+        src = torch.gather(desc, 1, idx).view(b * v, s, c, h, w)
+        k = scale_intrinsics(Ks, 1.0 / stride) if stride > 1 else Ks
+        k_src = torch.gather(k, 1, src_index.reshape(b, v * s, 1, 1).expand(b, v * s, 3, 3))
+        cost = plane_sweep_cost_volume(desc.reshape(b * v, c, h, w), src, k.reshape(b * v, 3, 3),
+                                       k_src.view(b * v, s, 3, 3), ref_to_src, depths)
+    # the op scales the dot product by 1/sqrt(C); undo it so the values are NCC
+    return cost * math.sqrt(c)
