@@ -374,8 +374,15 @@ def test_bad_inputs_raise(backend):
     pytest.param(v, d, marks=pytest.mark.slow)
     for v in (1, 2, 4, 8) for d in (torch.float32, torch.float64) if (v, d) != (1, torch.float32)])
 def test_other_vector_widths(monkeypatch, vec, dtype):
-    import volsplat_cl.ops.cost_volume as cost_volume_module
-    monkeypatch.setattr(cost_volume_module, "_vector_width", lambda rt, dt: vec)
+    import dataclasses
+    from volsplat_cl.runtime import get_runtime
+    rt = get_runtime()
+    if vec > (rt.limits.vector_width_double if dtype == torch.float64
+              else rt.limits.vector_width_float):
+        pytest.skip(f"the device's native width is below {vec}")
+    # the width the launch layer reads (as VOLSPLAT_CL_LIMITS=vector_width_float=... would set)
+    monkeypatch.setattr(rt, "limits", dataclasses.replace(
+        rt.limits, vector_width_float=vec, vector_width_double=vec))
     tol = TOL if dtype == torch.float32 else 1e-10
     args = make_case(B=1, S=2, C=5, h=7, w=9, D=18, per_pixel=vec % 2 == 0, seed=20 + vec)
     (c1, r1, s1, _), (c2, r2, s2, _) = run_both(args, dtype=dtype)

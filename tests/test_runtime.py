@@ -166,3 +166,53 @@ def test_fallback_warning_is_not_raised_when_device_exists():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         voxel_scatter_mean(torch.rand(20, 3), torch.rand(20, 2), 0.2, backend="auto")
+
+
+def test_kernel_signatures_are_parsed_from_the_source():
+    src = """/* a comment with __kernel void fake(int x) in it */
+    __kernel void k(__global const real_t *a, const uint n, const int4 lo,
+                    __global ulong *out) { }"""
+    (name, params), = runtime.parse_kernel_signatures(src).items()
+    assert name == "k"
+    assert [(p.name, p.type, p.pointer, p.width) for p in params] == [
+        ("a", "real_t", True, 1), ("n", "uint", False, 1), ("lo", "int", False, 4),
+        ("out", "ulong", True, 1)]
+
+
+@requires_opencl
+def test_launch_checks_arguments_against_the_signature():
+    rt = runtime.get_runtime()
+    iota = rt.kernel("scan_sort", "iota_uint")  # (__global uint *vals, const uint n)
+    vals = rt.empty((5,), torch.int32)
+    rt.launch(iota, (5,), None, vals, 5)
+    assert vals.torch().tolist() == [0, 1, 2, 3, 4]
+    with pytest.raises(runtime.KernelArgumentError, match="iota_uint takes 2 arguments"):
+        rt.launch(iota, (5,), None, vals)
+    with pytest.raises(runtime.KernelArgumentError, match=r"iota_uint, argument n .*outside"):
+        rt.launch(iota, (5,), None, vals, -1)
+    with pytest.raises(runtime.KernelArgumentError, match=r"iota_uint, argument n .*integer"):
+        rt.launch(iota, (5,), None, vals, 2.5)
+    with pytest.raises(runtime.KernelArgumentError, match=r"argument vals .*torch.int32 buffer"):
+        rt.launch(iota, (5,), None, rt.empty((5,), torch.float32), 5)
+    with pytest.raises(runtime.KernelArgumentError, match=r"argument vals .*DeviceArray"):
+        rt.launch(iota, (5,), None, vals.buf, 5)
+
+
+@requires_opencl
+def test_includes_resolve_any_header_in_cl(tmp_path, monkeypatch):
+    rt = runtime.get_runtime()
+    for f in rt.cl_dir.iterdir():
+        (tmp_path / f.name).write_text(f.read_text())
+    (tmp_path / "twice.h").write_text('#include "common.h"\n#define TWICE(x) (2 * (x))\n')
+    (tmp_path / "probe.cl").write_text(
+        '#include "twice.h"\n#include "common.h"\n'
+        "__kernel void probe(__global real_t *out) { out[0] = TWICE(REAL_C(1.5)); }\n")
+    monkeypatch.setattr(rt, "cl_dir", tmp_path)
+    source = rt._source("probe")
+    assert source.count("VOLSPLAT_COMMON_H") == 2  # common.h inlined once (#ifndef + #define)
+    out = rt.empty((1,), torch.float32)
+    rt.launch(rt.kernel("probe", "probe"), (1,), (1,), out)
+    assert out.torch().item() == 3.0
+    (tmp_path / "broken.cl").write_text('#include "missing.h"\n')
+    with pytest.raises(FileNotFoundError, match="missing.h"):
+        rt.program("broken")

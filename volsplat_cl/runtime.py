@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import numbers
 import os
 import pathlib
+import re
 import threading
 import warnings
 from typing import Dict, Iterator, List, Optional, Sequence, Tuple
@@ -56,6 +58,10 @@ class DeviceFeatureError(RuntimeError):
 
 class KernelBuildError(RuntimeError):
     """An OpenCL program failed to build; the message carries the build log."""
+
+
+class KernelArgumentError(TypeError):
+    """A launch passed an argument that does not fit the kernel's declared parameter."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -345,6 +351,144 @@ def _np_view(t: torch.Tensor) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
+# Kernel signatures
+
+
+_INCLUDE = re.compile(r'^[ \t]*#[ \t]*include[ \t]+"([^"]+)"[ \t]*$', re.M)
+_KERNEL = re.compile(r"__kernel\s+void\s+(\w+)\s*\(([^)]*)\)")
+_QUALIFIERS = {"__global", "global", "const", "__const", "restrict", "__restrict", "volatile"}
+_SCALARS = {"char": np.int8, "uchar": np.uint8, "short": np.int16, "ushort": np.uint16,
+            "int": np.int32, "uint": np.uint32, "long": np.int64, "ulong": np.uint64,
+            "float": np.float32, "double": np.float64}
+# torch has no unsigned 32/64-bit type: uint and ulong buffers are int32 and int64 tensors
+_BUFFER_DTYPES = {"char": torch.int8, "uchar": torch.uint8, "short": torch.int16,
+                  "int": torch.int32, "uint": torch.int32, "long": torch.int64,
+                  "ulong": torch.int64, "float": torch.float32, "double": torch.float64}
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelParam:
+    """One parameter of a kernel as its source declares it (``type`` may be a real type alias
+    such as real_t, resolved per build by :func:`_resolve_type`)."""
+
+    name: str
+    type: str
+    pointer: bool
+    width: int = 1  # lanes of a vector type (int4: 4)
+
+
+def parse_kernel_signatures(source: str) -> Dict[str, List[KernelParam]]:
+    """Every ``__kernel void name(...)`` of a program's source and its parameters."""
+    text = re.sub(r"/\*.*?\*/|//[^\n]*", " ", source, flags=re.S)
+    found = {}
+    for match in _KERNEL.finditer(text):
+        params = []
+        for decl in filter(None, (d.strip() for d in match.group(2).split(","))):
+            if "__local" in decl or decl.startswith("local "):
+                raise ValueError(f"kernel {match.group(1)}: __local parameters are not supported "
+                                 f"by the launch layer ({decl!r})")
+            pointer = "*" in decl
+            words = [w for w in re.findall(r"\w+", decl) if w not in _QUALIFIERS]
+            ctype, name = words[0], words[-1]
+            vec = re.fullmatch(r"([a-z]+?)(2|3|4|8|16)", ctype)
+            width = 1
+            if vec and vec.group(1) in _SCALARS:
+                ctype, width = vec.group(1), int(vec.group(2))
+            params.append(KernelParam(name, ctype, pointer, width))
+        found[match.group(1)] = params
+    return found
+
+
+def _resolve_type(ctype: str, defines: Dict[str, object]) -> str:
+    """A real type alias ``x_t`` (cl/common.h's real_t, voxel.cl's point_t) is double when the
+    build defines X_IS_DOUBLE, else float; the kernels' own typedefs follow this convention."""
+    if ctype.endswith("_t") and ctype not in _SCALARS:
+        return "double" if f"{ctype[:-2].upper()}_IS_DOUBLE" in defines else "float"
+    return ctype
+
+
+class Kernel:
+    """A built kernel whose scalar argument types are set once from its declared signature
+    (pyopencl's set_scalar_arg_dtypes), and which checks every launch's arguments against it."""
+
+    def __init__(self, runtime: "Runtime", name: str, cl_kernel, params: List[KernelParam],
+                 defines: Dict[str, object]):
+        self.runtime = runtime
+        self.name = name
+        self.cl_kernel = cl_kernel
+        self.params = [dataclasses.replace(p, type=_resolve_type(p.type, defines))
+                       for p in params]
+        for p in self.params:
+            if p.type not in _SCALARS:
+                raise ValueError(f"kernel {name}: parameter {p.name} has type {p.type!r}, "
+                                 "which the launch layer does not know")
+        self._dtypes = [None if p.pointer else _scalar_dtype(runtime.cl, p) for p in self.params]
+        cl_kernel.set_scalar_arg_dtypes(self._dtypes)
+
+    def bind(self, args: Sequence[object]) -> List[object]:
+        """The launch arguments as pyopencl takes them; KernelArgumentError (naming the kernel
+        and the parameter) where one does not fit."""
+        if len(args) != len(self.params):
+            raise KernelArgumentError(
+                f"kernel {self.name} takes {len(self.params)} arguments "
+                f"({', '.join(p.name for p in self.params)}), got {len(args)}")
+        return [self._bind_one(p, dtype, a) for p, dtype, a in zip(self.params, self._dtypes, args)]
+
+    def _bind_one(self, p: KernelParam, dtype, value):
+        where = f"kernel {self.name}, argument {p.name} ({p.type}{' *' if p.pointer else ''})"
+        if p.pointer:
+            if value is None:  # a buffer the kernel does not read (its flag argument says so)
+                return self.runtime._dummy()
+            if not isinstance(value, DeviceArray):
+                raise KernelArgumentError(f"{where}: expected a DeviceArray or None, got "
+                                          f"{type(value).__name__}")
+            if value.dtype != _BUFFER_DTYPES[p.type]:
+                raise KernelArgumentError(f"{where}: expected a {_BUFFER_DTYPES[p.type]} buffer, "
+                                          f"got {value.dtype}")
+            return value.buf
+        if isinstance(value, DeviceArray):
+            raise KernelArgumentError(f"{where}: expected a number, got a buffer")
+        if p.width > 1:
+            lanes = np.asarray(value).reshape(-1)
+            if lanes.size != p.width:
+                raise KernelArgumentError(f"{where}: expected {p.width} values, got {lanes.size}")
+            return np.array(tuple(_checked_scalar(where, p.type, v) for v in lanes.tolist()),
+                            dtype=dtype)
+        return _checked_scalar(where, p.type, value)
+
+
+def _scalar_dtype(cl, p: KernelParam):
+    if p.width == 1:
+        return _SCALARS[p.type]
+    import pyopencl.cltypes as cltypes
+    return getattr(cltypes, f"{p.type}{p.width}")
+
+
+def _checked_scalar(where: str, ctype: str, value):
+    """``value`` if it is a number that ``ctype`` holds exactly (integers) or at all (reals)."""
+    np_type = _SCALARS[ctype]
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    if np.issubdtype(np_type, np.integer):
+        if not isinstance(value, numbers.Integral):  # bool included: flag arguments
+            raise KernelArgumentError(f"{where}: expected an integer, got {value!r}")
+        info = np.iinfo(np_type)
+        if not info.min <= int(value) <= info.max:
+            raise KernelArgumentError(f"{where}: {int(value)} is outside [{info.min}, {info.max}]")
+        return int(value)
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise KernelArgumentError(f"{where}: expected a real number, got {value!r}")
+    return float(value)
+
+
+def _power_of_two_at_most(n: int) -> int:
+    size = 1
+    while size * 2 <= n:
+        size *= 2
+    return size
+
+
+# --------------------------------------------------------------------------------------------
 # The runtime
 
 
@@ -385,7 +529,7 @@ class Runtime:
     def device_name(self) -> str:
         return self.info.label
 
-    # ---- dtypes ------------------------------------------------------------------------------
+    # ---- dtypes, defines, launch shapes -------------------------------------------------------
     def supports_dtype(self, dtype: torch.dtype) -> bool:
         return dtype != torch.float64 or self.limits.fp64
 
@@ -403,15 +547,50 @@ class Runtime:
             return {}
         raise TypeError(f"kernels run in float32 or float64, got {dtype}")
 
+    def defines(self, dtype: torch.dtype, **specialisation) -> Dict[str, object]:
+        """The -D flags of a program build: real_t for ``dtype`` plus the family's own."""
+        return dict(self.real_defines(dtype), **specialisation)
+
+    def vector_width(self, dtype: torch.dtype) -> int:
+        """Widest vector of ``dtype`` kernels should use: the device's native width (as far as
+        its compiler goes, see _native_vector_widths) as a power of two, at most 512 bits."""
+        if dtype == torch.float64:
+            native, cap = self.limits.vector_width_double, 8
+        else:
+            native, cap = self.limits.vector_width_float, 16
+        return _power_of_two_at_most(min(cap, max(1, int(native))))
+
+    def local_size(self, kernel: "Kernel", cpu: int = 64, gpu: int = 64) -> int:
+        """Work-items per group: the largest power of two at most the preferred size for this
+        kind of device (``cpu`` or ``gpu``) that the device limits (VOLSPLAT_CL_LIMITS
+        included) and the kernel allow. CPU drivers run a group as a loop on one thread, GPUs
+        want their usual 64-256. Fixed per kernel, never from the problem size: PoCL compiles
+        a kernel once per local size."""
+        preferred = cpu if self.limits.is_cpu else gpu
+        kernel_cap = kernel.cl_kernel.get_work_group_info(
+            self.cl.kernel_work_group_info.WORK_GROUP_SIZE, self.device)
+        return _power_of_two_at_most(min(preferred, self.limits.max_work_group_size, kernel_cap))
+
     # ---- programs ----------------------------------------------------------------------------
     def _source(self, name: str) -> str:
         path = self.cl_dir / f"{name}.cl"
         if not path.is_file():
             raise FileNotFoundError(f"no OpenCL source {path}")
-        src = path.read_text()
-        # Inline the shared header so the binary cache key covers its text as well.
-        header = (self.cl_dir / "common.h").read_text()
-        return src.replace('#include "common.h"', header)
+        return self._expand_includes(path, set())
+
+    def _expand_includes(self, path: pathlib.Path, seen: set) -> str:
+        """``path``'s text with every ``#include "x.h"`` of a header in cl/ inlined (each header
+        once), so the binary cache key covers the headers' text as well."""
+        def inline(match):
+            header = self.cl_dir / match.group(1)
+            if not header.is_file():
+                raise FileNotFoundError(f"{path.name}: #include \"{match.group(1)}\" is not a "
+                                        f"file in {self.cl_dir}")
+            if header in seen:
+                return ""
+            seen.add(header)
+            return self._expand_includes(header, seen)
+        return _INCLUDE.sub(inline, path.read_text())
 
     def program(self, name: str, defines: Optional[Dict[str, object]] = None):
         """Build cl/<name>.cl once per (context, defines); pyopencl's binary cache stays on."""
@@ -422,46 +601,48 @@ class Runtime:
                 return prog
             options = ["-cl-fp32-correctly-rounded-divide-sqrt"]
             options += [f"-D{k}={v}" for k, v in key[1]]
+            source = self._source(name)
             try:
-                prog = self.cl.Program(self.context, self._source(name)).build(options=options)
+                prog = self.cl.Program(self.context, source).build(options=options)
             except self.cl.RuntimeError as exc:
                 raise KernelBuildError(f"building cl/{name}.cl with {options} failed on "
                                        f"{self.device_name}:\n{exc}") from exc
+            prog.volsplat_signatures = parse_kernel_signatures(source)
             self._programs[key] = prog
             return prog
 
-    def kernel(self, name: str, kernel_name: str, defines: Optional[Dict[str, object]] = None):
+    def kernel(self, name: str, kernel_name: str,
+               defines: Optional[Dict[str, object]] = None) -> "Kernel":
+        """Kernel ``kernel_name`` of cl/<name>.cl, its arguments typed from its signature."""
         prog = self.program(name, defines)
         kkey = (id(prog), kernel_name)
         k = self._kernels.get(kkey)
         if k is None:
-            k = getattr(prog, kernel_name)
+            if kernel_name not in prog.volsplat_signatures:
+                raise KeyError(f"cl/{name}.cl has no kernel {kernel_name!r}")
+            k = Kernel(self, kernel_name, getattr(prog, kernel_name),
+                       prog.volsplat_signatures[kernel_name], defines or {})
             self._kernels[kkey] = k
         return k
 
-    def work_group_size(self, kernel, preferred: int) -> int:
-        """Largest power of two ≤ preferred that the device, the limits and the kernel allow."""
-        cap = min(preferred, self.limits.max_work_group_size, kernel.get_work_group_info(
-            self.cl.kernel_work_group_info.WORK_GROUP_SIZE, self.device))
-        size = 1
-        while size * 2 <= cap:
-            size *= 2
-        return size
-
-    def launch(self, kernel, global_size: Sequence[int], local_size: Optional[Sequence[int]],
-               *args) -> None:
+    def launch(self, kernel: "Kernel", global_size: Sequence[int],
+               local_size: Optional[Sequence[int]], *args) -> None:
         """Enqueue ``kernel``; global sizes are rounded up to the local size (kernels bound-check).
 
-        ``local_size=None`` means a fixed 1D-style shape (up to 64 work-items along dim 0), not
-        the driver's choice: PoCL compiles a kernel once per local size, so letting it pick a
-        size that follows the problem size would recompile for every new input size."""
+        Buffer parameters take a :class:`DeviceArray` (or None where the kernel does not read
+        it), scalar and vector parameters plain numbers: :meth:`Kernel.bind` checks each against
+        the kernel's signature. ``local_size=None`` means a fixed 1D-style shape
+        (:meth:`local_size` along dim 0), not the driver's choice: PoCL compiles a kernel once
+        per local size, so a size that followed the problem size would recompile for every new
+        input size."""
+        bound = kernel.bind(args)
         if any(g == 0 for g in global_size):
             return
         if local_size is None:
-            local_size = (self.work_group_size(kernel, 64),) + (1,) * (len(global_size) - 1)
+            local_size = (self.local_size(kernel),) + (1,) * (len(global_size) - 1)
         global_size = [round_up(g, l) for g, l in zip(global_size, local_size)]
-        kernel(self.queue, tuple(int(g) for g in global_size),
-               tuple(int(l) for l in local_size), *args)
+        kernel.cl_kernel(self.queue, tuple(int(g) for g in global_size),
+                         tuple(int(l) for l in local_size), *bound)
         if self.synchronous:
             self.finish()
 

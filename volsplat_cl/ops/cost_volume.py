@@ -30,7 +30,6 @@ import dataclasses
 import math
 from typing import Optional, Tuple, Union
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
@@ -218,16 +217,6 @@ def plane_sweep_cost_volume_reference(ref_feats, src_feats, K_ref, K_src, ref_to
 # OpenCL
 
 
-def _vector_width(rt, dtype) -> int:
-    """Channels per vector: the device's native width (16 floats with AVX-512), at most 16."""
-    native = (rt.limits.vector_width_double if dtype == torch.float64
-              else rt.limits.vector_width_float)
-    vec = 1
-    while vec * 2 <= min(16, max(1, int(native))):
-        vec *= 2
-    return vec
-
-
 def _sample_bits(h: int, w: int, depths: int) -> Tuple[int, int]:
     """Bits of the x and d fields of a binned sample (y | x | d packed in 32 bits)."""
     x_bits, d_bits = bits_needed(w - 1), bits_needed(depths - 1)
@@ -238,27 +227,21 @@ def _sample_bits(h: int, w: int, depths: int) -> Tuple[int, int]:
 
 def _defines(rt, dtype, channels: int, sources: int):
     """Program specialisation: one build per (dtype, padded C, S); sizes are kernel arguments."""
-    vec = _vector_width(rt, dtype)
+    vec = rt.vector_width(dtype)  # channels per vector (16 floats with AVX-512)
     nvec = -(-channels // vec)
     # 16 candidates per geometry chunk where the compiler has 512-bit vectors, else one
     # 256-bit vector's worth (a wider vector aborts some CPU drivers' LLVM; see runtime)
     wide = (rt.limits.vector_width_double >= 8 if dtype == torch.float64
             else rt.limits.vector_width_float >= 16)
     chunk = 16 if wide else (4 if dtype == torch.float64 else 8)
-    return dict(rt.real_defines(dtype), VEC=vec, NVEC=nvec, NUM_SOURCES=sources, TILE=TILE,
+    return rt.defines(dtype, VEC=vec, NVEC=nvec, NUM_SOURCES=sources, TILE=TILE,
                 CHUNK=chunk), nvec * vec
 
 
-def _local_size(rt, kernel) -> int:
-    """Work-items per group: CPU drivers run a group as a loop on one thread, so a few groups per
-    core suffice; GPUs get their usual 64-256. Fixed per kernel (not shrunk for small launches):
-    PoCL compiles a kernel once per local size."""
-    return rt.work_group_size(kernel, 16 if rt.limits.is_cpu else 128)
-
-
 def _launch(rt, kernel, shape, *args):
-    """1D-3D launch; the groups run along dimension 0 (the kernels bound-check every id)."""
-    local = (_local_size(rt, kernel),) + (1,) * (len(shape) - 1)
+    """1D-3D launch; the groups run along dimension 0 (the kernels bound-check every id). On CPU
+    drivers a few groups per core suffice."""
+    local = (rt.local_size(kernel, cpu=16, gpu=128),) + (1,) * (len(shape) - 1)
     rt.launch(kernel, tuple(shape), local, *args)
 
 
@@ -267,16 +250,16 @@ def _pack(rt, feats: torch.Tensor, images: int, c: int, hw: int, rows: int, cp: 
     packed = rt.scratch((images, rows, cp), feats.dtype)
     k = rt.kernel(_PROGRAM, "cost_volume_pack", defines)
     vec = int(defines["VEC"])
-    _launch(rt, k, (-(-rows // vec), cp // vec, images), rt.upload(feats).buf, np.uint32(images), np.uint32(c),
-               np.uint32(hw), np.uint32(rows), packed.buf)
+    _launch(rt, k, (-(-rows // vec), cp // vec, images), rt.upload(feats), images, c,
+               hw, rows, packed)
     return packed
 
 
 def _unpack(rt, kernel, rows, images: int, c: int, hw: int, out, offset: int, vec: int):
     """Gradient rows [images, hw, cp] -> NCHW ``out`` from element ``offset`` on."""
     cp = rows.shape[-1]
-    _launch(rt, kernel, (-(-hw // vec), cp // vec, images), rows.buf, np.uint32(images),
-            np.uint32(c), np.uint32(hw), np.uint64(offset), out.buf)
+    _launch(rt, kernel, (-(-hw // vec), cp // vec, images), rows, images,
+            c, hw, offset, out)
 
 
 def _forward_opencl(ref_feats, src_feats, cams, depths, dims, defines, cp):
@@ -284,7 +267,6 @@ def _forward_opencl(ref_feats, src_feats, cams, depths, dims, defines, cp):
     rt = get_runtime()
     B, S, C, D, h, w = dims
     dtype = ref_feats.dtype
-    real = np.float64 if dtype == torch.float64 else np.float32
     hw = h * w
     ref_cl = _pack(rt, ref_feats.detach().contiguous(), B, C, hw, hw, cp, defines)
     src_cl = _pack(rt, src_feats.detach().contiguous(), B * S, C, hw, hw + 1, cp, defines)
@@ -292,9 +274,9 @@ def _forward_opencl(ref_feats, src_feats, cams, depths, dims, defines, cp):
     valid = rt.empty((B, S, hw), torch.int32)
     empty = rt.empty((B, hw), torch.int32)
     k = rt.kernel(_PROGRAM, "cost_volume_forward", defines)
-    _launch(rt, k, (w, h, B), ref_cl.buf, src_cl.buf, rt.upload(cams).buf, rt.upload(depths).buf,
-               np.uint32(depths.dim() == 4), np.uint32(B), np.uint32(D), np.int32(h),
-               np.int32(w), real(1.0 / (S * math.sqrt(C))), cost.buf, valid.buf, empty.buf)
+    _launch(rt, k, (w, h, B), ref_cl, src_cl, rt.upload(cams), rt.upload(depths),
+               depths.dim() == 4, B, D, h,
+               w, 1.0 / (S * math.sqrt(C)), cost, valid, empty)
     return cost.torch(), valid.torch(), empty.torch(), ref_cl, src_cl
 
 
@@ -303,18 +285,16 @@ def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, dims, defin
     rt = get_runtime()
     B, S, C, D, h, w = dims
     dtype = ref_cl.dtype
-    real = np.float64 if dtype == torch.float64 else np.float32
-    u = np.uint32
     hw = h * w
     cp = ref_cl.shape[-1]
     tiles_x, tiles_y = w // TILE + 1, h // TILE + 1
     tiles = tiles_x * tiles_y
-    scale = real(1.0 / (S * math.sqrt(C)))
-    pixel_step = u(depths.dim() == 4)
+    scale = 1.0 / (S * math.sqrt(C))
+    pixel_step = depths.dim() == 4
     grad_cost = grad_cost.contiguous().to(dtype)
-    g_buf, cams_buf, depths_buf = (rt.upload(grad_cost).buf, rt.upload(cams).buf,
-                                   rt.upload(depths).buf)
-    valid_buf = rt.upload(valid).buf
+    g_buf, cams_buf, depths_buf = (rt.upload(grad_cost), rt.upload(cams),
+                                   rt.upload(depths))
+    valid_buf = rt.upload(valid)
     k_ref = rt.kernel(_PROGRAM, "cost_volume_backward_ref", defines)
     k_starts = rt.kernel(_PROGRAM, "cost_volume_segment_starts", defines)
     k_tiles = rt.kernel(_PROGRAM, "cost_volume_backward_src_tiles", defines)
@@ -327,29 +307,29 @@ def _backward_opencl(grad_cost, ref_cl, src_cl, cams, depths, valid, dims, defin
     grad_src = rt.empty((B, S, C, h, w), dtype) if need_src else None
     partial = rt.scratch((S * tiles * (TILE + 1) ** 2, cp), dtype)
     key_bits = bits_needed(S * tiles)
-    x_bits, d_bits = (u(v) for v in _sample_bits(h, w, D))
+    x_bits, d_bits = _sample_bits(h, w, D)
     # One batch element at a time bounds the binning buffers to S*D*h*w samples.
     for b in range(B):
         offsets = rt.scratch((S * hw,), torch.int32)
         n = exclusive_scan(rt, rt.upload(valid[b].reshape(-1)), S * hw, out=offsets)
         keys = rt.scratch((max(n, 1),), torch.int64)
         samples = rt.scratch((max(n, 1),), torch.int32)
-        _launch(rt, k_ref, (w, h), src_cl.buf, cams_buf, depths_buf, pixel_step, u(b), u(D),
-                   np.int32(h), np.int32(w), scale, g_buf, valid_buf, offsets.buf,
-                   u(tiles_x), u(tiles), x_bits, d_bits, np.int32(need_ref), rows.buf, keys.buf,
-                   samples.buf, err.buf)
+        _launch(rt, k_ref, (w, h), src_cl, cams_buf, depths_buf, pixel_step, b, D,
+                   h, w, scale, g_buf, valid_buf, offsets,
+                   tiles_x, tiles, x_bits, d_bits, need_ref, rows, keys,
+                   samples, err)
         if need_ref:
             _unpack(rt, k_unpack, rows, 1, C, hw, grad_ref, b * C * hw, vec)
         if not need_src:
             continue
         sorted_keys, sorted_samples = radix_sort_pairs(rt, keys, n, key_bits, values=samples)
         starts = rt.scratch((S * tiles + 1,), torch.int32)
-        _launch(rt, k_starts, (S * tiles + 1,), sorted_keys.buf, u(n), u(S * tiles), starts.buf)
-        _launch(rt, k_tiles, (tiles_x, tiles_y, S), ref_cl.buf, cams_buf, depths_buf, pixel_step, u(b),
-                   u(D), np.int32(h), np.int32(w), scale, g_buf, sorted_samples.buf, starts.buf,
-                   u(tiles_x), u(tiles), x_bits, d_bits, partial.buf, err.buf)
-        _launch(rt, k_gather, (w, h, S), partial.buf, np.int32(h), np.int32(w), u(tiles_x),
-                   u(tiles_y), rows.buf)
+        _launch(rt, k_starts, (S * tiles + 1,), sorted_keys, n, S * tiles, starts)
+        _launch(rt, k_tiles, (tiles_x, tiles_y, S), ref_cl, cams_buf, depths_buf, pixel_step, b,
+                   D, h, w, scale, g_buf, sorted_samples, starts,
+                   tiles_x, tiles, x_bits, d_bits, partial, err)
+        _launch(rt, k_gather, (w, h, S), partial, h, w, tiles_x,
+                   tiles_y, rows)
         _unpack(rt, k_unpack, rows, S, C, hw, grad_src, b * S * C * hw, vec)
     if int(err.torch()[0]):
         raise RuntimeError("cost_volume backward: the recomputed samples disagree with the "

@@ -17,7 +17,7 @@ RADIX_BITS = 8
 _PROGRAM = "scan_sort"
 
 
-def _chunking(rt: Runtime, n: int) -> Tuple[int, int, int]:
+def launch_chunks(rt: Runtime, n: int) -> Tuple[int, int, int]:
     """(items, chunk, local size) for a chunk-per-work-item pass over n elements.
 
     CPU drivers run each work-group on one thread, so one work-item per group and a few groups
@@ -45,14 +45,13 @@ def exclusive_scan(rt: Runtime, values: DeviceArray, n: int, out: DeviceArray = 
     out = values if out is None else out
     if n == 0:
         return 0
-    items, chunk, local = _chunking(rt, n)
+    items, chunk, local = launch_chunks(rt, n)
     sums = rt.scratch((items + 1,), torch.int32)
-    u = np.uint32
     rt.launch(rt.kernel(_PROGRAM, "scan_chunk_sums"), (items,), (local,),
-              values.buf, u(n), u(chunk), u(items), sums.buf)
-    rt.launch(rt.kernel(_PROGRAM, "scan_chunk_offsets"), (1,), (1,), sums.buf, u(items))
+              values, n, chunk, items, sums)
+    rt.launch(rt.kernel(_PROGRAM, "scan_chunk_offsets"), (1,), (1,), sums, items)
     rt.launch(rt.kernel(_PROGRAM, "scan_chunk_write"), (items,), (local,),
-              values.buf, u(n), u(chunk), u(items), sums.buf, out.buf)
+              values, n, chunk, items, sums, out)
     total = np.empty(1, np.uint32)
     rt.cl.enqueue_copy(rt.queue, total, sums.buf, src_offset=4 * items, is_blocking=True)
     return int(total[0])
@@ -68,8 +67,7 @@ def radix_sort_pairs(rt: Runtime, keys: DeviceArray, n: int, key_bits: int,
     """
     if not 0 <= key_bits <= 64:
         raise ValueError(f"key_bits must be in [0, 64], got {key_bits}")
-    items, chunk, local = _chunking(rt, max(n, 1))
-    u = np.uint32
+    items, chunk, local = launch_chunks(rt, max(n, 1))
     keys_a = rt.scratch((max(n, 1),), torch.int64)
     vals_a = rt.scratch((max(n, 1),), torch.int32)
     keys_b = rt.scratch((max(n, 1),), torch.int64)
@@ -78,7 +76,7 @@ def radix_sort_pairs(rt: Runtime, keys: DeviceArray, n: int, key_bits: int,
         return keys_a, vals_a
     rt.cl.enqueue_copy(rt.queue, keys_a.buf, keys.buf, byte_count=8 * n)
     if values is None:
-        rt.launch(rt.kernel(_PROGRAM, "iota_uint"), (n,), None, vals_a.buf, u(n))
+        rt.launch(rt.kernel(_PROGRAM, "iota_uint"), (n,), None, vals_a, n)
     else:
         rt.cl.enqueue_copy(rt.queue, vals_a.buf, values.buf, byte_count=4 * n)
     passes = -(-key_bits // RADIX_BITS)
@@ -87,11 +85,11 @@ def radix_sort_pairs(rt: Runtime, keys: DeviceArray, n: int, key_bits: int,
     scatter_k = rt.kernel(_PROGRAM, "radix_scatter")
     nh = (1 << RADIX_BITS) * items
     for p in range(passes):
-        shift = u(p * RADIX_BITS)
-        rt.launch(hist_k, (items,), (local,), keys_a.buf, u(n), u(chunk), u(items), shift, hist.buf)
+        shift = p * RADIX_BITS
+        rt.launch(hist_k, (items,), (local,), keys_a, n, chunk, items, shift, hist)
         exclusive_scan(rt, hist, nh)
-        rt.launch(scatter_k, (items,), (local,), keys_a.buf, vals_a.buf, u(n), u(chunk), u(items),
-                  shift, hist.buf, keys_b.buf, vals_b.buf)
+        rt.launch(scatter_k, (items,), (local,), keys_a, vals_a, n, chunk, items,
+                  shift, hist, keys_b, vals_b)
         keys_a, keys_b = keys_b, keys_a
         vals_a, vals_b = vals_b, vals_a
     return keys_a, vals_a

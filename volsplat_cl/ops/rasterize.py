@@ -497,9 +497,9 @@ def _launch_shape(rt, cfg: RasterConfig, channels: int, dtype) -> Tuple[int, int
 
 
 def _defines(rt, cfg: RasterConfig, channels: int, dtype, local: int, batch: int):
-    width = rt.limits.vector_width_double if dtype == torch.float64 else rt.limits.vector_width_float
-    d = dict(rt.real_defines(dtype), CHANNELS=channels, DEPTH_CHANNEL=int(cfg.with_depth),
-             TILE=cfg.tile_size, LOCAL=local, BATCH=batch, WIDE_VECTORS=int(width >= 8))
+    d = rt.defines(dtype, CHANNELS=channels, DEPTH_CHANNEL=int(cfg.with_depth),
+                   TILE=cfg.tile_size, LOCAL=local, BATCH=batch,
+                   WIDE_VECTORS=int(rt.vector_width(dtype) >= 8))
     if local == 1 and rt.limits.fp64 and cfg.row_spans:
         d["ROW_SPANS"] = 1  # per-row ellipse spans, solved in double (see cl/rasterize.cl)
     return d
@@ -513,16 +513,14 @@ def _forward_opencl(means, quats, scales, covars6, opacities, colors, viewmats, 
                     cfg: RasterConfig, color_dim: int):
     rt = get_runtime()
     dtype = means.dtype
-    real = np.float64 if dtype == torch.float64 else np.float32
-    u, i32 = np.uint32, np.int32
     n, n_cams = means.shape[0], viewmats.shape[0]
     channels = (color_dim if cfg.with_color else 0) + int(cfg.with_depth)
     local, batch = _launch_shape(rt, cfg, channels, dtype)
     defines = _defines(rt, cfg, channels, dtype, local, batch)
     kern = lambda name: rt.kernel(_PROGRAM, name, defines)  # noqa: E731
     if local > 1:  # the kernel may allow fewer work-items than the device
-        allowed = rt.work_group_size(kern("rasterize_backward"), local)
-        allowed = min(allowed, rt.work_group_size(kern("rasterize_forward"), local))
+        allowed = rt.local_size(kern("rasterize_backward"), local, local)
+        allowed = min(allowed, rt.local_size(kern("rasterize_forward"), local, local))
         if allowed < local:
             local = allowed
             batch = max(local, 1) if local > 1 else 64
@@ -539,15 +537,15 @@ def _forward_opencl(means, quats, scales, covars6, opacities, colors, viewmats, 
     f.sh_k = colors.shape[1] if cfg.sh_degree is not None else 0
     # inputs (a None input gets any valid buffer; the kernels do not read it)
     f.means = rt.upload(means)
-    f.quats = rt.upload(quats) if quats is not None else f.means
-    f.scales = rt.upload(scales) if scales is not None else f.means
-    f.covars6 = rt.upload(covars6) if covars6 is not None else f.means
+    f.quats = rt.upload(quats) if quats is not None else None
+    f.scales = rt.upload(scales) if scales is not None else None
+    f.covars6 = rt.upload(covars6) if covars6 is not None else None
     f.opac = rt.upload(opacities)
     f.colors = rt.upload(colors)
     f.viewmats = rt.upload(viewmats)
     f.Ks = rt.upload(Ks)
     f.bg = rt.upload(bg) if bg is not None else f.means
-    f.has_bg = i32(bg is not None)
+    f.has_bg = bg is not None
 
     f.means2d = rt.empty((n_cams, n, 2), dtype)
     f.conics = rt.empty((n_cams, n, 3), dtype)
@@ -558,14 +556,13 @@ def _forward_opencl(means, quats, scales, covars6, opacities, colors, viewmats, 
     f.counts = rt.empty((total,), torch.int32)
     bbox_counts = rt.empty((total,), torch.int32)
     f.status = rt.empty((n_cams, n), torch.uint8)
-    common = (i32(cfg.width), i32(cfg.height), real(cfg.near_plane), real(cfg.far_plane),
-              real(cfg.eps2d))
+    common = (cfg.width, cfg.height, cfg.near_plane, cfg.far_plane, cfg.eps2d)
     rt.launch(kern("project_forward"), (total,), None,
-              f.means.buf, f.quats.buf, f.scales.buf, f.covars6.buf, i32(f.use_covars),
-              f.opac.buf, f.colors.buf, i32(f.sh_degree), i32(f.sh_k), f.viewmats.buf, f.Ks.buf,
-              u(n), u(n_cams), *common, i32(cfg.tiles_x), i32(cfg.tiles_y),
-              i32(cfg.ellipse_test), f.means2d.buf, f.conics.buf, f.depths.buf, f.feats.buf,
-              f.extents.buf, f.rect.buf, f.counts.buf, bbox_counts.buf, f.status.buf)
+              f.means, f.quats, f.scales, f.covars6, f.use_covars,
+              f.opac, f.colors, f.sh_degree, f.sh_k, f.viewmats, f.Ks,
+              n, n_cams, *common, cfg.tiles_x, cfg.tiles_y,
+              cfg.ellipse_test, f.means2d, f.conics, f.depths, f.feats,
+              f.extents, f.rect, f.counts, bbox_counts, f.status)
     # the uint32 scan must not wrap: refuse scenes with 2^31 or more tile-Gaussian pairs
     pair_total = int(f.counts.torch().to(torch.int64).sum()) if total else 0
     if pair_total >= 2 ** 31:
@@ -580,14 +577,14 @@ def _forward_opencl(means, quats, scales, covars6, opacities, colors, viewmats, 
     if n_pairs:
         keys = rt.scratch((n_pairs,), torch.int64)
         pair_gid = rt.scratch((n_pairs,), torch.int32)
-        rt.launch(kern("emit_pairs"), (total,), None, f.means2d.buf, f.conics.buf, f.depths.buf,
-                  f.opac.buf, f.rect.buf, f.offsets.buf, f.counts.buf, u(n), u(n_cams),
-                  i32(cfg.width), i32(cfg.height), i32(cfg.tiles_x), i32(cfg.tiles_y),
-                  i32(cfg.ellipse_test), keys.buf, pair_gid.buf)
+        rt.launch(kern("emit_pairs"), (total,), None, f.means2d, f.conics, f.depths,
+                  f.opac, f.rect, f.offsets, f.counts, n, n_cams,
+                  cfg.width, cfg.height, cfg.tiles_x, cfg.tiles_y,
+                  cfg.ellipse_test, keys, pair_gid)
         sorted_keys, f.order = radix_sort_pairs(rt, keys, n_pairs, 32 + bits_needed(n_tiles - 1))
         f.sorted_gid = rt.scratch((n_pairs,), torch.int32)
-        rt.launch(kern("pairs_finalize"), (n_pairs,), None, sorted_keys.buf, f.order.buf,
-                  pair_gid.buf, u(n_pairs), f.sorted_gid.buf, f.tile_start.buf, f.tile_end.buf)
+        rt.launch(kern("pairs_finalize"), (n_pairs,), None, sorted_keys, f.order,
+                  pair_gid, n_pairs, f.sorted_gid, f.tile_start, f.tile_end)
     else:
         f.order = f.sorted_gid = rt.scratch((1,), torch.int32)
 
@@ -598,10 +595,10 @@ def _forward_opencl(means, quats, scales, covars6, opacities, colors, viewmats, 
     evals = rt.empty((n_cams, H, W), torch.int32)
     stopped = rt.empty((n_cams, H, W), torch.uint8)
     grid = (cfg.tiles_x * local, cfg.tiles_y, n_cams)
-    rt.launch(kern("rasterize_forward"), grid, (local, 1, 1), f.tile_start.buf, f.tile_end.buf,
-              f.sorted_gid.buf, f.means2d.buf, f.conics.buf, f.opac.buf, f.feats.buf,
-              f.extents.buf, f.bg.buf, f.has_bg, u(n), i32(W), i32(H), i32(cfg.tiles_x),
-              i32(cfg.tiles_y), out.buf, f.out_T.buf, f.last.buf, evals.buf, stopped.buf)
+    rt.launch(kern("rasterize_forward"), grid, (local, 1, 1), f.tile_start, f.tile_end,
+              f.sorted_gid, f.means2d, f.conics, f.opac, f.feats,
+              f.extents, f.bg, f.has_bg, n, W, H, cfg.tiles_x,
+              cfg.tiles_y, out, f.out_T, f.last, evals, stopped)
 
     render = out.torch()[..., :channels]
     T_final = f.out_T.torch()
@@ -630,8 +627,6 @@ def _forward_opencl(means, quats, scales, covars6, opacities, colors, viewmats, 
 def _backward_opencl(f: _Forward, grad_render: torch.Tensor, grad_alpha: torch.Tensor):
     rt, cfg = f.rt, f.cfg
     dtype = grad_render.dtype
-    real = np.float64 if dtype == torch.float64 else np.float32
-    u, i32 = np.uint32, np.int32
     kern = lambda name: rt.kernel(_PROGRAM, name, f.defines)  # noqa: E731
     n, n_cams, ch = f.n, f.n_cams, f.channels
     stride = 6 + ch
@@ -643,26 +638,25 @@ def _backward_opencl(f: _Forward, grad_render: torch.Tensor, grad_alpha: torch.T
     pair_grads = rt.zeros((max(f.n_pairs, 1), stride), dtype)
     if f.n_pairs:
         grid = (cfg.tiles_x * f.local, cfg.tiles_y, n_cams)
-        rt.launch(kern("rasterize_backward"), grid, (f.local, 1, 1), f.tile_start.buf,
-                  f.tile_end.buf, f.sorted_gid.buf, f.order.buf, f.means2d.buf, f.conics.buf,
-                  f.opac.buf, f.feats.buf, f.extents.buf, f.bg.buf, f.has_bg, u(n),
-                  i32(cfg.width), i32(cfg.height), i32(cfg.tiles_x), i32(cfg.tiles_y),
-                  f.out_T.buf, f.last.buf, g_render_d.buf, g_alpha_d.buf, pair_grads.buf)
+        rt.launch(kern("rasterize_backward"), grid, (f.local, 1, 1), f.tile_start,
+                  f.tile_end, f.sorted_gid, f.order, f.means2d, f.conics,
+                  f.opac, f.feats, f.extents, f.bg, f.has_bg, n,
+                  cfg.width, cfg.height, cfg.tiles_x, cfg.tiles_y,
+                  f.out_T, f.last, g_render_d, g_alpha_d, pair_grads)
     grads = rt.empty((max(total, 1), stride), dtype)
-    rt.launch(kern("reduce_pair_grads"), (total,), None, pair_grads.buf, f.offsets.buf,
-              f.counts.buf, u(total), grads.buf)
+    rt.launch(kern("reduce_pair_grads"), (total,), None, pair_grads, f.offsets,
+              f.counts, total, grads)
     v_means = rt.empty((n, 3), dtype)
     v_quats = rt.empty((n, 4), dtype) if not f.use_covars else None
     v_scales = rt.empty((n, 3), dtype) if not f.use_covars else None
     v_cov = rt.empty((n, 6), dtype) if f.use_covars else None
     v_opac = rt.empty((n,), dtype)
     v_colors = rt.empty(tuple(f.colors.shape), dtype)
-    rt.launch(kern("project_backward"), (n,), None, f.means.buf, f.quats.buf, f.scales.buf,
-              f.covars6.buf, i32(f.use_covars), f.colors.buf, i32(f.sh_degree), i32(f.sh_k),
-              f.viewmats.buf, f.Ks.buf, u(n), u(n_cams), i32(cfg.width), i32(cfg.height),
-              real(cfg.near_plane), real(cfg.far_plane), real(cfg.eps2d), f.status.buf,
-              grads.buf, v_means.buf, (v_quats or v_means).buf, (v_scales or v_means).buf,
-              (v_cov or v_means).buf, v_opac.buf, v_colors.buf)
+    rt.launch(kern("project_backward"), (n,), None, f.means, f.quats, f.scales,
+              f.covars6, f.use_covars, f.colors, f.sh_degree, f.sh_k,
+              f.viewmats, f.Ks, n, n_cams, cfg.width, cfg.height,
+              cfg.near_plane, cfg.far_plane, cfg.eps2d, f.status,
+              grads, v_means, v_quats, v_scales, v_cov, v_opac, v_colors)
     # colours do not reach a depth-only render: no gradient (as the torch reference)
     out = dict(means=v_means.torch(), opacities=v_opac.torch(),
                colors=v_colors.torch() if cfg.with_color else None,

@@ -232,13 +232,8 @@ def _launch(rt, kernel, global_size, *args) -> None:
     """Launch with a fixed local size: PoCL compiles a kernel once per local size, so letting the
     driver choose one per global size would recompile for every new number of sites."""
     local = [1] * len(global_size)
-    local[0] = rt.work_group_size(kernel, 64 if rt.limits.is_cpu else 128)
+    local[0] = rt.local_size(kernel, cpu=64, gpu=128)
     rt.launch(kernel, global_size, local, *args)
-
-
-def _int4(values):
-    from pyopencl import cltypes
-    return cltypes.make_int4(*[int(v) for v in values])
 
 
 def _sort_coords(rt, coords: torch.Tensor, div: int, dev_coords: DeviceArray = None):
@@ -252,9 +247,8 @@ def _sort_coords(rt, coords: torch.Tensor, div: int, dev_coords: DeviceArray = N
     # our own identity values (radix_sort_pairs' default launches with a driver-chosen local
     # size, which PoCL recompiles for every new n)
     rows = rt.scratch((n,), torch.int32)
-    u64 = np.uint64
-    _launch(rt, rt.kernel(_PROGRAM, "kmap_pack_keys"), (n,), dev.buf, np.uint32(n), _int4(lo),
-            u64(spans[1]), u64(spans[2]), u64(spans[3]), np.int32(div), keys.buf, rows.buf)
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_pack_keys"), (n,), dev, n, lo,
+            spans[1], spans[2], spans[3], div, keys, rows)
     key_bits = bits_needed(int(np.prod(spans, dtype=object)) - 1)
     skeys, perm = radix_sort_pairs(rt, keys, n, key_bits, rows)
     return lo, hi, spans, skeys, perm, dev
@@ -264,8 +258,8 @@ def _sorted_index_opencl(rt, coords: torch.Tensor) -> _SortedIndex:
     lo, hi, spans, skeys, perm, dev = _sort_coords(rt, coords, 1)
     n = coords.shape[0]
     err = rt.zeros((1,), torch.int32)
-    _launch(rt, rt.kernel(_PROGRAM, "kmap_check_unique"), (n,), skeys.buf, np.uint32(n),
-            err.buf)
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_check_unique"), (n,), skeys, n,
+            err)
     # read with the map's offsets (no extra synchronisation here); checked before any use
     return _SortedIndex(lo, hi, spans, skeys, perm, dev, err)
 
@@ -277,12 +271,11 @@ def _strided_out_coords_opencl(rt, coords: torch.Tensor, stride: int,
     n = coords.shape[0]
     heads = rt.scratch((n,), torch.int32)
     rank = rt.scratch((n,), torch.int32)
-    _launch(rt, rt.kernel(_PROGRAM, "kmap_heads"), (n,), skeys.buf, np.uint32(n), heads.buf)
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_heads"), (n,), skeys, n, heads)
     m = exclusive_scan(rt, heads, n, out=rank)
     out = rt.empty((m, 4), torch.int32)
-    u64 = np.uint64
-    _launch(rt, rt.kernel(_PROGRAM, "kmap_write_unique"), (n,), skeys.buf, heads.buf, rank.buf,
-              np.uint32(n), _int4(lo), u64(spans[1]), u64(spans[2]), u64(spans[3]), out.buf)
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_write_unique"), (n,), skeys, heads, rank,
+              n, lo, spans[1], spans[2], spans[3], out)
     return out.torch()
 
 
@@ -325,9 +318,8 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
     if total_entries >= 2 ** 32:
         raise ValueError(f"kernel map of {kvol} offsets x {nq} outputs exceeds 2^32 entries")
     nbr = rt.scratch((total_entries,), torch.int32)
-    u32, u64 = np.uint32, np.uint64
-    box = (_int4(index.lo), _int4(index.hi), u64(index.spans[1]), u64(index.spans[2]),
-           u64(index.spans[3]), np.int32(kernel_size), np.int32(stride))
+    box = (index.lo, index.hi, index.spans[1], index.spans[2],
+           index.spans[3], kernel_size, stride)
     if nq == 0:
         index.check_unique()
         empty = torch.zeros(0, dtype=torch.int32)
@@ -341,32 +333,32 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
         nparts = -(-nq // chunk)
         counts = rt.scratch((kvol * nparts,), torch.int32)
         slots = rt.scratch((kvol * nparts,), torch.int32)
-        order = (dev_q.buf, qorder.buf, np.int32(qorder_identity), u32(nq), u32(chunk))
+        order = (dev_q, qorder, qorder_identity, nq, chunk)
         _launch(rt, rt.kernel(_PROGRAM, "kmap_query_sorted"), (nparts, kernel_size ** 2),
-                *order, index.keys.buf, index.perm.buf, u32(n_in), *box, nbr.buf, counts.buf)
+                *order, index.keys, index.perm, n_in, *box, nbr, counts)
         npairs = exclusive_scan(rt, counts, kvol * nparts, out=slots)
         pair_in = rt.empty((npairs,), torch.int32)
         pair_out = rt.empty((npairs,), torch.int32)
         _launch(rt, rt.kernel(_PROGRAM, "kmap_emit_sorted"), (nparts, kernel_size ** 2),
-                nbr.buf, *order[1:], np.int32(kernel_size), slots.buf, pair_in.buf,
-                pair_out.buf)
-        _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), slots.buf, counts.buf,
-                u32(nparts), u32(kvol), offsets.buf)
+                nbr, *order[1:], kernel_size, slots, pair_in,
+                pair_out)
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), slots, counts,
+                nparts, kvol, offsets)
         part_slots = slots
     else:
         # binary search per query, 0/1 flags -> scan -> compaction (pairs by output row)
         flags = rt.scratch((total_entries,), torch.int32)
         _launch(rt, rt.kernel(_PROGRAM, "kmap_query"), (nq, kernel_size * kernel_size),
-                dev_q.buf, u32(nq), index.keys.buf, index.perm.buf, u32(n_in), *box,
-                np.int32(bool(transposed)), nbr.buf, flags.buf)
+                dev_q, nq, index.keys, index.perm, n_in, *box,
+                bool(transposed), nbr, flags)
         scan = rt.scratch((total_entries,), torch.int32)
         npairs = exclusive_scan(rt, flags, total_entries, out=scan)
         pair_in = rt.empty((npairs,), torch.int32)
         pair_out = rt.empty((npairs,), torch.int32)
-        _launch(rt, rt.kernel(_PROGRAM, "kmap_compact"), (total_entries,), nbr.buf, scan.buf,
-                u32(total_entries), pair_in.buf, pair_out.buf, u32(nq))
-        _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), scan.buf, flags.buf,
-                u32(nq), u32(kvol), offsets.buf)
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_compact"), (total_entries,), nbr, scan,
+                total_entries, pair_in, pair_out, nq)
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), scan, flags,
+                nq, kvol, offsets)
     offs = offsets.torch().tolist()
     index.check_unique()
     return KernelMap(kernel_size, stride, transposed, n_in, nq, out_coords, pair_in.torch(),
@@ -516,13 +508,6 @@ class GemmConfig:
 FUSED_GATHER = True
 
 
-def _native_width(rt, dtype: torch.dtype) -> int:
-    """Widest vector of ``dtype`` for the device, at most 512 bits."""
-    if dtype == torch.float64:
-        return max(1, min(8, rt.limits.vector_width_double))
-    return max(1, min(16, rt.limits.vector_width_float))
-
-
 def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[bool] = None
                 ) -> GemmConfig:
     """Tile shapes from the device's limits: CPU drivers get wide vectors and many pairs per
@@ -532,7 +517,7 @@ def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[boo
         # a 512-bit register file: R pairs x CT channels of accumulators stay in registers
         # (double: 8-wide vectors, still 16 accumulator registers); vectors no wider than the
         # device's compiler takes (256 bits where it lacks AVX-512, see runtime)
-        ct_max, vw_max, rows, blocks, local, ri = 64, _native_width(rt, dtype), 4, 16, 8, 4
+        ct_max, vw_max, rows, blocks, local, ri = 64, rt.vector_width(dtype), 4, 16, 8, 4
     else:
         ct_max, vw_max, rows, blocks, local, ri = 32, 4, 4, 1, 64, 4
     ct = min(ct_max, cout)
@@ -550,21 +535,17 @@ def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[boo
 
 
 def _defines(rt, dtype, cin, cout, cfg: GemmConfig, gathered: bool = False) -> Dict[str, object]:
-    d = dict(rt.real_defines(dtype), CIN=cin, COUT=cout, CT=cfg.ct, VW=cfg.vw, R=cfg.rows,
+    d = rt.defines(dtype, CIN=cin, COUT=cout, CT=cfg.ct, VW=cfg.vw, R=cfg.rows,
              TK=cfg.tk, RI=cfg.ri, PCH=cfg.pch)
     if gathered:
         d["GATHERED"] = 1
     return d
 
 
-def _real(dtype):
-    return np.float64 if dtype == torch.float64 else np.float32
-
-
 def _padded_channels(rt, channels: int, dtype: torch.dtype) -> int:
     """Output channels rounded up so that whole native vectors cover them (164 -> 176 rather
     than 4-wide vectors for all of them); small counts go to the next power of two."""
-    cap = _native_width(rt, dtype) if rt.limits.is_cpu else 4
+    cap = rt.vector_width(dtype) if rt.limits.is_cpu else 4
     if channels == 0 or channels % cap == 0:
         return channels
     if channels >= cap:
@@ -596,15 +577,15 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
     d_in, d_out, _ = kmap.device_arrays(rt)
     dx = rt.upload(x)
     dw = rt.upload(weight)
-    has_bias = np.int32(bias is not None)
-    dbias = rt.upload(bias) if bias is not None else dw
+    has_bias = bias is not None
+    dbias = rt.upload(bias) if bias is not None else None
     counts = kmap.pairs_per_offset()
     # An offset that covers every output row exactly once (the centre of a submanifold map) is
     # processed first and stores (with the bias) instead of accumulating: no fill pass needed.
     first = next((k for k, c in enumerate(counts) if c == n_out), None)
     if first is None or cin == 0:
         fill = rt.kernel(_PROGRAM, "sconv_fill_bias", _defines(rt, dtype, cin, cout, cfg))
-        _launch(rt, fill, (n_out * cout,), out.buf, np.uint32(n_out), dbias.buf, has_bias)
+        _launch(rt, fill, (n_out * cout,), out, n_out, dbias, has_bias)
     if cin == 0:
         return out.torch()
     if parts is None:
@@ -612,19 +593,18 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
     if parts and kmap.part_slots is not None and cfg.tk >= cin:
         # one launch for all offsets (CPU drivers: saves a launch and a wake-up per offset)
         kern = rt.kernel(_PROGRAM, "sconv_gemm_parts", _defines(rt, dtype, cin, cout, cfg))
-        local = min(cfg.local, rt.work_group_size(kern, cfg.local))
-        rt.launch(kern, (kmap.nparts, -(-cout // cfg.ct)), (local, 1), dx.buf, dw.buf,
-                  d_in.buf, d_out.buf, kmap.part_slots.buf, np.uint32(kmap.nparts),
-                  np.uint32(len(counts)), np.uint32(kmap.num_pairs),
-                  np.int32(-1 if first is None else first), out.buf, dbias.buf, has_bias)
+        local = rt.local_size(kern, cfg.local, cfg.local)
+        rt.launch(kern, (kmap.nparts, -(-cout // cfg.ct)), (local, 1), dx, dw,
+                  d_in, d_out, kmap.part_slots, kmap.nparts,
+                  len(counts), kmap.num_pairs,
+                  -1 if first is None else first, out, dbias, has_bias)
         return out.torch()
     order = ([first] if first is not None else []) + [k for k in range(len(counts))
                                                       if k != first and counts[k]]
     gemm = rt.kernel(_PROGRAM, "sconv_gemm", _defines(rt, dtype, cin, cout, cfg, not cfg.fused))
-    local = min(cfg.local, rt.work_group_size(gemm, cfg.local))
+    local = rt.local_size(gemm, cfg.local, cfg.local)
     tiles = -(-cout // cfg.ct)
     blocks = cfg.blocks if cfg.tk >= cin else 1  # the kernel's multi-tile path takes one block
-    u32 = np.uint32
     if not cfg.fused:
         gather = rt.kernel(_PROGRAM, "sconv_gather_rows", _defines(rt, dtype, cin, cout, cfg))
         xg = rt.scratch((max(counts), cin), dtype)
@@ -632,11 +612,11 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
         p0, np_k = kmap.offsets[k], counts[k]
         src = dx
         if not cfg.fused:
-            _launch(rt, gather, (cin, np_k), dx.buf, d_in.buf, u32(p0), u32(np_k), xg.buf)
+            _launch(rt, gather, (cin, np_k), dx, d_in, p0, np_k, xg)
             src = xg
-        rt.launch(gemm, (-(-np_k // (cfg.rows * blocks)), tiles), (local, 1), src.buf, dw.buf,
-                  u32(k * cin * cout), d_in.buf, d_out.buf, u32(p0), u32(np_k), u32(blocks),
-                  out.buf, np.int32(k != first), dbias.buf, has_bias)
+        rt.launch(gemm, (-(-np_k // (cfg.rows * blocks)), tiles), (local, 1), src, dw,
+                  k * cin * cout, d_in, d_out, p0, np_k, blocks,
+                  out, k != first, dbias, has_bias)
     return out.torch()
 
 
@@ -665,15 +645,14 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
     d_in, d_out, d_offs = kmap.device_arrays(rt)
     dx = rt.upload(x)
     dg = rt.upload(grad_out)
-    u32 = np.uint32
     part = grad_w if nsplit == 1 else rt.scratch((kvol * nsplit, cin, cout), dtype)
     ci_tiles = -(-cin // cfg.ri)
-    local = (min(rt.work_group_size(kern, 256), 1 << (ci_tiles - 1).bit_length()), 1, 1)
-    rt.launch(kern, (ci_tiles, -(-cout // cfg.ct), kvol * nsplit), local, dx.buf, dg.buf,
-              d_in.buf, d_out.buf, d_offs.buf, u32(kvol), u32(nsplit), part.buf)
+    local = (min(rt.local_size(kern, 256, 256), 1 << (ci_tiles - 1).bit_length()), 1, 1)
+    rt.launch(kern, (ci_tiles, -(-cout // cfg.ct), kvol * nsplit), local, dx, dg,
+              d_in, d_out, d_offs, kvol, nsplit, part)
     if nsplit > 1:
         _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits", defines), (kvol * cin * cout,),
-                  part.buf, u32(kvol), u32(nsplit), grad_w.buf)
+                  part, kvol, nsplit, grad_w)
     return grad_w.torch()
 
 
@@ -685,7 +664,7 @@ def _bias_grad_opencl(grad_out: torch.Tensor) -> torch.Tensor:
         return out.torch().zero_()
     cfg = gemm_config(rt, 1, cout, grad_out.dtype)
     kern = rt.kernel(_PROGRAM, "sconv_bias_grad", _defines(rt, grad_out.dtype, 1, cout, cfg))
-    _launch(rt, kern, (-(-cout // cfg.vw),), rt.upload(grad_out).buf, np.uint32(m), out.buf)
+    _launch(rt, kern, (-(-cout // cfg.vw),), rt.upload(grad_out), m, out)
     return out.torch()
 
 

@@ -14,7 +14,7 @@ import torch
 
 from ..runtime import get_runtime, resolve_backend
 from .checks import FLOAT_DTYPES, check_positive, check_tensor
-from .primitives import bits_needed, exclusive_scan, radix_sort_pairs, _chunking
+from .primitives import bits_needed, exclusive_scan, launch_chunks, radix_sort_pairs
 
 _PROGRAM = "voxel"
 _ERR_POINT_NONFINITE, _ERR_POINT_RANGE, _ERR_FEAT_NONFINITE, _ERR_BATCH_RANGE = 1, 2, 4, 8
@@ -138,7 +138,7 @@ def _row_launch(rt, kernel, channels: int, rows: int):
     """Global and local shape of a (channel block, row) kernel: a few hundred work-items per
     group, channel blocks along dim 0."""
     blocks = -(-channels // _channel_vec(rt))
-    cap = rt.work_group_size(kernel, 256)
+    cap = rt.local_size(kernel, 256, 256)
     l0 = 1
     while l0 * 2 <= min(blocks, cap):
         l0 *= 2
@@ -159,25 +159,23 @@ def _raise_errors(err: int, where: str) -> None:
 def _voxelize_opencl(points: torch.Tensor, feats: torch.Tensor, voxel_size: float,
                      batch_index: Optional[torch.Tensor]):
     rt = get_runtime()
-    u = np.uint32
     n, c = points.shape[0], feats.shape[1]
     point_real = torch.float64 if points.dtype == torch.float64 else torch.float32
-    defines = dict(rt.real_defines(feats.dtype), CHANNEL_VEC=_channel_vec(rt))
+    defines = rt.defines(feats.dtype, CHANNEL_VEC=_channel_vec(rt))
     if point_real == torch.float64:
         rt.check_dtype(torch.float64)
         defines["POINT_IS_DOUBLE"] = "1"
-    point_np = np.float64 if point_real == torch.float64 else np.float32
     kern = lambda name: rt.kernel(_PROGRAM, name, defines)  # noqa: E731
 
-    has_batch = np.int32(batch_index is not None)
+    has_batch = batch_index is not None
     pts = rt.upload(points)
-    batch = rt.upload(batch_index.to(torch.int32)) if batch_index is not None else pts
-    items, chunk, local = _chunking(rt, n)
+    batch = rt.upload(batch_index.to(torch.int32)) if batch_index is not None else None
+    items, chunk, local = launch_chunks(rt, n)
     ijk = rt.scratch((n, 3), torch.int32)
     minmax = rt.empty((items, 8), torch.int32)
     err = rt.zeros((1,), torch.int32)
-    rt.launch(kern("voxel_quantize"), (items,), (local,), pts.buf, batch.buf, has_batch, u(n),
-              u(chunk), u(items), point_np(voxel_size), ijk.buf, minmax.buf, err.buf)
+    rt.launch(kern("voxel_quantize"), (items,), (local,), pts, batch, has_batch, n,
+              chunk, items, voxel_size, ijk, minmax, err)
     code = int(err.torch()[0])
     if code:
         _raise_errors(code, "quantize")
@@ -188,31 +186,31 @@ def _voxelize_opencl(points: torch.Tensor, feats: torch.Tensor, voxel_size: floa
     spans, key_bits = _key_layout(lo[1:], hi[1:], batch_size)
 
     keys = rt.scratch((n,), torch.int64)
-    rt.launch(kern("voxel_pack_keys"), (n,), None, ijk.buf, batch.buf, has_batch, u(n),
-              np.int32(lo[1]), np.int32(lo[2]), np.int32(lo[3]), np.uint64(spans[0]),
-              np.uint64(spans[1]), np.uint64(spans[2]), keys.buf)
+    rt.launch(kern("voxel_pack_keys"), (n,), None, ijk, batch, has_batch, n,
+              lo[1], lo[2], lo[3], spans[0],
+              spans[1], spans[2], keys)
     sorted_keys, perm = radix_sort_pairs(rt, keys, n, key_bits)
 
     heads = rt.scratch((n,), torch.int32)
-    rt.launch(kern("voxel_segment_heads"), (n,), None, sorted_keys.buf, u(n), heads.buf)
+    rt.launch(kern("voxel_segment_heads"), (n,), None, sorted_keys, n, heads)
     head_scan = rt.scratch((n,), torch.int32)
     m = exclusive_scan(rt, heads, n, out=head_scan)
     starts = rt.scratch((m + 1,), torch.int32)
-    rt.launch(kern("voxel_segment_starts"), (n,), None, heads.buf, head_scan.buf, u(n), u(m),
-              starts.buf)
+    rt.launch(kern("voxel_segment_starts"), (n,), None, heads, head_scan, n, m,
+              starts)
 
     out = rt.empty((m, c), feats.dtype)
     if c:
         fts = rt.upload(feats)
         reduce_k = kern("voxel_reduce_feats")
-        rt.launch(reduce_k, *_row_launch(rt, reduce_k, c, m), fts.buf, perm.buf, starts.buf, u(m), u(c),
-                  out.buf, err.buf)
+        rt.launch(reduce_k, *_row_launch(rt, reduce_k, c, m), fts, perm, starts, m, c,
+                  out, err)
     coords = rt.empty((m, 4), torch.int32)
     counts = rt.empty((m,), torch.int32)
     mean_points = rt.empty((m, 3), point_real)
     p2v = rt.empty((n,), torch.int32)
-    rt.launch(kern("voxel_finalize"), (m,), None, pts.buf, batch.buf, has_batch, ijk.buf,
-              perm.buf, starts.buf, u(m), coords.buf, counts.buf, mean_points.buf, p2v.buf)
+    rt.launch(kern("voxel_finalize"), (m,), None, pts, batch, has_batch, ijk,
+              perm, starts, m, coords, counts, mean_points, p2v)
     code = int(err.torch()[0])
     if code:
         _raise_errors(code, "reduce")
@@ -227,10 +225,10 @@ def _voxel_backward_opencl(grad_out: torch.Tensor, point_to_voxel32: torch.Tenso
     grad = rt.empty((n, c), grad_out.dtype)
     if n and c:
         k = rt.kernel(_PROGRAM, "voxel_scatter_mean_backward",
-                      dict(rt.real_defines(grad_out.dtype), CHANNEL_VEC=_channel_vec(rt)))
-        rt.launch(k, *_row_launch(rt, k, c, n), rt.upload(grad_out.contiguous()).buf,
-                  rt.upload(point_to_voxel32).buf, rt.upload(counts).buf, np.uint32(n),
-                  np.uint32(c), grad.buf)
+                      rt.defines(grad_out.dtype, CHANNEL_VEC=_channel_vec(rt)))
+        rt.launch(k, *_row_launch(rt, k, c, n), rt.upload(grad_out.contiguous()),
+                  rt.upload(point_to_voxel32), rt.upload(counts), n,
+                  c, grad)
     return grad.torch()
 
 
