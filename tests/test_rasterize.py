@@ -93,8 +93,8 @@ def assert_close_scaled(name, got, want, rtol):
     if got is None or want is None:  # an input that does not reach the output (colors in "D")
         assert got is None and want is None, name
         return
-    scale = float(want.abs().max()) or 1.0
-    err = float((got - want).abs().max())
+    scale = float(want.detach().abs().max()) or 1.0
+    err = float((got - want).detach().abs().max())
     assert err <= rtol * scale, f"{name}: max abs error {err:.3g} vs scale {scale:.3g}"
 
 
@@ -275,23 +275,166 @@ def test_deterministic():
     assert torch.equal(r1, r2) and all(torch.equal(g1[k], g2[k]) for k in g1)
 
 
+# ---------------------------------------------------------------------------------------------
+# each stage alone against its torch reference (the same inputs, the other stages left out)
+
+
+def _stage_inputs(mode="RGB+ED", sh=1, covars=False, seed=3, dtype=torch.float32):
+    from volsplat_cl.ops.rasterize import RasterConfig
+    scene = make_scene(120, 2, 37, 29, dtype=dtype, seed=seed, sh_degree=sh, covars=covars)
+    cfg = RasterConfig(37, 29, tile_size=8, render_mode=mode, sh_degree=sh)
+    return scene, cfg
+
+
+def _projection_args(scene):
+    from volsplat_cl.ops.rasterize import _covars6
+    leaves = {k: (v.clone().requires_grad_(True) if v is not None and k in _DIFF else v)
+              for k, v in scene.items()}
+    covars6 = None if leaves.get("covars") is None else _covars6(leaves["covars"])
+    args = (leaves["means"], leaves["quats"], leaves["scales"], covars6, leaves["opacities"],
+            leaves["colors"], leaves["viewmats"], leaves["Ks"])
+    return leaves, args
+
+
+@needs_opencl
+@pytest.mark.parametrize("mode,sh,covars", [("RGB+ED", 1, False), ("RGB", None, True),
+                                            ("D", 3, False)])
+def test_projection_stage_matches_reference(mode, sh, covars):
+    from volsplat_cl.ops.rasterize import project_opencl, project_reference
+    scene, cfg = _stage_inputs(mode, sh, covars)
+    outs, grads = [], []
+    for project in (project_opencl, project_reference):
+        leaves, args = _projection_args(scene)
+        proj = project(*args, cfg)
+        proj = proj[0] if isinstance(proj, tuple) else proj
+        outs.append(proj)
+        g = torch.Generator().manual_seed(7)
+        loss = sum((getattr(proj, k) * torch.randn(getattr(proj, k).shape, generator=g)).sum()
+                   for k in ("means2d", "conics", "feats"))
+        loss.backward()
+        grads.append({k: v.grad for k, v in leaves.items()
+                      if isinstance(v, torch.Tensor) and v.requires_grad})
+    got, want = outs
+    assert torch.equal(got.valid, want.valid) and got.valid.any()
+    v = want.valid
+    for k in ("means2d", "conics", "feats", "extents"):
+        assert_close_scaled(k, getattr(got, k)[v], getattr(want, k)[v], 1e-4)
+    assert_close_scaled("depths", got.depths, want.depths, 1e-5)
+    for k in grads[1]:
+        if k == "opacities":  # the projection passes no gradient to them (compositing does)
+            assert grads[0][k] is None
+            continue
+        assert_close_scaled(f"grad {k}", grads[0][k], grads[1][k], 2e-4)
+
+
+@needs_opencl
+@pytest.mark.parametrize("ellipse_test", [False, True])
+def test_tile_stage_matches_reference(ellipse_test):
+    import dataclasses
+    from volsplat_cl.ops.rasterize import (intersect_tiles_opencl, intersect_tiles_reference,
+                                           project_opencl)
+    scene, cfg = _stage_inputs()
+    cfg = dataclasses.replace(cfg, ellipse_test=ellipse_test)
+    with torch.no_grad():
+        proj, coverage = project_opencl(*_projection_args(scene)[1], cfg)
+    got = intersect_tiles_opencl(proj, coverage, scene["opacities"], cfg)
+    want = intersect_tiles_reference(proj, cfg)  # the bounding-box pairs
+    assert want.n_pairs > 100
+    if not ellipse_test:
+        for k in ("tile_start", "tile_end", "sorted_gid", "order", "offsets", "counts"):
+            assert torch.equal(getattr(got, k), getattr(want, k)), k
+        return
+    # the exact test keeps a subset of the box pairs, in the same (tile, depth) order
+    assert 0 < got.n_pairs < want.n_pairs
+    assert bool((got.counts <= want.counts).all())
+    for t in torch.nonzero(got.tile_end > got.tile_start).squeeze(1).tolist():
+        kept = got.sorted_gid[got.tile_start[t]:got.tile_end[t]].tolist()
+        box = want.sorted_gid[want.tile_start[t]:want.tile_end[t]].tolist()
+        position = [box.index(g) for g in kept]
+        assert position == sorted(position), t
+
+
+@needs_opencl
+@pytest.mark.parametrize("mode,bg", [("RGB+ED", True), ("RGB", False)])
+def test_composite_stage_matches_reference(mode, bg):
+    from volsplat_cl.ops.rasterize import (Projection, composite_dense_reference,
+                                           composite_opencl, intersect_tiles_reference,
+                                           project_reference)
+    scene, cfg = _stage_inputs(mode)
+    with torch.no_grad():
+        proj = project_reference(*_projection_args(scene)[1], cfg)
+    tiles = intersect_tiles_reference(proj, cfg)  # the torch stage 2: stage 3 alone
+    outs, grads = [], []
+    for composite in (composite_opencl, composite_dense_reference):
+        leaves = {k: getattr(proj, k).clone().requires_grad_(True)
+                  for k in ("means2d", "conics", "feats")}
+        opac = scene["opacities"].clone().requires_grad_(True)
+        # backgrounds of the composited channels: the depth channel's is 0 (as rasterization's)
+        back = torch.rand(2, proj.feats.shape[-1], generator=torch.Generator().manual_seed(2))
+        back[:, proj.feats.shape[-1] - int(cfg.with_depth):] = 0
+        back = back.requires_grad_(True) if bg else None
+        p = Projection(leaves["means2d"], leaves["conics"], proj.depths, leaves["feats"],
+                       proj.extents, proj.valid)
+        args = (p, opac, back, tiles, cfg) if composite is composite_opencl else (p, opac, back,
+                                                                                  cfg)
+        render, alphas = composite(*args)[:2]
+        g = torch.Generator().manual_seed(9)
+        loss = ((render * torch.randn(render.shape, generator=g)).sum()
+                + (alphas * torch.randn(alphas.shape, generator=g)).sum())
+        loss.backward()
+        outs.append((render.detach(), alphas.detach()))
+        grads.append(dict(leaves, opacities=opac, **({"backgrounds": back} if bg else {})))
+    assert_close_scaled("render", outs[0][0], outs[1][0], 1e-5)
+    assert_close_scaled("alphas", outs[0][1], outs[1][1], 1e-5)
+    for k in grads[1]:
+        assert_close_scaled(f"grad {k}", grads[0][k].grad, grads[1][k].grad, 1e-4)
+
+
+def _stage_state(output, inputs):
+    """Weak references to what the rasterizer's stage nodes saved for the backward, less the
+    caller's own input tensors (which outlive the graph anyway)."""
+    import weakref
+
+    seen, todo, refs = set(), [output.grad_fn], []
+    while todo:
+        node = todo.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        if type(node).__name__.endswith("OpenCLBackward"):
+            refs += [weakref.ref(t) for t in node.saved_tensors
+                     if t is not None and not any(t is x for x in inputs)]
+        todo += [f for f, _ in node.next_functions]
+    return refs
+
+
 @needs_opencl
 def test_forward_state_is_freed_with_the_graph():
     """The device buffers of a forward live exactly as long as its autograd graph: without gc
-    (a cycle through the C++ graph is invisible to it), dropping the outputs after the
-    backward frees them. Training leaked a few MB per step before this held."""
-    import weakref
+    (a cycle through the C++ graph is invisible to it), dropping the outputs frees them, after
+    a backward or without one. Training leaked a few MB per step before this held."""
+    import gc
 
     scene = make_scene(300, 1, 32, 32, seed=5, sh_degree=1)
     params = {k: scene[k].clone().requires_grad_() for k in
               ("means", "quats", "scales", "opacities", "colors")}
-    img, alpha, _ = rasterization(**params, viewmats=scene["viewmats"], Ks=scene["Ks"], width=32,
-                                  height=32, sh_degree=1, backend="opencl")
-    state = weakref.ref(img.grad_fn.f)
-    (img.sum() + alpha.sum()).backward()
-    assert state() is not None  # until the outputs go
-    del img, alpha
-    assert state() is None
+    inputs = list(params.values()) + [scene["viewmats"], scene["Ks"]]
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for with_backward in (True, False):
+            img, alpha, _ = rasterization(**params, viewmats=scene["viewmats"], Ks=scene["Ks"],
+                                          width=32, height=32, sh_degree=1, backend="opencl")
+            state = _stage_state(img, inputs)
+            # both stage nodes (projection, compositing) hold state until the outputs go
+            assert len(state) >= 10 and all(r() is not None for r in state)
+            if with_backward:
+                (img.sum() + alpha.sum()).backward()
+            del img, alpha
+            assert all(r() is None for r in state), with_backward
+    finally:
+        if gc_was_enabled:
+            gc.enable()
 
 
 @needs_opencl

@@ -1,22 +1,30 @@
-"""Differentiable tiled Gaussian rasterization (DESIGN.md, kernel family 4; gsplat 1.5 semantics).
+"""Differentiable tiled Gaussian rasterization (docs/design.md, kernel family 4; gsplat 1.5
+semantics), in three stages as gsplat splits it, each with its torch reference:
 
-``rasterization`` projects 3D Gaussians into C cameras (EWA with gsplat's Jacobian clamp and eps2d,
-SH colours of degree 0-3 for the camera direction), sorts (camera, tile, depth) keys on the
-device and composites each tile front to back in cl/rasterize.cl:
+1. projection, differentiable (:func:`project_opencl` / :func:`project_reference`;
+   cl/rasterize_project.cl): EWA with gsplat's Jacobian clamp and eps2d, SH colours of degree
+   0-3 for the camera direction, the culls and the tiles each Gaussian touches;
+2. tile intersection and sorting, no gradient (:func:`intersect_tiles_opencl` /
+   :func:`intersect_tiles_reference`; cl/rasterize_tiles.cl): (camera, tile, depth) keys sorted
+   on the device into per-tile lists (:class:`TileLists`);
+3. compositing, differentiable (:func:`composite_opencl` / :func:`composite_dense_reference`,
+   :func:`composite_tiled_torch`; cl/rasterize_composite.cl), each tile front to back:
 
     alpha = min(0.999, o * exp(-sigma)),   skipped when alpha < 1/255,
     stop before a Gaussian that would bring T * (1 - alpha) <= 1e-4,
     colour = sum c * alpha * T + T_final * background.
 
-The backward walks each pixel back to front and writes one partial gradient per (tile, Gaussian)
-pair; a fixed-order per-Gaussian sum replaces float atomics, so results are deterministic.
+Stages 1 and 3 are autograd nodes that keep what their backward needs with save_for_backward
+(nothing else on ctx but the call's configuration). The compositing backward walks each pixel
+back to front and writes one partial gradient per (tile, Gaussian) pair; a fixed-order
+per-Gaussian sum replaces float atomics, so results are deterministic.
 
 A Gaussian reaches a pixel iff its alpha there is >= 1/255, which does not depend on tiles; every
 cull (depth, opacity, frustum, the alpha ellipse's box, the ellipse-vs-tile test, per-pixel box,
 early termination) is conservative, so the image is the same without it. ``meta`` says what each
 one skipped.
 
-Torch references beside the kernels:
+Whole-pipeline torch references:
 * :func:`rasterization_reference` - projection + a dense compositing loop over the Gaussians in
   depth order, vectorised over pixels only: the readable oracle for small scenes;
 * :func:`rasterization_torch` - the same function with tile lists and cumprod compositing,
@@ -36,12 +44,13 @@ from ..runtime import get_runtime, resolve_backend
 from .checks import FLOAT_DTYPES, check_positive, check_tensor
 from .primitives import bits_needed, exclusive_scan, radix_sort_pairs
 
-_PROGRAM = "rasterize"
+# one program per stage (cl/rasterize.h describes them)
+_PROJECT, _TILES, _COMPOSITE = "rasterize_project", "rasterize_tiles", "rasterize_composite"
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.999
 T_MIN = 1e-4
-# culling slack, the same numbers as cl/rasterize.cl (CULL_REL_SLACK, CULL_ABS_SLACK)
+# culling slack, the same numbers as cl/rasterize.h (CULL_REL_SLACK, CULL_ABS_SLACK)
 _CULL_REL_SLACK = 1e-3
 _CULL_ABS_SLACK = 1e-2
 STATUS_NAMES = ("visible", "depth", "degenerate", "opacity", "offscreen")
@@ -216,6 +225,22 @@ class Projection:
     valid: torch.Tensor    # [C,N] bool: in depth range, covariance positive definite, o >= 1/255
 
 
+@dataclasses.dataclass
+class TileLists:
+    """The (camera, tile, Gaussian) pairs in (camera, tile, depth) order: pair s covers
+    Gaussian id ``sorted_gid[s]`` (camera * N + Gaussian); tile t of camera c owns pairs
+    [tile_start[c * tiles + t], tile_end[...]); ``order[s]`` is pair s's slot in emission
+    order, where (camera, Gaussian) id owns slots [offsets[id], offsets[id] + counts[id])."""
+
+    tile_start: torch.Tensor  # [C * tiles_y * tiles_x] int32
+    tile_end: torch.Tensor
+    sorted_gid: torch.Tensor  # [n_pairs] int32 (at least one entry)
+    order: torch.Tensor       # [n_pairs] int32
+    offsets: torch.Tensor     # [C * N] int32
+    counts: torch.Tensor      # [C * N] int32
+    n_pairs: int
+
+
 def project_reference(means, quats, scales, covars6, opacities, colors, viewmats, Ks,
                       cfg: RasterConfig) -> Projection:
     """gsplat's projection in torch ops (differentiable; culled entries carry no gradient)."""
@@ -326,7 +351,8 @@ def composite_dense_reference(proj: Projection, opacities, bg, cfg: RasterConfig
             stop = hit & (next_T <= T_MIN)        # this Gaussian is not composited
             use = hit & ~stop
             done = done | stop
-            acc = acc + torch.where(use, alpha * T, torch.zeros_like(T))[..., None] * proj.feats[cam, g]
+            w = torch.where(use, alpha * T, torch.zeros_like(T))
+            acc = acc + w[..., None] * proj.feats[cam, g]
             T = torch.where(use, next_T, T)
         if bg is not None:
             acc = acc + T[..., None] * bg[cam]
@@ -335,26 +361,49 @@ def composite_dense_reference(proj: Projection, opacities, bg, cfg: RasterConfig
     return torch.stack(renders), torch.stack(alphas)[..., None]
 
 
-def _tile_lists(proj: Projection, cam: int, cfg: RasterConfig):
-    """(tile id, Gaussian) pairs of one camera from the alpha boxes, sorted by tile then depth."""
-    order = _depth_order(proj, cam)
+def _sorted_pairs_reference(proj: Projection, cfg: RasterConfig):
+    """Stage 2 in torch: every (camera, tile, Gaussian) pair of the alpha boxes (the bounding
+    box pairs, as ``ellipse_test=False``), emitted per (camera, Gaussian) id in tile raster
+    order and sorted by (camera, tile, float32 depth), ties in emission order (the kernels'
+    stable radix sort). Returns (camera * tiles + tile, id = camera * N + Gaussian, emission
+    slot of each sorted pair, counts per id)."""
+    n_cams, n = proj.depths.shape
     ts = cfg.tile_size
-    m = proj.means2d[cam, order].detach()
-    e = proj.extents[cam, order]
+    m = proj.means2d.detach().reshape(-1, 2)
+    e = proj.extents.reshape(-1, 2)
     lo = torch.floor((m - e - 0.5) / ts).clamp(min=0)
     hi = torch.floor((m + e - 0.5) / ts)
     hi = torch.minimum(hi, torch.tensor([cfg.tiles_x - 1, cfg.tiles_y - 1], dtype=hi.dtype))
     lo, hi = lo.to(torch.int64), hi.to(torch.int64)
     nx, ny = (hi[:, 0] - lo[:, 0] + 1).clamp_min(0), (hi[:, 1] - lo[:, 1] + 1).clamp_min(0)
-    counts = nx * ny
-    rank = torch.repeat_interleave(torch.arange(order.numel()), counts)
+    counts = torch.where(proj.valid.reshape(-1), nx * ny, torch.zeros_like(nx))
+    gid = torch.repeat_interleave(torch.arange(n * n_cams), counts)
     first = torch.cumsum(counts, 0) - counts
-    local = torch.arange(int(counts.sum())) - torch.repeat_interleave(first, counts)
-    nxr = nx[rank].clamp_min(1)
-    tile = (lo[rank, 1] + local // nxr) * cfg.tiles_x + lo[rank, 0] + local % nxr
-    key = tile * max(1, order.numel()) + rank
-    key, perm = torch.sort(key)
-    return tile[perm], order[rank[perm]]
+    local = torch.arange(int(counts.sum())) - first[gid]
+    nxr = nx[gid].clamp_min(1)
+    tile = (lo[gid, 1] + local // nxr) * cfg.tiles_x + lo[gid, 0] + local % nxr
+    cam_tile = gid // max(n, 1) * (cfg.tiles_x * cfg.tiles_y) + tile
+    depth = proj.depths.detach().reshape(-1).to(torch.float32)[gid]
+    by_depth = torch.sort(depth, stable=True).indices
+    order = by_depth[torch.sort(cam_tile[by_depth], stable=True).indices]
+    return cam_tile[order], gid[order], order, counts
+
+
+def intersect_tiles_reference(proj: Projection, cfg: RasterConfig) -> "TileLists":
+    """:class:`TileLists` of the bounding-box pairs, as the kernels build them with
+    ``ellipse_test=False`` (the oracle of stage 2)."""
+    cam_tile, gid, order, counts = _sorted_pairs_reference(proj, cfg)
+    n_tiles = proj.depths.shape[0] * cfg.tiles_x * cfg.tiles_y
+    tile_ids = torch.arange(n_tiles)
+    start = torch.searchsorted(cam_tile, tile_ids)
+    end = torch.searchsorted(cam_tile, tile_ids, right=True)
+    empty = start == end  # the kernels leave empty tiles at [0, 0)
+    start, end = start.masked_fill(empty, 0), end.masked_fill(empty, 0)
+    i32 = lambda t: t.to(torch.int32)  # noqa: E731
+    first = torch.cumsum(counts, 0) - counts
+    return TileLists(i32(start), i32(end), i32(gid if gid.numel() else torch.zeros(1)),
+                     i32(order if order.numel() else torch.zeros(1)), i32(first), i32(counts),
+                     int(gid.numel()))
 
 
 def _composite_tiles(means2d, conics, opac, feats, tile_px, tile_py, valid):
@@ -383,11 +432,14 @@ def composite_tiled_torch(proj: Projection, opacities, bg, cfg: RasterConfig,
     dtype = proj.means2d.dtype
     oy, ox = torch.meshgrid(torch.arange(ts), torch.arange(ts), indexing="ij")
     oy, ox = oy.reshape(-1), ox.reshape(-1)
+    n = proj.depths.shape[1]
+    cam_tile, gid, _, _ = _sorted_pairs_reference(proj, cfg)
     renders, alphas = [], []
     for cam in range(n_cams):
         img = torch.zeros(H * W, ch, dtype=dtype)
         T_img = torch.ones(H * W, dtype=dtype)
-        tiles, gauss = _tile_lists(proj, cam, cfg)
+        mine = gid // max(n, 1) == cam
+        tiles, gauss = cam_tile[mine] % (cfg.tiles_x * cfg.tiles_y), gid[mine] % max(n, 1)
         if tiles.numel():
             uniq, counts = torch.unique_consecutive(tiles, return_counts=True)
             starts = torch.cumsum(counts, 0) - counts
@@ -496,203 +548,284 @@ def _launch_shape(rt, cfg: RasterConfig, channels: int, dtype) -> Tuple[int, int
     return local, max(local, 1) if local > 1 else 64
 
 
-def _defines(rt, cfg: RasterConfig, channels: int, dtype, local: int, batch: int):
-    d = rt.defines(dtype, CHANNELS=channels, DEPTH_CHANNEL=int(cfg.with_depth),
-                   TILE=cfg.tile_size, LOCAL=local, BATCH=batch,
-                   WIDE_VECTORS=int(rt.vector_width(dtype) >= 8))
-    if local == 1 and rt.limits.fp64 and cfg.row_spans:
-        d["ROW_SPANS"] = 1  # per-row ellipse spans, solved in double (see cl/rasterize.cl)
-    return d
+@dataclasses.dataclass(frozen=True)
+class _Programs:
+    """The -D specialisations of the three programs (one per stage) and the tile group size."""
+
+    project: Dict[str, object]
+    tiles: Dict[str, object]
+    composite: Dict[str, object]
+    local: int
 
 
-class _Forward:
-    """Device buffers of one forward call, kept for the backward."""
-
-
-def _forward_opencl(means, quats, scales, covars6, opacities, colors, viewmats, Ks, bg,
-                    cfg: RasterConfig, color_dim: int):
-    rt = get_runtime()
-    dtype = means.dtype
-    n, n_cams = means.shape[0], viewmats.shape[0]
-    channels = (color_dim if cfg.with_color else 0) + int(cfg.with_depth)
+def _programs(rt, cfg: RasterConfig, channels: int, dtype) -> _Programs:
     local, batch = _launch_shape(rt, cfg, channels, dtype)
-    defines = _defines(rt, cfg, channels, dtype, local, batch)
-    kern = lambda name: rt.kernel(_PROGRAM, name, defines)  # noqa: E731
-    if local > 1:  # the kernel may allow fewer work-items than the device
-        allowed = rt.local_size(kern("rasterize_backward"), local, local)
-        allowed = min(allowed, rt.local_size(kern("rasterize_forward"), local, local))
+
+    def composite(local, batch):
+        d = rt.defines(dtype, CHANNELS=channels, DEPTH_CHANNEL=int(cfg.with_depth),
+                       TILE=cfg.tile_size, LOCAL=local, BATCH=batch,
+                       WIDE_VECTORS=int(rt.vector_width(dtype) >= 8))
+        if local == 1 and rt.limits.fp64 and cfg.row_spans:
+            d["ROW_SPANS"] = 1  # per-row ellipse spans, solved in double (see cl/rasterize.h)
+        return d
+
+    defines = composite(local, batch)
+    if local > 1:  # the kernels may allow fewer work-items than the device
+        allowed = min(rt.local_size(rt.kernel(_COMPOSITE, name, defines), local, local)
+                      for name in ("rasterize_forward", "rasterize_backward"))
         if allowed < local:
             local = allowed
-            batch = max(local, 1) if local > 1 else 64
-            defines = _defines(rt, cfg, channels, dtype, local, batch)
+            defines = composite(local, local if local > 1 else 64)
+    project = rt.defines(dtype, CHANNELS=channels, DEPTH_CHANNEL=int(cfg.with_depth),
+                         TILE=cfg.tile_size)
+    return _Programs(project, rt.defines(dtype, TILE=cfg.tile_size), defines, local)
+
+
+# ---- stage 1: projection (differentiable) ----------------------------------------------------
+
+
+class _ProjectOpenCL(torch.autograd.Function):
+    """means, quats / scales or covars6, opacities, colours, cameras -> per (camera, Gaussian)
+    means2d, conics, depths, feats (differentiable) and the culling results the next stages
+    read: extents, tile rectangles, tile counts (with and without the ellipse test), status."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, covars6, opacities, colors, viewmats, Ks,
+                cfg: RasterConfig, programs: _Programs, channels: int):
+        rt = get_runtime()
+        dtype = means.dtype
+        n, n_cams = means.shape[0], viewmats.shape[0]
+        total = n * n_cams
+        means2d = rt.empty((n_cams, n, 2), dtype)
+        conics = rt.empty((n_cams, n, 3), dtype)
+        depths = rt.empty((n_cams, n), dtype)
+        feats = rt.empty((n_cams, n, max(channels, 1)), dtype)
+        extents = rt.empty((n_cams, n, 2), dtype)
+        rect = rt.empty((total, 4), torch.int32)
+        counts = rt.empty((total,), torch.int32)
+        bbox_counts = rt.empty((total,), torch.int32)
+        status = rt.empty((n_cams, n), torch.uint8)
+        up = lambda t: None if t is None else rt.upload(t)  # noqa: E731
+        rt.launch(rt.kernel(_PROJECT, "project_forward", programs.project), (total,), None,
+                  up(means), up(quats), up(scales), up(covars6), covars6 is not None,
+                  up(opacities), up(colors), _sh_degree(cfg), _sh_k(cfg, colors), up(viewmats),
+                  up(Ks), n, n_cams, cfg.width, cfg.height, cfg.near_plane, cfg.far_plane,
+                  cfg.eps2d, cfg.tiles_x, cfg.tiles_y, cfg.ellipse_test, means2d, conics,
+                  depths, feats, extents, rect, counts, bbox_counts, status)
+        outs = [a.torch() for a in (means2d, conics, depths, feats, extents, rect, counts,
+                                    bbox_counts, status)]
+        ctx.mark_non_differentiable(*outs[2:3], *outs[4:])
+        ctx.save_for_backward(means, quats, scales, covars6, colors, viewmats, Ks, outs[-1])
+        ctx.cfg, ctx.programs, ctx.channels = cfg, programs, channels
+        return tuple(outs)
+
+    @staticmethod
+    def backward(ctx, v_means2d, v_conics, _v_depths, v_feats, *_):
+        means, quats, scales, covars6, colors, viewmats, Ks, status = ctx.saved_tensors
+        cfg, ch = ctx.cfg, ctx.channels
+        rt = get_runtime()
+        dtype = means.dtype
+        n, n_cams = means.shape[0], viewmats.shape[0]
+        # the rows the kernel reads: (v_mean2d, v_conic, v_opacity unread, v_channels)
+        grads = torch.cat([v_means2d, v_conics, v_means2d.new_zeros(n_cams, n, 1),
+                           v_feats[..., :ch]], -1).reshape(n * n_cams, 6 + ch)
+        v_means = rt.empty((n, 3), dtype)
+        v_quats = rt.empty((n, 4), dtype) if covars6 is None else None
+        v_scales = rt.empty((n, 3), dtype) if covars6 is None else None
+        v_cov = rt.empty((n, 6), dtype) if covars6 is not None else None
+        v_colors = rt.empty(tuple(colors.shape), dtype)
+        up = lambda t: None if t is None else rt.upload(t)  # noqa: E731
+        rt.launch(rt.kernel(_PROJECT, "project_backward", ctx.programs.project), (n,), None,
+                  up(means), up(quats), up(scales), up(covars6), covars6 is not None,
+                  up(colors), _sh_degree(cfg), _sh_k(cfg, colors), up(viewmats), up(Ks), n,
+                  n_cams, cfg.width, cfg.height, cfg.near_plane, cfg.far_plane, cfg.eps2d,
+                  up(status), up(grads), v_means, v_quats, v_scales, v_cov, v_colors)
+        host = lambda a: None if a is None else a.torch()  # noqa: E731
+        # colours do not reach a depth-only render: no gradient (as the torch reference)
+        return (v_means.torch(), host(v_quats), host(v_scales), host(v_cov), None,
+                v_colors.torch() if cfg.with_color else None, None, None, None, None, None)
+
+
+@dataclasses.dataclass
+class TileCoverage:
+    """What stage 1 found about the tiles (per camera * N + Gaussian id): the rectangle of
+    touched tiles (x0, y0, x1, y1), how many tiles it touches with and without the
+    ellipse-vs-tile test, and why it is culled (``STATUS_NAMES``)."""
+
+    rect: torch.Tensor         # [C*N, 4] int32
+    counts: torch.Tensor       # [C*N] int32
+    bbox_counts: torch.Tensor  # [C*N] int32
+    status: torch.Tensor       # [C, N] uint8
+
+
+def _channels(cfg: RasterConfig, colors: torch.Tensor) -> int:
+    color_dim = 3 if cfg.sh_degree is not None else colors.shape[1]
+    return (color_dim if cfg.with_color else 0) + int(cfg.with_depth)
+
+
+def project_opencl(means, quats, scales, covars6, opacities, colors, viewmats, Ks,
+                   cfg: RasterConfig) -> Tuple[Projection, TileCoverage]:
+    """Stage 1 on the device (differentiable in means, quats / scales or covars6, colors)."""
+    programs = _programs(get_runtime(), cfg, _channels(cfg, colors), means.dtype)
+    return _project(means, quats, scales, covars6, opacities, colors, viewmats, Ks, cfg,
+                    programs)
+
+
+def _project(means, quats, scales, covars6, opacities, colors, viewmats, Ks, cfg, programs):
+    contiguous = lambda t: None if t is None else t.contiguous()  # noqa: E731
+    (means2d, conics, depths, feats, extents, rect, counts, bbox_counts,
+     status) = _ProjectOpenCL.apply(*map(contiguous, (means, quats, scales, covars6, opacities,
+                                                      colors, viewmats, Ks)),
+                                    cfg, programs, _channels(cfg, colors))
+    return (Projection(means2d, conics, depths, feats[..., :_channels(cfg, colors)], extents,
+                       status == 0),
+            TileCoverage(rect, counts, bbox_counts, status))
+
+
+def _sh_degree(cfg: RasterConfig) -> int:
+    return -1 if cfg.sh_degree is None else cfg.sh_degree
+
+
+def _sh_k(cfg: RasterConfig, colors: torch.Tensor) -> int:
+    return colors.shape[1] if cfg.sh_degree is not None else 0
+
+
+# ---- stage 2: tile intersection and sorting (no gradient) ------------------------------------
+
+
+@torch.no_grad()
+def intersect_tiles_opencl(proj: Projection, coverage: TileCoverage, opacities,
+                           cfg: RasterConfig) -> TileLists:
+    """Stage 2 on the device: emit one (camera, tile, depth) key per touched tile, radix-sort
+    them, and find each tile's range. The tile rectangles and counts come from stage 1."""
+    rt = get_runtime()
+    programs = rt.defines(proj.depths.dtype, TILE=cfg.tile_size)
+    means2d, conics, depths = proj.means2d.detach(), proj.conics.detach(), proj.depths
+    rect, counts = coverage.rect, coverage.counts
+    n_cams, n = depths.shape
     total = n * n_cams
-    if total >= 2 ** 32 or n_cams * cfg.tiles_x * cfg.tiles_y >= 2 ** 31:
-        raise ValueError(f"{n_cams} cameras x {n} Gaussians (or their tiles) exceed 2^32")
-
-    f = _Forward()
-    f.rt, f.cfg, f.defines, f.local, f.channels, f.n, f.n_cams = rt, cfg, defines, local, channels, n, n_cams
-    f.color_dim = color_dim
-    f.use_covars = covars6 is not None
-    f.sh_degree = -1 if cfg.sh_degree is None else cfg.sh_degree
-    f.sh_k = colors.shape[1] if cfg.sh_degree is not None else 0
-    # inputs (a None input gets any valid buffer; the kernels do not read it)
-    f.means = rt.upload(means)
-    f.quats = rt.upload(quats) if quats is not None else None
-    f.scales = rt.upload(scales) if scales is not None else None
-    f.covars6 = rt.upload(covars6) if covars6 is not None else None
-    f.opac = rt.upload(opacities)
-    f.colors = rt.upload(colors)
-    f.viewmats = rt.upload(viewmats)
-    f.Ks = rt.upload(Ks)
-    f.bg = rt.upload(bg) if bg is not None else f.means
-    f.has_bg = bg is not None
-
-    f.means2d = rt.empty((n_cams, n, 2), dtype)
-    f.conics = rt.empty((n_cams, n, 3), dtype)
-    f.depths = rt.empty((n_cams, n), dtype)
-    f.feats = rt.empty((n_cams, n, max(channels, 1)), dtype)
-    f.extents = rt.empty((n_cams, n, 2), dtype)
-    f.rect = rt.scratch((total, 4), torch.int32)
-    f.counts = rt.empty((total,), torch.int32)
-    bbox_counts = rt.empty((total,), torch.int32)
-    f.status = rt.empty((n_cams, n), torch.uint8)
-    common = (cfg.width, cfg.height, cfg.near_plane, cfg.far_plane, cfg.eps2d)
-    rt.launch(kern("project_forward"), (total,), None,
-              f.means, f.quats, f.scales, f.covars6, f.use_covars,
-              f.opac, f.colors, f.sh_degree, f.sh_k, f.viewmats, f.Ks,
-              n, n_cams, *common, cfg.tiles_x, cfg.tiles_y,
-              cfg.ellipse_test, f.means2d, f.conics, f.depths, f.feats,
-              f.extents, f.rect, f.counts, bbox_counts, f.status)
     # the uint32 scan must not wrap: refuse scenes with 2^31 or more tile-Gaussian pairs
-    pair_total = int(f.counts.torch().to(torch.int64).sum()) if total else 0
+    pair_total = int(counts.to(torch.int64).sum()) if total else 0
     if pair_total >= 2 ** 31:
         raise ValueError(f"the Gaussians touch {pair_total} (tile, Gaussian) pairs, more than "
                          "2^31 - 1; use fewer or smaller Gaussians, or a larger tile_size")
-    f.offsets = rt.scratch((max(total, 1),), torch.int32)
-    n_pairs = exclusive_scan(rt, f.counts, total, out=f.offsets) if total else 0
-    f.n_pairs = n_pairs
+    counts_d = rt.upload(counts)
+    offsets = rt.empty((max(total, 1),), torch.int32)
+    n_pairs = exclusive_scan(rt, counts_d, total, out=offsets) if total else 0
     n_tiles = n_cams * cfg.tiles_x * cfg.tiles_y
-    f.tile_start = rt.zeros((n_tiles,), torch.int32)
-    f.tile_end = rt.zeros((n_tiles,), torch.int32)
+    tile_start = rt.zeros((n_tiles,), torch.int32)
+    tile_end = rt.zeros((n_tiles,), torch.int32)
+    sorted_gid = rt.empty((max(n_pairs, 1),), torch.int32)
     if n_pairs:
+        kern = lambda name: rt.kernel(_TILES, name, programs)  # noqa: E731
         keys = rt.scratch((n_pairs,), torch.int64)
         pair_gid = rt.scratch((n_pairs,), torch.int32)
-        rt.launch(kern("emit_pairs"), (total,), None, f.means2d, f.conics, f.depths,
-                  f.opac, f.rect, f.offsets, f.counts, n, n_cams,
-                  cfg.width, cfg.height, cfg.tiles_x, cfg.tiles_y,
-                  cfg.ellipse_test, keys, pair_gid)
-        sorted_keys, f.order = radix_sort_pairs(rt, keys, n_pairs, 32 + bits_needed(n_tiles - 1))
-        f.sorted_gid = rt.scratch((n_pairs,), torch.int32)
-        rt.launch(kern("pairs_finalize"), (n_pairs,), None, sorted_keys, f.order,
-                  pair_gid, n_pairs, f.sorted_gid, f.tile_start, f.tile_end)
+        rt.launch(kern("emit_pairs"), (total,), None, rt.upload(means2d), rt.upload(conics),
+                  rt.upload(depths), rt.upload(opacities.detach()), rt.upload(rect), offsets,
+                  counts_d,
+                  n, n_cams, cfg.width, cfg.height, cfg.tiles_x, cfg.tiles_y, cfg.ellipse_test,
+                  keys, pair_gid)
+        sorted_keys, order = radix_sort_pairs(rt, keys, n_pairs, 32 + bits_needed(n_tiles - 1))
+        rt.launch(kern("pairs_finalize"), (n_pairs,), None, sorted_keys, order, pair_gid,
+                  n_pairs, sorted_gid, tile_start, tile_end)
+        order = order.torch()
     else:
-        f.order = f.sorted_gid = rt.scratch((1,), torch.int32)
-
-    H, W = cfg.height, cfg.width
-    out = rt.empty((n_cams, H, W, max(channels, 1)), dtype)
-    f.out_T = rt.empty((n_cams, H, W), dtype)
-    f.last = rt.empty((n_cams, H, W), torch.int32)
-    evals = rt.empty((n_cams, H, W), torch.int32)
-    stopped = rt.empty((n_cams, H, W), torch.uint8)
-    grid = (cfg.tiles_x * local, cfg.tiles_y, n_cams)
-    rt.launch(kern("rasterize_forward"), grid, (local, 1, 1), f.tile_start, f.tile_end,
-              f.sorted_gid, f.means2d, f.conics, f.opac, f.feats,
-              f.extents, f.bg, f.has_bg, n, W, H, cfg.tiles_x,
-              cfg.tiles_y, out, f.out_T, f.last, evals, stopped)
-
-    render = out.torch()[..., :channels]
-    T_final = f.out_T.torch()
-    status = f.status.torch()
-    stats = dict(
-        culled=dict(zip(STATUS_NAMES[1:], torch.bincount(
-            status.reshape(-1).to(torch.int64), minlength=len(STATUS_NAMES))[1:].tolist())),
-        n_pairs=int(n_pairs),
-        n_pairs_bbox=int(bbox_counts.torch().to(torch.int64).sum()),
-        pixels_stopped_early=int(stopped.torch().to(torch.int64).sum()),
-        gaussian_pixel_evals=int(evals.torch().to(torch.int64).sum()),
-        empty_tiles=int(((f.tile_end.torch() - f.tile_start.torch()) == 0).sum()),
-    )
-    stats["n_culled"] = sum(stats["culled"].values())
-    ext = f.extents.torch()
-    radii = torch.ceil(ext).to(torch.int32)
-    visible = status == 0
-    proj_meta = dict(means2d=f.means2d.torch().clone(), conics=f.conics.torch().clone(),
-                     depths=f.depths.torch().clone(), radii=radii * visible[..., None],
-                     valid=visible, status=status.clone())
-    f.render = render.clone()
-    f.alphas = (1 - T_final)[..., None]
-    return f, stats, proj_meta
+        order = torch.zeros(1, dtype=torch.int32)
+    return TileLists(tile_start.torch(), tile_end.torch(), sorted_gid.torch(), order,
+                     offsets.torch()[:total], counts, int(n_pairs))
 
 
-def _backward_opencl(f: _Forward, grad_render: torch.Tensor, grad_alpha: torch.Tensor):
-    rt, cfg = f.rt, f.cfg
-    dtype = grad_render.dtype
-    kern = lambda name: rt.kernel(_PROGRAM, name, f.defines)  # noqa: E731
-    n, n_cams, ch = f.n, f.n_cams, f.channels
-    stride = 6 + ch
-    total = n * n_cams
-    g_render = torch.zeros(n_cams, cfg.height, cfg.width, max(ch, 1), dtype=dtype)
-    g_render[..., :ch] = grad_render
-    g_render_d = rt.upload(g_render)
-    g_alpha_d = rt.upload(grad_alpha.contiguous())
-    pair_grads = rt.zeros((max(f.n_pairs, 1), stride), dtype)
-    if f.n_pairs:
-        grid = (cfg.tiles_x * f.local, cfg.tiles_y, n_cams)
-        rt.launch(kern("rasterize_backward"), grid, (f.local, 1, 1), f.tile_start,
-                  f.tile_end, f.sorted_gid, f.order, f.means2d, f.conics,
-                  f.opac, f.feats, f.extents, f.bg, f.has_bg, n,
-                  cfg.width, cfg.height, cfg.tiles_x, cfg.tiles_y,
-                  f.out_T, f.last, g_render_d, g_alpha_d, pair_grads)
-    grads = rt.empty((max(total, 1), stride), dtype)
-    rt.launch(kern("reduce_pair_grads"), (total,), None, pair_grads, f.offsets,
-              f.counts, total, grads)
-    v_means = rt.empty((n, 3), dtype)
-    v_quats = rt.empty((n, 4), dtype) if not f.use_covars else None
-    v_scales = rt.empty((n, 3), dtype) if not f.use_covars else None
-    v_cov = rt.empty((n, 6), dtype) if f.use_covars else None
-    v_opac = rt.empty((n,), dtype)
-    v_colors = rt.empty(tuple(f.colors.shape), dtype)
-    rt.launch(kern("project_backward"), (n,), None, f.means, f.quats, f.scales,
-              f.covars6, f.use_covars, f.colors, f.sh_degree, f.sh_k,
-              f.viewmats, f.Ks, n, n_cams, cfg.width, cfg.height,
-              cfg.near_plane, cfg.far_plane, cfg.eps2d, f.status,
-              grads, v_means, v_quats, v_scales, v_cov, v_opac, v_colors)
-    # colours do not reach a depth-only render: no gradient (as the torch reference)
-    out = dict(means=v_means.torch(), opacities=v_opac.torch(),
-               colors=v_colors.torch() if cfg.with_color else None,
-               quats=v_quats.torch() if v_quats is not None else None,
-               scales=v_scales.torch() if v_scales is not None else None,
-               covars6=v_cov.torch() if v_cov is not None else None)
-    if f.has_bg:
-        T_final = f.out_T.torch()
-        out["backgrounds"] = (T_final[..., None] * grad_render[..., :f.color_dim]).sum((1, 2))
-    return out
+# ---- stage 3: compositing (differentiable) ---------------------------------------------------
 
 
-class _RasterizeOpenCL(torch.autograd.Function):
-    """Autograd node of a forward already run by :func:`_forward_opencl` (``f`` holds it)."""
+class _CompositeOpenCL(torch.autograd.Function):
+    """means2d, conics, opacities, feats, backgrounds -> render [C,H,W,ch] and alphas
+    [C,H,W,1], composited front to back over stage 2's tile lists; plus the number of alpha
+    evaluations and early stops per pixel (no gradient)."""
 
     @staticmethod
-    def forward(ctx, f, means, quats, scales, covars6, opacities, colors, backgrounds):
-        # The outputs must not stay reachable from ctx: output -> grad_fn -> ctx -> output is
-        # a cycle through the C++ autograd graph that Python's gc cannot see, and it would
-        # keep every forward's buffers alive (a leak of a few MB per training step).
-        render, alphas = f.render, f.alphas
-        f.render = f.alphas = None
-        ctx.f = f
-        ctx.has = (quats is not None, scales is not None, covars6 is not None,
-                   backgrounds is not None)
-        return render, alphas
+    def forward(ctx, means2d, conics, opacities, feats, backgrounds, extents, tile_start,
+                tile_end, sorted_gid, order, offsets, counts, cfg: RasterConfig,
+                programs: _Programs, channels: int):
+        rt = get_runtime()
+        dtype = means2d.dtype
+        n_cams, n = means2d.shape[:2]
+        H, W = cfg.height, cfg.width
+        out = rt.empty((n_cams, H, W, max(channels, 1)), dtype)
+        out_T = rt.empty((n_cams, H, W), dtype)
+        last = rt.empty((n_cams, H, W), torch.int32)
+        evals = rt.empty((n_cams, H, W), torch.int32)
+        stopped = rt.empty((n_cams, H, W), torch.uint8)
+        rt.launch(rt.kernel(_COMPOSITE, "rasterize_forward", programs.composite),
+                  (cfg.tiles_x * programs.local, cfg.tiles_y, n_cams), (programs.local, 1, 1),
+                  rt.upload(tile_start), rt.upload(tile_end), rt.upload(sorted_gid),
+                  rt.upload(means2d), rt.upload(conics), rt.upload(opacities),
+                  rt.upload(feats), rt.upload(extents),
+                  None if backgrounds is None else rt.upload(backgrounds),
+                  backgrounds is not None, n, W, H, cfg.tiles_x, cfg.tiles_y, out, out_T, last,
+                  evals, stopped)
+        render = out.torch()[..., :channels].clone()
+        T_final, last, evals, stopped = out_T.torch(), last.torch(), evals.torch(), stopped.torch()
+        ctx.mark_non_differentiable(evals, stopped)
+        ctx.save_for_backward(means2d, conics, opacities, feats, backgrounds, extents, tile_start,
+                              tile_end, sorted_gid, order, offsets, counts, T_final, last)
+        ctx.cfg, ctx.programs, ctx.channels = cfg, programs, channels
+        return render, (1 - T_final)[..., None], evals, stopped
 
     @staticmethod
-    def backward(ctx, grad_render, grad_alphas):
-        f = ctx.f
-        # alpha = 1 - T_final: the kernel takes d loss / d alpha per pixel
-        g = _backward_opencl(f, grad_render.contiguous(), grad_alphas[..., 0].contiguous())
-        has_q, has_s, has_c, has_bg = ctx.has
-        return (None, g["means"], g["quats"] if has_q else None, g["scales"] if has_s else None,
-                g["covars6"] if has_c else None, g["opacities"], g["colors"],
-                g.get("backgrounds") if has_bg else None)
+    def backward(ctx, grad_render, grad_alphas, *_):
+        (means2d, conics, opacities, feats, backgrounds, extents, tile_start, tile_end,
+         sorted_gid, order, offsets, counts, T_final, last) = ctx.saved_tensors
+        cfg, ch, programs = ctx.cfg, ctx.channels, ctx.programs
+        rt = get_runtime()
+        dtype = means2d.dtype
+        n_cams, n = means2d.shape[:2]
+        total, stride = n * n_cams, 6 + ch
+        n_pairs = int(counts.to(torch.int64).sum()) if total else 0
+        kern = lambda name: rt.kernel(_COMPOSITE, name, programs.composite)  # noqa: E731
+        g_render = grad_render.new_zeros(n_cams, cfg.height, cfg.width, max(ch, 1))
+        g_render[..., :ch] = grad_render
+        pair_grads = rt.zeros((max(n_pairs, 1), stride), dtype)
+        if n_pairs:
+            # alpha = 1 - T_final: the kernel takes d loss / d alpha per pixel
+            rt.launch(kern("rasterize_backward"),
+                      (cfg.tiles_x * programs.local, cfg.tiles_y, n_cams), (programs.local, 1, 1),
+                      rt.upload(tile_start), rt.upload(tile_end), rt.upload(sorted_gid),
+                      rt.upload(order), rt.upload(means2d), rt.upload(conics),
+                      rt.upload(opacities), rt.upload(feats), rt.upload(extents),
+                      None if backgrounds is None else rt.upload(backgrounds),
+                      backgrounds is not None, n, cfg.width, cfg.height, cfg.tiles_x,
+                      cfg.tiles_y, rt.upload(T_final), rt.upload(last), rt.upload(g_render),
+                      rt.upload(grad_alphas[..., 0].contiguous()), pair_grads)
+        grads = rt.empty((max(total, 1), stride), dtype)
+        rt.launch(kern("reduce_pair_grads"), (total,), None, pair_grads, rt.upload(offsets),
+                  rt.upload(counts), total, grads)
+        grads = grads.torch()[:total].reshape(n_cams, n, stride)
+        v_feats = grads.new_zeros(n_cams, n, feats.shape[-1])
+        v_feats[..., :ch] = grads[..., 6:]
+        v_bg = None
+        if backgrounds is not None:
+            v_bg = (T_final[..., None] * grad_render).sum((1, 2))
+        return (grads[..., 0:2].contiguous(), grads[..., 2:5].contiguous(), grads[..., 5].sum(0),
+                v_feats, v_bg) + (None,) * 10
+
+
+def composite_opencl(proj: Projection, opacities, backgrounds, tiles: TileLists,
+                     cfg: RasterConfig):
+    """Stage 3 on the device (differentiable in proj.means2d, conics, feats, opacities and the
+    [C, CH] backgrounds of the composited channels): (render, alphas, evals, stopped)."""
+    channels = proj.feats.shape[-1]
+    programs = _programs(get_runtime(), cfg, channels, proj.means2d.dtype)
+    return _composite(proj, opacities, backgrounds, tiles, cfg, programs, channels)
+
+
+def _composite(proj, opacities, backgrounds, tiles, cfg, programs, channels):
+    contiguous = lambda t: None if t is None else t.contiguous()  # noqa: E731
+    return _CompositeOpenCL.apply(
+        *map(contiguous, (proj.means2d, proj.conics, opacities, proj.feats, backgrounds,
+                          proj.extents)),
+        tiles.tile_start, tiles.tile_end, tiles.sorted_gid, tiles.order, tiles.offsets,
+        tiles.counts, cfg, programs, channels)
 
 
 def rasterization(means, quats=None, scales=None, opacities=None, colors=None, viewmats=None,
@@ -734,15 +867,33 @@ def rasterization(means, quats=None, scales=None, opacities=None, colors=None, v
                        float(eps2d), int(tile_size), render_mode, sh_degree, bool(ellipse_test),
                        work_items)
     covars6 = None if covars is None else _covars6(covars)
-    detach = lambda t: None if t is None else t.detach().contiguous()  # noqa: E731
-    bg = None
-    if backgrounds is not None:
-        bg = _full_backgrounds(backgrounds.detach(), cfg, viewmats.shape[0], 0, means.dtype)
-    f, stats, proj_meta = _forward_opencl(
-        detach(means), detach(quats), detach(scales), detach(covars6), detach(opacities),
-        detach(colors), detach(viewmats), detach(Ks), detach(bg), cfg, color_dim)
-    render, alphas = _RasterizeOpenCL.apply(f, means, quats, scales, covars6, opacities, colors,
-                                            backgrounds)
+    n, n_cams = means.shape[0], viewmats.shape[0]
+    if n * n_cams >= 2 ** 32 or n_cams * cfg.tiles_x * cfg.tiles_y >= 2 ** 31:
+        raise ValueError(f"{n_cams} cameras x {n} Gaussians (or their tiles) exceed 2^32")
+    channels = (color_dim if cfg.with_color else 0) + int(cfg.with_depth)
+    programs = _programs(get_runtime(), cfg, channels, means.dtype)
+    proj, coverage = _project(means, quats, scales, covars6, opacities, colors, viewmats, Ks,
+                              cfg, programs)
+    tiles = intersect_tiles_opencl(proj, coverage, opacities, cfg)
+    bg = _full_backgrounds(backgrounds, cfg, n_cams, channels, means.dtype)
+    render, alphas, evals, stopped = _composite(proj, opacities, bg, tiles, cfg, programs,
+                                                channels)
+    status, bbox_counts = coverage.status, coverage.bbox_counts
+    stats = dict(
+        culled=dict(zip(STATUS_NAMES[1:], torch.bincount(
+            status.reshape(-1).to(torch.int64), minlength=len(STATUS_NAMES))[1:].tolist())),
+        n_pairs=tiles.n_pairs,
+        n_pairs_bbox=int(bbox_counts.to(torch.int64).sum()),
+        pixels_stopped_early=int(stopped.to(torch.int64).sum()),
+        gaussian_pixel_evals=int(evals.to(torch.int64).sum()),
+        empty_tiles=int(((tiles.tile_end - tiles.tile_start) == 0).sum()),
+    )
+    stats["n_culled"] = sum(stats["culled"].values())
+    visible = status == 0
+    radii = torch.ceil(proj.extents).to(torch.int32) * visible[..., None]
+    proj_meta = dict(means2d=proj.means2d.detach().clone(), conics=proj.conics.detach().clone(),
+                     depths=proj.depths.clone(), radii=radii, valid=visible,
+                     status=status.clone())
     meta = dict(proj_meta, **stats, tile_size=cfg.tile_size, tile_width=cfg.tiles_x,
                 tile_height=cfg.tiles_y, width=cfg.width, height=cfg.height,
                 n_cameras=int(viewmats.shape[0]), backend="opencl")
