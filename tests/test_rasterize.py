@@ -127,8 +127,10 @@ def test_torch_backend_is_the_vectorised_reference():
 
 
 def test_exported_names():
+    from volsplat_cl.model.volsplat import VolSplat
     assert volsplat_cl.rasterization is rasterization
     assert volsplat_cl.ops.rasterization is rasterization
+    assert volsplat_cl.VolSplat is VolSplat
 
 
 # ---------------------------------------------------------------------------------------------

@@ -49,6 +49,8 @@ def test_overfit_one_scene_lowers_loss(one_scene, tmp_path):
 def test_resume_continues_exactly(one_scene, tmp_path):
     base = _tiny(data=one_scene, steps=4, checkpoint_every=2, seed=3)
     full = train(dataclasses.replace(base, out=str(tmp_path / "full")))
+    # the log records the speed of every step
+    assert all(h["sec_per_step"] > 0 and h["images_per_sec"] > 0 for h in full)
     part = dataclasses.replace(base, out=str(tmp_path / "part"))
     train(part, stop_at=2)  # interrupted right after the step-2 checkpoint
     resumed = train(part, resume=True)

@@ -341,6 +341,7 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None)
     scope = use_backend(cfg.backend) if cfg.backend else contextlib.nullcontext()
     with scope:
         for batch in loader:
+            t_step = time.perf_counter()
             pred, gaussians, aux = render_targets(model, batch)
             loss, parts = compute_loss(cfg, pred, batch, aux)
             opt.zero_grad(set_to_none=True)
@@ -349,8 +350,11 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None)
             opt.step()
             sched.step()
             step += 1
-            images_since += pred.shape[0] * pred.shape[1] * world
+            images = pred.shape[0] * pred.shape[1] * world
+            images_since += images
+            seconds = time.perf_counter() - t_step  # this step's compute, data loading excluded
             record = {"step": step, "loss": float(loss.detach()), "grad_norm": float(grad_norm),
+                      "sec_per_step": seconds, "images_per_sec": images / max(1e-9, seconds),
                       "gaussians": gaussians.num / max(1, gaussians.batch_size),
                       "lr": sched.get_last_lr()[0], **{k: float(v) for k, v in parts.items()}}
             if cfg.eval_every and step % cfg.eval_every == 0 and rank == 0:
