@@ -1,4 +1,4 @@
-"""volsplat-cl bench (volsplat_cl/bench.py): the harness's error and pairing logic on tiny
+"""volsplat-cl bench (volsplat_cl/bench/): the harness's error and pairing logic on tiny
 cases. Timings are never asserted (speed is not tested); the full tool runs by hand."""
 import math
 
@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from volsplat_cl import bench
+from volsplat_cl.testing import max_errors
 from volsplat_cl.ops import voxel_scatter_mean
 from volsplat_cl.runtime import opencl_available
 
@@ -13,7 +14,7 @@ from volsplat_cl.runtime import opencl_available
 def test_max_errors_is_relative_per_tensor():
     want = [torch.tensor([1.0, -2.0], dtype=torch.float64), torch.tensor([1e-3, 0.0])]
     got = [torch.tensor([1.0, -2.002]), torch.tensor([1e-3, 1e-5])]
-    abs_err, rel_err = bench.max_errors(got, want)
+    abs_err, rel_err = max_errors(got, want)
     assert abs_err == pytest.approx(0.002, rel=1e-3)
     # the second tensor's 1e-5 error against its scale 1e-3 dominates the relative error
     assert rel_err == pytest.approx(1e-2, rel=1e-3)

@@ -16,6 +16,7 @@ import torch
 from volsplat_cl.ops import (CostVolumeStats, inverse_depth_candidates, plane_sweep_cost_volume,
                              plane_sweep_cost_volume_reference, soft_argmax_depth)
 from volsplat_cl.runtime import opencl_available
+from volsplat_cl.testing import assert_close_scaled
 from conftest import requires_fp64
 
 needs_opencl = pytest.mark.skipif(not opencl_available(), reason="no OpenCL device found")
@@ -89,12 +90,6 @@ def run_both(args, dtype=torch.float32, seed=1):
         g_ref, g_src = torch.autograd.grad(cost, (ref, src), grad)
         outs.append((cost.detach(), g_ref, g_src, stats))
     return outs
-
-
-def assert_close_scaled(got, want, tol=TOL, what=""):
-    scale = max(float(want.abs().max()), 1e-30)
-    err = float((got - want).abs().max())
-    assert err <= tol * scale, f"{what}: max abs error {err:.3g} > {tol:g} * {scale:.3g}"
 
 
 def check_against_reference(args, tol=TOL, stats_slack=0.0):

@@ -40,7 +40,7 @@ def fresh_checkpoint(tmp_path_factory):
 def _scene_views(frames=(0, 8, 16), size=32):
     """Images and cameras of the first packaged scene, resized to ``size``."""
     from volsplat_cl.data import DatasetConfig
-    from volsplat_cl.data.dataset import ChunkCache, _example
+    from volsplat_cl.data.dataset import ChunkCache, make_example
     from volsplat_cl.data.re10k import read_index
 
     root = packaged_test_split()
@@ -48,7 +48,7 @@ def _scene_views(frames=(0, 8, 16), size=32):
     raw = ChunkCache(1).scene(path, key)
     cfg = DatasetConfig(root=root, image_size=(size, size), with_depth=False, near=0.5, far=10.0)
     idx = torch.tensor(frames)
-    ex = _example(raw, path, cfg, idx, idx[:1], 0)
+    ex = make_example(raw, path, cfg, idx, idx[:1], 0)
     return ex["context"]
 
 
@@ -145,7 +145,7 @@ def test_cameras_matched_by_order_and_colmap(tmp_path, fresh_checkpoint):
     images, Ks, viewmats = load_posed_images(paths, cams)
     torch.testing.assert_close(viewmats, views["viewmats"])
     # the same cameras as a COLMAP text model
-    from volsplat_cl.model.gaussians import rotmat_to_quat
+    from volsplat_cl.gaussian_math import rotmat_to_quat
     colmap = tmp_path / "colmap"
     colmap.mkdir()
     K = views["Ks"][0]

@@ -6,7 +6,7 @@ import torch
 
 from volsplat_cl.io import (interpolate_cameras, read_cameras_json, read_colmap_text, read_image,
                             save_image, save_video)
-from volsplat_cl.model.gaussians import quat_to_rotmat
+from volsplat_cl.gaussian_math import quat_to_rotmat
 
 
 def test_cameras_json(tmp_path):

@@ -7,8 +7,9 @@ import torch
 
 from conftest import requires_opencl
 from volsplat_cl.model.backbone import Backbone, BackboneConfig
-from volsplat_cl.model.gaussians import (Gaussians, covariance_from_scale_rot, quat_to_rotmat,
-                                         rotmat_to_quat, scale_rot_from_covariance)
+from volsplat_cl.gaussian_math import (quat_scale_to_covar, quat_to_rotmat, rotmat_to_quat,
+                                       scale_rot_from_covariance)
+from volsplat_cl.model.gaussians import Gaussians
 from volsplat_cl.model.geometry import nearest_views, unproject_depth
 from volsplat_cl.model.volsplat import VolSplat, VolSplatConfig
 from volsplat_cl.runtime import use_backend
@@ -79,9 +80,9 @@ def test_quaternion_and_covariance_helpers():
     q = torch.where(q[:, :1] < 0, -q, q)
     torch.testing.assert_close(rotmat_to_quat(quat_to_rotmat(q)), q)
     s = torch.rand(100, 3, dtype=torch.float64) + 0.1
-    cov = covariance_from_scale_rot(s, q)
+    cov = quat_scale_to_covar(q, s)
     s2, q2 = scale_rot_from_covariance(cov)
-    torch.testing.assert_close(covariance_from_scale_rot(s2, q2), cov)
+    torch.testing.assert_close(quat_scale_to_covar(q2, s2), cov)
 
 
 def test_ply_round_trip(tmp_path):

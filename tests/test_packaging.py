@@ -1,4 +1,5 @@
-"""A non-editable wheel install finds the .cl sources and runs an op."""
+"""A non-editable wheel install finds the .cl sources (headers included), runs an op and the
+rasterizer, and carries the benchmark harness with its cases (``volsplat-cl bench``)."""
 import os
 import subprocess
 import sys
@@ -28,9 +29,18 @@ def test_wheel_install_finds_kernels(tmp_path):
         "d = runtime.find_cl_dir()\n"
         f"assert str(d).startswith({str(target)!r}), d\n"
         "assert (d / 'voxel.cl').is_file() and (d / 'common.h').is_file()\n"
+        "assert (d / 'rasterize.h').is_file()\n"
         "backend = runtime.resolve_backend(None)\n"
         "g = volsplat_cl.voxel_scatter_mean(torch.rand(100, 3), torch.rand(100, 4), 0.2,"
         " backend=backend)\n"
+        "img = volsplat_cl.rasterization(torch.zeros(1, 3) + torch.tensor([0, 0, 2.0]),"
+        " torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.1), torch.ones(1) * 0.9,"
+        " torch.ones(1, 3), torch.eye(4)[None], torch.tensor([[[8.0, 0, 4], [0, 8, 4],"
+        " [0, 0, 1]]]), 8, 8, backend=backend)[0]\n"
+        "assert float(img.max()) > 0.5\n"
+        "from volsplat_cl import bench\n"
+        "assert all(f(True) for f in (bench.cost_volume_cases, bench.voxel_cases,"
+        " bench.sparse_conv_cases, bench.rasterize_cases))\n"
         "print('ok', backend, g.num_voxels)\n")
     env = dict(os.environ, PYTHONPATH=str(target))
     run = subprocess.run([sys.executable, "-c", code], cwd=str(tmp_path), env=env,

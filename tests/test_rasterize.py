@@ -12,6 +12,7 @@ import torch
 import volsplat_cl
 from volsplat_cl.ops import rasterization, rasterization_reference, rasterization_torch
 from volsplat_cl.runtime import opencl_available
+from volsplat_cl.testing import assert_close_scaled
 from conftest import requires_fp64
 
 needs_opencl = pytest.mark.skipif(not opencl_available(), reason="no OpenCL device")
@@ -52,7 +53,7 @@ def make_scene(n, cams, width, height, dtype=torch.float32, seed=0, sh_degree=No
     scene = dict(means=means, quats=quats, scales=scales, opacities=opacities, colors=colors,
                  viewmats=viewmats, Ks=Ks)
     if covars:
-        from volsplat_cl.ops.rasterize import quat_scale_to_covar
+        from volsplat_cl.gaussian_math import quat_scale_to_covar
         scene["covars"] = quat_scale_to_covar(quats, scales)
         scene["quats"] = scene["scales"] = None
     return scene
@@ -88,16 +89,6 @@ def ocl(**fixed):
     return fn
 
 
-def assert_close_scaled(name, got, want, rtol):
-    """|got - want| <= rtol * max|want| (fp32 sums of many pixel terms in a different order)."""
-    if got is None or want is None:  # an input that does not reach the output (colors in "D")
-        assert got is None and want is None, name
-        return
-    scale = float(want.detach().abs().max()) or 1.0
-    err = float((got - want).detach().abs().max())
-    assert err <= rtol * scale, f"{name}: max abs error {err:.3g} vs scale {scale:.3g}"
-
-
 # ---------------------------------------------------------------------------------------------
 # the references agree with each other (no OpenCL needed)
 
@@ -112,7 +103,7 @@ def test_tiled_torch_matches_dense_reference(mode, sh):
     # same operations on the same values in fp64: only summation order differs
     assert torch.allclose(r1, r2, atol=1e-12) and torch.allclose(a1, a2, atol=1e-12)
     for k in g1:
-        assert_close_scaled(k, g2[k], g1[k], 1e-10)
+        assert_close_scaled(g2[k], g1[k], 1e-10, k)
 
 
 def test_torch_backend_is_the_vectorised_reference():
@@ -164,7 +155,7 @@ def test_opencl_matches_dense_reference(n, cams, W, H, tile, mode, sh, covars, b
     assert (a1 - a2).abs().max() <= IMG_ATOL
     assert set(g1) == set(g2)
     for k in g1:
-        assert_close_scaled(k, g1[k], g2[k], GRAD_RTOL)
+        assert_close_scaled(g1[k], g2[k], GRAD_RTOL, k)
     assert meta["backend"] == "opencl" and meta["means2d"].shape == (cams, n, 2)
 
 
@@ -177,7 +168,7 @@ def test_opencl_matches_vectorised_reference_20k():
     r2, a2, g2, _ = render_and_grads(rasterization_torch, scene, W, H, **kw)
     assert (r1 - r2).abs().max() <= IMG_ATOL and (a1 - a2).abs().max() <= IMG_ATOL
     for k in g1:
-        assert_close_scaled(k, g1[k], g2[k], GRAD_RTOL)
+        assert_close_scaled(g1[k], g2[k], GRAD_RTOL, k)
     assert meta["pixels_stopped_early"] > 0  # the scene is dense enough to saturate pixels
 
 
@@ -191,7 +182,7 @@ def test_gpu_shaped_work_groups_match(work_items, tile):
     r2, a2, g2, _ = render_and_grads(ocl(work_items=1), scene, 41, 30, **kw)
     assert torch.equal(r1, r2) and torch.equal(a1, a2)  # same per-pixel arithmetic
     for k in g1:
-        assert_close_scaled(k, g1[k], g2[k], 1e-5)  # only the per-pair sum order differs
+        assert_close_scaled(g1[k], g2[k], 1e-5, k)  # only the per-pair sum order differs
 
 
 # ---------------------------------------------------------------------------------------------
@@ -289,10 +280,10 @@ def _stage_inputs(mode="RGB+ED", sh=1, covars=False, seed=3, dtype=torch.float32
 
 
 def _projection_args(scene):
-    from volsplat_cl.ops.rasterize import _covars6
+    from volsplat_cl.ops.rasterize import covars_upper_triangle
     leaves = {k: (v.clone().requires_grad_(True) if v is not None and k in _DIFF else v)
               for k, v in scene.items()}
-    covars6 = None if leaves.get("covars") is None else _covars6(leaves["covars"])
+    covars6 = None if leaves.get("covars") is None else covars_upper_triangle(leaves["covars"])
     args = (leaves["means"], leaves["quats"], leaves["scales"], covars6, leaves["opacities"],
             leaves["colors"], leaves["viewmats"], leaves["Ks"])
     return leaves, args
@@ -320,13 +311,13 @@ def test_projection_stage_matches_reference(mode, sh, covars):
     assert torch.equal(got.valid, want.valid) and got.valid.any()
     v = want.valid
     for k in ("means2d", "conics", "feats", "extents"):
-        assert_close_scaled(k, getattr(got, k)[v], getattr(want, k)[v], 1e-4)
-    assert_close_scaled("depths", got.depths, want.depths, 1e-5)
+        assert_close_scaled(getattr(got, k)[v], getattr(want, k)[v], 1e-4, k)
+    assert_close_scaled(got.depths, want.depths, 1e-5, "depths")
     for k in grads[1]:
         if k == "opacities":  # the projection passes no gradient to them (compositing does)
             assert grads[0][k] is None
             continue
-        assert_close_scaled(f"grad {k}", grads[0][k], grads[1][k], 2e-4)
+        assert_close_scaled(grads[0][k], grads[1][k], 2e-4, f"grad {k}")
 
 
 @needs_opencl
@@ -386,10 +377,10 @@ def test_composite_stage_matches_reference(mode, bg):
         loss.backward()
         outs.append((render.detach(), alphas.detach()))
         grads.append(dict(leaves, opacities=opac, **({"backgrounds": back} if bg else {})))
-    assert_close_scaled("render", outs[0][0], outs[1][0], 1e-5)
-    assert_close_scaled("alphas", outs[0][1], outs[1][1], 1e-5)
+    assert_close_scaled(outs[0][0], outs[1][0], 1e-5, "render")
+    assert_close_scaled(outs[0][1], outs[1][1], 1e-5, "alphas")
     for k in grads[1]:
-        assert_close_scaled(f"grad {k}", grads[0][k].grad, grads[1][k].grad, 1e-4)
+        assert_close_scaled(grads[0][k].grad, grads[1][k].grad, 1e-4, f"grad {k}")
 
 
 def _stage_state(output, inputs):
@@ -472,7 +463,7 @@ def _stress_scenes():
     base = make_scene(60, 1, W, H, seed=21)
     out = {}
     # covariances with condition number 1e8 (eigenvalues 1e-4 .. 1e4 times 1e-4), rotated
-    from volsplat_cl.ops.rasterize import quat_scale_to_covar
+    from volsplat_cl.gaussian_math import quat_scale_to_covar
     s = base["scales"].clone()
     s[:, 0], s[:, 1], s[:, 2] = 1e-4, 1e-2 * 1e-0, 1.0
     out["cond1e8"] = dict(base, covars=quat_scale_to_covar(base["quats"], s * 0.1), quats=None,

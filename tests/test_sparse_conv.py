@@ -241,7 +241,7 @@ def test_gemm_launch_shapes(cfg, parts):
     coords = random_coords(300, extent=7, seed=6)
     feats, weight, bias = _data(coords, cin=24, cout=40, ks=3)
     kmap = build_kernel_map(coords, 3, 1, backend="opencl")
-    out = sc._conv_opencl(feats, weight, bias, kmap, cfg=cfg, parts=parts)
+    out = sc.conv_opencl(feats, weight, bias, kmap, cfg=cfg, parts=parts)
     torch.testing.assert_close(out, sparse_conv3d_reference(feats, kmap, weight, bias),
                                atol=ATOL, rtol=RTOL)
     if not parts:

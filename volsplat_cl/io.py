@@ -12,6 +12,8 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from .gaussian_math import quat_to_rotmat, rotmat_to_quat
+
 
 @contextlib.contextmanager
 def atomic_output(path: str, suffix: Optional[str] = None) -> Iterator[str]:
@@ -126,7 +128,6 @@ def read_cameras_json(path: str) -> List[Dict[str, object]]:
 
 
 def _qvec_to_rotmat(q: Sequence[float]) -> torch.Tensor:
-    from .model.gaussians import quat_to_rotmat
     return quat_to_rotmat(torch.tensor(q, dtype=torch.float64)).float()
 
 
@@ -187,7 +188,6 @@ def read_colmap_text(model_dir: str) -> List[Dict[str, object]]:
 def interpolate_cameras(viewmats: torch.Tensor, frames: int) -> torch.Tensor:
     """A smooth path through the camera centres of ``viewmats`` [V,4,4] (slerp of rotations,
     linear centres) with ``frames`` poses."""
-    from .model.gaussians import quat_to_rotmat, rotmat_to_quat
 
     v = viewmats.shape[0]
     c2w = torch.linalg.inv(viewmats.double())

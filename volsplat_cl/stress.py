@@ -24,6 +24,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
 
+from .testing import relative_error
+
 SCALES = ("test", "quick", "full")
 
 
@@ -42,17 +44,6 @@ class StressCase:
 
 def _gen(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
-
-
-def _rel_errors(got: Sequence[torch.Tensor], want: Sequence[torch.Tensor]) -> float:
-    worst = 0.0
-    for g, w in zip(got, want):
-        if g is None or w is None or w.numel() == 0:
-            continue
-        e = float((g.double() - w.double()).abs().max())
-        s = float(w.double().abs().max())
-        worst = max(worst, e / s if s > 0 else (0.0 if e == 0 else math.inf))
-    return worst
 
 
 def _cast(inputs: Tuple, dtype) -> Tuple:
@@ -357,8 +348,8 @@ def run_case(case: StressCase, backend: str, scale: str = "quick") -> Dict[str, 
         inputs64 = case.make(scale)
         out64, grad64 = case.run(inputs64, "torch")
         out32, grad32 = case.run(_cast(inputs64, torch.float32), backend)
-        row["fwd_rel_err"] = _rel_errors(out32, out64)
-        row["bwd_rel_err"] = _rel_errors(grad32, grad64)
+        row["fwd_rel_err"] = relative_error(out32, out64)
+        row["bwd_rel_err"] = relative_error(grad32, grad64)
         row["finite"] = _all_finite(out32) and _all_finite(grad32)
         row["ref_finite"] = _all_finite(out64) and _all_finite(grad64)
         shapes_ok = all(a.shape == b.shape for a, b in zip(out32 + grad32, out64 + grad64))

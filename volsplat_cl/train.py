@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig, read_index
-from .data.dataset import ChunkCache, _example
+from .data.dataset import ChunkCache, make_example as _example
 from .io import atomic_output, write_json
 from .model.volsplat import VolSplat, VolSplatConfig
 from .runtime import use_backend

@@ -77,8 +77,8 @@ def scene_views(scene: Scene, config: DatasetConfig, frames: torch.Tensor) -> Di
     return views
 
 
-def _example(raw: dict, path, config: DatasetConfig, context: torch.Tensor, target: torch.Tensor,
-             skipped: int) -> dict:
+def make_example(raw: dict, path, config: DatasetConfig, context: torch.Tensor, target: torch.Tensor,
+                 skipped: int) -> dict:
     wanted = sorted(set(context.tolist()) | set(target.tolist()))
     scene = load_scene_frames(raw, path, frames=wanted, with_depth=config.with_depth)
     pos = {f: i for i, f in enumerate(wanted)}
@@ -145,7 +145,7 @@ class Re10kDataset(IterableDataset):
                 self.sampler.global_step = self._step.value
                 try:
                     context, target = self.sampler.sample(len(raw["images"]), gen, scene=str(raw["key"]))
-                    example = _example(raw, path, self.config, context, target, pending)
+                    example = make_example(raw, path, self.config, context, target, pending)
                 except NotEnoughFrames as e:
                     self._skip(f"{path}: {e}")
                     pending += 1
@@ -217,4 +217,4 @@ class Re10kEvalDataset(Dataset):
         bad = [j for j in entry.context + entry.target if j >= t]
         if bad:
             raise ChunkError(f"{path}: scene {key!r} has {t} frames; evaluation index asks for {bad}")
-        return _example(raw, path, self.config, torch.tensor(entry.context), torch.tensor(entry.target), 0)
+        return make_example(raw, path, self.config, torch.tensor(entry.context), torch.tensor(entry.target), 0)

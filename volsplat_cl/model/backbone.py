@@ -26,7 +26,7 @@ class BackboneConfig:
     norm_groups: int = 8
 
 
-def _norm(channels: int, groups: int) -> nn.GroupNorm:
+def group_norm(channels: int, groups: int) -> nn.GroupNorm:
     # GroupNorm, not BatchNorm: batches of a few scenes make batch statistics meaningless.
     g = groups
     while channels % g:
@@ -38,11 +38,11 @@ class BasicBlock(nn.Module):
     def __init__(self, cin: int, cout: int, stride: int, groups: int):
         super().__init__()
         self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
-        self.norm1 = _norm(cout, groups)
+        self.norm1 = group_norm(cout, groups)
         self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
-        self.norm2 = _norm(cout, groups)
+        self.norm2 = group_norm(cout, groups)
         self.skip = (nn.Identity() if stride == 1 and cin == cout else
-                     nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), _norm(cout, groups)))
+                     nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), group_norm(cout, groups)))
 
     def forward(self, x):
         y = F.relu(self.norm1(self.conv1(x)))
@@ -59,7 +59,7 @@ class ResNetEncoder(nn.Module):
         super().__init__()
         g = cfg.norm_groups
         self.stem = nn.Sequential(nn.Conv2d(3, cfg.stem_channels, 7, 2, 3, bias=False),
-                                  _norm(cfg.stem_channels, g), nn.ReLU(inplace=True))
+                                  group_norm(cfg.stem_channels, g), nn.ReLU(inplace=True))
         stages = []
         cin = cfg.stem_channels
         for i, cout in enumerate(cfg.stage_channels):

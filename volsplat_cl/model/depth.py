@@ -13,7 +13,7 @@ from torch import nn
 
 from ..ops.cost_volume import (inverse_depth_candidates, plane_sweep_cost_volume,
                                soft_argmax_depth)
-from .backbone import _norm
+from .backbone import group_norm as _norm
 from .geometry import nearest_views, relative_pose
 
 

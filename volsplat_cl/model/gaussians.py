@@ -13,66 +13,8 @@ from typing import List, Optional
 import numpy as np
 import torch
 
+from ..gaussian_math import quat_scale_to_covar, scale_rot_from_covariance
 from ..io import atomic_output
-
-SH_C0 = 0.28209479177387814
-
-
-def rgb_to_sh0(rgb: torch.Tensor) -> torch.Tensor:
-    return (rgb - 0.5) / SH_C0
-
-
-def sh0_to_rgb(sh0: torch.Tensor) -> torch.Tensor:
-    return sh0 * SH_C0 + 0.5
-
-
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """Unit-normalised quaternions (w, x, y, z) [..., 4] -> rotation matrices [..., 3, 3]."""
-    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], -1).reshape(*q.shape[:-1], 3, 3)
-
-
-def rotmat_to_quat(rot: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices [..., 3, 3] -> quaternions (w, x, y, z) with w >= 0."""
-    m = rot
-    trace = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    cands = torch.stack([
-        torch.stack([1 + trace, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
-                     m[..., 1, 0] - m[..., 0, 1]], -1),
-        torch.stack([m[..., 2, 1] - m[..., 1, 2], 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-                     m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
-        torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0],
-                     1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1]], -1),
-        torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0],
-                     m[..., 1, 2] + m[..., 2, 1], 1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]], -1),
-    ], -2)  # [..., 4, 4]: row r is 4 q_r q (unnormalised), best conditioned where q_r is largest
-    diag = torch.stack([1 + trace, 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-                        1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
-                        1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]], -1)
-    best = diag.argmax(-1)
-    q = torch.gather(cands, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return torch.where(q[..., :1] < 0, -q, q)
-
-
-def covariance_from_scale_rot(scales: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
-    rot = quat_to_rotmat(quats)
-    return rot @ torch.diag_embed(scales * scales) @ rot.transpose(-1, -2)
-
-
-def scale_rot_from_covariance(covars: torch.Tensor):
-    """Eigen-decomposition Σ = R diag(s²) Rᵀ with det R = +1 -> (scales, quats)."""
-    evals, evecs = torch.linalg.eigh(covars.double())
-    det = torch.linalg.det(evecs)
-    evecs = evecs * torch.where(det < 0, -1.0, 1.0).to(evecs.dtype)[..., None, None]
-    scales = evals.clamp_min(1e-30).sqrt()
-    return scales.to(covars.dtype), rotmat_to_quat(evecs).to(covars.dtype)
-
 
 @dataclasses.dataclass
 class Gaussians:
@@ -110,7 +52,7 @@ class Gaussians:
     def covariances(self) -> torch.Tensor:
         if self.covars is not None:
             return self.covars
-        return covariance_from_scale_rot(self.scales, self.quats)
+        return quat_scale_to_covar(self.quats, self.scales)
 
     def scene(self, b: int) -> "Gaussians":
         """The Gaussians of scene ``b`` alone."""

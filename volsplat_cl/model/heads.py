@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .gaussians import rgb_to_sh0
+from ..gaussian_math import rgb_to_sh0
 
 HEAD_KINDS = ("seed18", "sh38", "pixel_aligned")
 _OUT_DIMS = {"seed18": 18, "sh38": 38, "pixel_aligned": 38}

@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
+from ..gaussian_math import pixel_centers
 from ..runtime import get_runtime, resolve_backend
 from .checks import FLOAT_DTYPES, check_tensor
 from .primitives import bits_needed, exclusive_scan, radix_sort_pairs
@@ -143,11 +144,10 @@ def _check_inputs(ref_feats, src_feats, K_ref, K_src, ref_to_src, depths):
     return sizes
 
 
-def _pixel_centres(h: int, w: int, dtype) -> torch.Tensor:
+def _homogeneous_pixel_centres(h: int, w: int, dtype) -> torch.Tensor:
     """[3, h*w] homogeneous pixel centres (j + 0.5, i + 0.5, 1), row-major."""
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype) + 0.5, torch.arange(w, dtype=dtype) + 0.5,
-                            indexing="ij")
-    return torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(h * w, dtype=dtype)])
+    uv = pixel_centers(h, w, dtype).reshape(-1, 2).T
+    return torch.cat([uv, torch.ones(1, h * w, dtype=dtype)])
 
 
 def _camera_params(K_ref, K_src, ref_to_src) -> torch.Tensor:
@@ -177,7 +177,7 @@ def plane_sweep_cost_volume_reference(ref_feats, src_feats, K_ref, K_src, ref_to
     dtype = ref_feats.dtype
     # Gradients flow to the features only, as in the OpenCL backend.
     K_ref, K_src, ref_to_src, depths = (t.detach() for t in (K_ref, K_src, ref_to_src, depths))
-    rays = torch.linalg.inv(K_ref.to(dtype)) @ _pixel_centres(h, w, dtype)  # [B, 3, hw]
+    rays = torch.linalg.inv(K_ref.to(dtype)) @ _homogeneous_pixel_centres(h, w, dtype)  # [B, 3, hw]
     depth = (depths[:, :, None] if depths.dim() == 2 else depths.reshape(B, D, h * w)).to(dtype)
     depth = depth.expand(B, D, h * w)
     per_source = []

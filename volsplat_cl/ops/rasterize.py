@@ -40,6 +40,7 @@ import numpy as np
 import torch
 import torch.utils.checkpoint
 
+from ..gaussian_math import pixel_centers, quat_scale_to_covar, sh_basis
 from ..runtime import get_runtime, resolve_backend
 from .checks import FLOAT_DTYPES, check_positive, check_tensor
 from .primitives import bits_needed, exclusive_scan, radix_sort_pairs
@@ -54,12 +55,6 @@ T_MIN = 1e-4
 _CULL_REL_SLACK = 1e-3
 _CULL_ABS_SLACK = 1e-2
 STATUS_NAMES = ("visible", "depth", "degenerate", "opacity", "offscreen")
-SH_C0 = 0.28209479177387814
-SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
-         0.5462742152460626)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
 MAX_TILE_SIZE = 32
 _TRIU = (0, 1, 2, 4, 5, 8)  # xx, xy, xz, yy, yz, zz of a row-major 3x3
 
@@ -172,7 +167,7 @@ def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, 
     return color_dim, near, far
 
 
-def _covars6(covars: torch.Tensor) -> torch.Tensor:
+def covars_upper_triangle(covars: torch.Tensor) -> torch.Tensor:
     """[N,3,3] -> the upper triangle [N,6] (gsplat reads only that part); [N,6] unchanged."""
     if covars.dim() == 3:
         return covars.reshape(-1, 9)[:, list(_TRIU)]
@@ -181,36 +176,6 @@ def _covars6(covars: torch.Tensor) -> torch.Tensor:
 
 # --------------------------------------------------------------------------------------------
 # torch reference: projection
-
-
-def quat_scale_to_covar(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
-    """Sigma = R diag(s)^2 R^T with R the rotation of the normalised quaternion (w, x, y, z)."""
-    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(quats.dtype).tiny)
-    w, x, y, z = q.unbind(-1)
-    R = torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
-    M = R * scales[:, None, :]
-    return M @ M.transpose(1, 2)
-
-
-def sh_basis(degree: int, dirs: torch.Tensor) -> torch.Tensor:
-    """Real SH basis (3DGS / gsplat convention) of unit directions [..., 3] -> [..., (d+1)^2]."""
-    x, y, z = dirs.unbind(-1)
-    out = [torch.full_like(x, SH_C0)]
-    if degree >= 1:
-        out += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
-    if degree >= 2:
-        xx, yy, zz = x * x, y * y, z * z
-        out += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy),
-                SH_C2[3] * x * z, SH_C2[4] * (xx - yy)]
-    if degree >= 3:
-        out += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z,
-                SH_C3[2] * y * (4 * zz - xx - yy), SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
-                SH_C3[4] * x * (4 * zz - xx - yy), SH_C3[5] * z * (xx - yy),
-                SH_C3[6] * x * (xx - 3 * yy)]
-    return torch.stack(out, -1)
 
 
 @dataclasses.dataclass
@@ -332,9 +297,7 @@ def _depth_order(proj: Projection, cam: int) -> torch.Tensor:
 def composite_dense_reference(proj: Projection, opacities, bg, cfg: RasterConfig):
     """Readable compositing: every visible Gaussian in depth order against every pixel."""
     n_cams = proj.means2d.shape[0]
-    ys, xs = torch.meshgrid(torch.arange(cfg.height, dtype=proj.means2d.dtype) + 0.5,
-                            torch.arange(cfg.width, dtype=proj.means2d.dtype) + 0.5,
-                            indexing="ij")
+    xs, ys = pixel_centers(cfg.height, cfg.width, proj.means2d.dtype).unbind(-1)
     renders, alphas = [], []
     for cam in range(n_cams):
         T = torch.ones_like(xs)
@@ -484,8 +447,8 @@ def _reference_pipeline(means, quats, scales, opacities, colors, viewmats, Ks, w
                   sh_degree, backgrounds, render_mode, near_plane, far_plane, eps2d, tile_size)
     cfg = RasterConfig(int(width), int(height), float(near_plane), float(far_plane),
                        float(eps2d), int(tile_size), render_mode, sh_degree)
-    proj = project_reference(means, quats, scales, None if covars is None else _covars6(covars),
-                             opacities, colors, viewmats, Ks, cfg)
+    covars6 = None if covars is None else covars_upper_triangle(covars)
+    proj = project_reference(means, quats, scales, covars6, opacities, colors, viewmats, Ks, cfg)
     bg = _full_backgrounds(backgrounds, cfg, viewmats.shape[0], proj.feats.shape[-1], means.dtype)
     if dense:
         render, alphas = composite_dense_reference(proj, opacities, bg, cfg)
@@ -866,7 +829,7 @@ def rasterization(means, quats=None, scales=None, opacities=None, colors=None, v
     cfg = RasterConfig(int(width), int(height), float(near_plane), float(far_plane),
                        float(eps2d), int(tile_size), render_mode, sh_degree, bool(ellipse_test),
                        work_items)
-    covars6 = None if covars is None else _covars6(covars)
+    covars6 = None if covars is None else covars_upper_triangle(covars)
     n, n_cams = means.shape[0], viewmats.shape[0]
     if n * n_cams >= 2 ** 32 or n_cams * cfg.tiles_x * cfg.tiles_y >= 2 ** 31:
         raise ValueError(f"{n_cams} cameras x {n} Gaussians (or their tiles) exceed 2^32")

@@ -502,7 +502,7 @@ class GemmConfig:
     fused: bool    # gather inside the GEMM tile (else gather into a buffer first)
 
 
-# Chosen by measurement (bench/bench_sparse_conv.py, 50k surface sites, PoCL on 2 EPYC cores):
+# Chosen by measurement (volsplat_cl/bench/sparse_conv.py, 50k surface sites, PoCL on 2 EPYC cores):
 # gathering inside the tile beats a gathered copy + the same GEMM by 2x (64->64 subm: 83 vs
 # 165 ms, 164->64: 106 vs 237 ms, stride 2: 6 vs 16 ms).
 FUSED_GATHER = True
@@ -553,9 +553,9 @@ def _padded_channels(rt, channels: int, dtype: torch.dtype) -> int:
     return 1 << (channels - 1).bit_length()
 
 
-def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],
-                 kmap: KernelMap, fused: Optional[bool] = None,
-                 cfg: Optional[GemmConfig] = None, parts: Optional[bool] = None) -> torch.Tensor:
+def conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],
+                kmap: KernelMap, fused: Optional[bool] = None,
+                cfg: Optional[GemmConfig] = None, parts: Optional[bool] = None) -> torch.Tensor:
     """out[n_out, Cout] = bias + sum_k scatter(gather(x, pair_in_k) . W_k, pair_out_k).
 
     parts: all offsets in one launch over the map's parts (default on CPU drivers when the map
@@ -566,7 +566,7 @@ def _conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Ten
     if padded != cout:
         weight = torch.nn.functional.pad(weight, (0, padded - cout))
         bias = None if bias is None else torch.nn.functional.pad(bias, (0, padded - cout))
-        return _conv_opencl(x, weight, bias, kmap, fused, parts=parts)[:, :cout].contiguous()
+        return conv_opencl(x, weight, bias, kmap, fused, parts=parts)[:, :cout].contiguous()
     dtype = x.dtype
     cin, cout = weight.shape[1], weight.shape[2]
     n_out = kmap.n_out
@@ -674,7 +674,7 @@ class _SparseConv3dOpenCL(torch.autograd.Function):
         ctx.kmap = kmap
         ctx.has_bias = bias is not None
         ctx.save_for_backward(feats, weight)
-        return _conv_opencl(feats.contiguous(), weight.contiguous(),
+        return conv_opencl(feats.contiguous(), weight.contiguous(),
                             None if bias is None else bias.contiguous(), kmap)
 
     @staticmethod
@@ -687,10 +687,10 @@ class _SparseConv3dOpenCL(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             if kmap.symmetric:
                 # the adjoint of a submanifold map is the map itself with delta -> -delta
-                grad_feats = _conv_opencl(grad_out, weight.flip(0).transpose(1, 2).contiguous(),
+                grad_feats = conv_opencl(grad_out, weight.flip(0).transpose(1, 2).contiguous(),
                                           None, kmap)
             else:
-                grad_feats = _conv_opencl(grad_out, weight.transpose(1, 2).contiguous(), None,
+                grad_feats = conv_opencl(grad_out, weight.transpose(1, 2).contiguous(), None,
                                           kmap.swapped())
         if ctx.needs_input_grad[1]:
             grad_weight = _weight_grad_opencl(feats.contiguous(), grad_out, kmap)

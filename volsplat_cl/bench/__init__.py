@@ -17,8 +17,9 @@ non-learned voxel splat (see :func:`sweep_voxel_size`); rasterizer tile size and
 ellipse-vs-tile cull; fp32 against fp64 per op. ``--ops pipeline`` profiles one forward+backward of
 VolSplat per stage (see :func:`pipeline_profile`).
 
-Scene generators come from the bench/ scripts of a source checkout (bench/bench_<op>.py); with
-``--detail`` each script's own ``run(quick)`` table is printed as well.
+Scene generators and each op's own table come from the modules beside this one
+(volsplat_cl/bench/<op>.py; bench/bench_<op>.py in a checkout are thin entry points to them);
+with ``--detail`` each module's ``run(quick)`` table is printed as well.
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ import argparse
 import contextlib
 import ctypes
 import gc
+import importlib
 import json
 import math
 import os
@@ -35,6 +37,8 @@ import time
 from typing import Callable, Dict, List, Optional, Sequence
 
 import torch
+
+from ..testing import max_errors
 
 OPS = ("cost_volume", "voxel", "sparse_conv", "rasterize", "pipeline")
 
@@ -54,7 +58,7 @@ def time_stats(fn: Callable[[], object], repeats: int, warmup: int = 1) -> Dict[
 
 
 def _release_pooled_buffers() -> None:
-    from .runtime import get_runtime, opencl_available
+    from ..runtime import get_runtime, opencl_available
     if opencl_available():
         pool = getattr(get_runtime(), "_pool", None)
         if pool is not None and hasattr(pool, "free_held"):
@@ -87,19 +91,6 @@ def peak_rss_growth_mib(fn: Callable[[], object]) -> float:
     return peak - base
 
 
-def max_errors(got: Sequence[torch.Tensor], want: Sequence[torch.Tensor]):
-    """(max abs error, max over tensors of max|err| / max|ref|) of got against want (fp64)."""
-    abs_err, rel_err = 0.0, 0.0
-    for g, w in zip(got, want):
-        if g is None or w is None or w.numel() == 0:
-            continue
-        e = float((g.double() - w.double()).abs().max())
-        scale = float(w.double().abs().max())
-        abs_err = max(abs_err, e)
-        rel_err = max(rel_err, e / scale if scale > 0 else (0.0 if e == 0 else math.inf))
-    return abs_err, rel_err
-
-
 def machine_load() -> Dict[str, float]:
     one, five, _ = os.getloadavg()
     return {"load1": one, "load5": five, "cpus": os.cpu_count() or 0,
@@ -117,24 +108,13 @@ class Case:
         self.work_fwd, self.unit, self.note = work_fwd, unit, note
 
 
-def _bench_import(name: str):
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    if root not in sys.path:
-        sys.path.insert(0, root)
-    try:
-        return __import__(f"bench.{name}", fromlist=["run"])
-    except ImportError as exc:
-        raise RuntimeError(f"volsplat-cl bench needs the bench/ scripts of a source checkout "
-                           f"(bench/{name}.py): {exc}") from None
-
-
 def _leaves(tensors, dtype, grad):
     return [t.to(dtype).clone().requires_grad_(grad) for t in tensors]
 
 
 def cost_volume_cases(quick: bool) -> List[Case]:
-    from .ops import plane_sweep_cost_volume
-    bcv = _bench_import("bench_cost_volume")
+    from ..ops import plane_sweep_cost_volume
+    from . import cost_volume as bcv
     shapes = ([("2v 32x32 C32 D32", 2, 2, 32, 32, 32, 32, False)] if quick else
               [("4v 48x48 C64 D64", 4, 2, 64, 48, 48, 64, False),
                ("4v 64x64 C64 D32 per-pixel", 4, 2, 64, 64, 64, 32, True)])
@@ -164,8 +144,8 @@ def cost_volume_cases(quick: bool) -> List[Case]:
 
 
 def voxel_cases(quick: bool) -> List[Case]:
-    from .ops import voxel_scatter_mean
-    bv = _bench_import("bench_voxel")
+    from ..ops import voxel_scatter_mean
+    from . import voxel as bv
     shapes = [(6 * 64 * 64, 64)] if quick else [(6 * 256 * 256, 64), (6 * 256 * 256, 164)]
     cases = []
     for p, c in shapes:
@@ -173,7 +153,7 @@ def voxel_cases(quick: bool) -> List[Case]:
         # measures the op; a point within an ulp of a voxel boundary can still round into
         # the neighbour voxel in fp32 (x / voxel_size rounds differently): that voxel's mean
         # then differs by O(1), in the torch fp32 reference too (an fp32 property, not a
-        # kernel error; bench/bench_voxel.py compares against the fp32 reference: exact)
+        # kernel error; bench/voxel.py compares against the fp32 reference: exact)
         pts = bv.surface_points(p).float().double()
         feats = torch.randn(p, c, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
 
@@ -197,8 +177,8 @@ def voxel_cases(quick: bool) -> List[Case]:
 
 
 def sparse_conv_cases(quick: bool) -> List[Case]:
-    from .ops import build_kernel_map_reference, sparse_conv3d
-    bsc = _bench_import("bench_sparse_conv")
+    from ..ops import build_kernel_map_reference, sparse_conv3d
+    from . import sparse_conv as bsc
     shapes = [(4000, 32, 32, 32)] if quick else [(50000, 128, 64, 64)]
     cases = []
     for sites, grid, cin, cout in shapes:
@@ -228,8 +208,8 @@ def sparse_conv_cases(quick: bool) -> List[Case]:
 
 
 def rasterize_cases(quick: bool) -> List[Case]:
-    from .ops import rasterization
-    br = _bench_import("bench_rasterize")
+    from ..ops import rasterization
+    from . import rasterize as br
     shapes = [(1000, 64)] if quick else [(10_000, 256), (30_000, 256)]
     cases = []
     for n, res in shapes:
@@ -313,7 +293,7 @@ def bench_case(case: Case, repeats: int, opencl: bool,
 # -------------------------------------------------------------------------------- sweeps
 
 def _test_scene():
-    from .data import load_re10k_chunk, packaged_test_split
+    from ..data import load_re10k_chunk, packaged_test_split
     return load_re10k_chunk(packaged_test_split() / "000000.torch")[0]
 
 
@@ -331,7 +311,7 @@ def sweep_cost_volume_depths(quick: bool, backend: str) -> List[Dict[str, object
     sources 3 and 6 frames to either side), against its true depth: ``wta_*`` is the
     winner-take-all depth of a 5x5-patch-feature cost volume (matching AND quantisation error);
     ``quant_abs_rel`` the error of the candidate nearest the true depth (what D alone costs)."""
-    from .ops import inverse_depth_candidates, plane_sweep_cost_volume
+    from ..ops import inverse_depth_candidates, plane_sweep_cost_volume
     scene = _test_scene()
     ref_i, src_i = 12, (9, 15, 6, 18)
     feats = _patch_features(scene.images[[ref_i, *src_i]])
@@ -371,9 +351,9 @@ def sweep_voxel_size(quick: bool, backend: str) -> List[Dict[str, object]]:
     with their TRUE depth, one isotropic Gaussian per voxel at the voxels' mean point (sigma =
     0.5 voxel, opacity 0.95, the mean RGB), rendered into a held-out target view; PSNR is
     against that view (it measures what the voxel size keeps, not the model)."""
-    from .metrics import psnr
-    from .model.geometry import unproject_depth
-    from .ops import rasterization, voxel_scatter_mean
+    from ..metrics import psnr
+    from ..model.geometry import unproject_depth
+    from ..ops import rasterization, voxel_scatter_mean
     scene = _test_scene()
     ctx, target = (9, 15), 12
     depth = scene.depths[list(ctx)]
@@ -410,8 +390,8 @@ def sweep_voxel_size(quick: bool, backend: str) -> List[Dict[str, object]]:
 def sweep_raster_tiles(quick: bool) -> List[Dict[str, object]]:
     """Tile size x the ellipse-vs-tile cull (OpenCL): time, pairs, alpha evaluations and the
     image error against the fp64 torch reference (the culls are conservative: same image)."""
-    from .ops import rasterization, rasterization_torch
-    br = _bench_import("bench_rasterize")
+    from ..ops import rasterization, rasterization_torch
+    from . import rasterize as br
     n, res = (1000, 96) if quick else (30_000, 256)
     scene = br.make_scene(n, res, res, 1)
     with torch.no_grad():
@@ -510,8 +490,8 @@ def _pipeline_inputs(views: int, size: int):
 def pipeline_profile(views: int, size: int, backend: Optional[str]) -> Dict[str, object]:
     """One forward+backward of VolSplat cpu-small (untrained, seeded) plus render of one target
     view; per stage time and share, and what skipping saved; then a no-grad forward (inference)."""
-    from .model import depth as depth_mod, volsplat as volsplat_mod
-    from .runtime import use_backend
+    from ..model import depth as depth_mod, volsplat as volsplat_mod
+    from ..runtime import use_backend
     torch.manual_seed(0)
     model = volsplat_mod.VolSplat.from_preset("cpu-small")
     images, Ks, viewmats, near, far, vm_t, K_t = _pipeline_inputs(views, size)
@@ -613,7 +593,7 @@ def pipeline_profile(views: int, size: int, backend: Optional[str]) -> Dict[str,
 
 
 def _empty_offsets(coords: torch.Tensor) -> str:
-    from .ops import build_kernel_map
+    from ..ops import build_kernel_map
     kmap = build_kernel_map(coords, 3, 1)
     per = kmap.pairs_per_offset()
     dense = coords.shape[0] * len(per)
@@ -701,7 +681,7 @@ def plot(results: Dict[str, object], path: str) -> Optional[str]:
 
 def run_bench(ops: Sequence[str], quick: bool, detail: bool = False,
               log: Callable[[str], None] = print) -> Dict[str, object]:
-    from .runtime import opencl_available, get_runtime
+    from ..runtime import opencl_available, get_runtime
     have_cl = opencl_available()
     device = get_runtime().device_name if have_cl else "none (torch backend only)"
     results: Dict[str, object] = {"device": device, "quick": quick, "load_before": machine_load(),
@@ -727,7 +707,7 @@ def run_bench(ops: Sequence[str], quick: bool, detail: bool = False,
         elif op == "rasterize" and have_cl:
             results["sweeps"]["raster_tiles"] = sweep_raster_tiles(quick)
         if detail:
-            mod = _bench_import(f"bench_{'rasterize' if op == 'rasterize' else op}")
+            mod = importlib.import_module(f".{op}", __name__)
             results["detail"][op] = mod.run(quick=quick)
     results["sweeps"]["fp32_vs_fp64"] = fp32_vs_fp64(results["ops"])
     results["wall_s"] = time.perf_counter() - t_start
@@ -760,7 +740,7 @@ def report(results: Dict[str, object]) -> str:
                 markdown(p["stages"]), "", "What skipping saved:"]
         out += [f"- {k}: {v}" for k, v in p["skipped"].items()]
     for op, rows in results["detail"].items():
-        out += ["", f"## bench/bench_{op}.py run(quick={results['quick']})", markdown(rows)]
+        out += ["", f"## volsplat_cl/bench/{op}.py run(quick={results['quick']})", markdown(rows)]
     return "\n".join(out)
 
 
@@ -773,7 +753,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", default=None, help="write all results to this JSON file")
     parser.add_argument("--plot", default=None, help="write the sweeps' figure (matplotlib)")
     parser.add_argument("--detail", action="store_true",
-                        help="also print each bench/bench_<op>.py run(quick) table")
+                        help="also print each volsplat_cl/bench/<op>.py run(quick) table")
 
 
 def main_from_args(args: argparse.Namespace) -> int:

@@ -1,10 +1,7 @@
-"""Helpers shared by the benchmark scripts: the package's timer (volsplat_cl.bench.time_stats)
-and markdown tables."""
+"""Markdown tables of benchmark rows (the per-op benchmark modules print them)."""
 from __future__ import annotations
 
 from typing import Dict, List, Sequence
-
-from volsplat_cl.bench import time_stats  # noqa: F401  (re-exported for the scripts)
 
 
 def markdown_table(rows: Sequence[Dict[str, object]], columns: Sequence[str]) -> str:
