@@ -1,4 +1,4 @@
-/* Plane-sweep cost volume (DESIGN.md, kernel family 1), forward and backward.
+/* Plane-sweep cost volume (docs/design.md, kernel family 1), forward and backward.
  *
  * cost[b,d,p] = scale * sum_s sum_c ref[b,p,c] * bilinear(src[b,s,:,c], pi_s(depth[b,d,p] *
  * K_ref^-1 (x+0.5, y+0.5, 1))), scale = 1 / (S sqrt(C)). The host passes features channels-last

@@ -1,4 +1,4 @@
-/* Sparse 3D convolution (DESIGN.md, kernel family 3): kernel map + gather-GEMM-scatter.
+/* Sparse 3D convolution (docs/design.md, kernel family 3): kernel map + gather-GEMM-scatter.
  *
  * Kernel map. Coordinates (b, i, j, k) are packed mixed-radix, relative to the box of the
  * searched set, into ulong keys whose order is (b, i, j, k) order; the searched set is sorted

@@ -1,4 +1,4 @@
-/* Voxel scatter-average (DESIGN.md, kernel family 2).
+/* Voxel scatter-average (docs/design.md, kernel family 2).
  *
  * points -> integer voxel indices (round(x / voxel_size)) -> one ulong key per point, packed
  * mixed-radix from (batch, i, j, k) relative to their minima so that key order is (b, i, j, k)

@@ -137,7 +137,7 @@ def read_colmap_text(model_dir: str) -> List[Dict[str, object]]:
 
     COLMAP's camera frame is OpenCV's (x right, y down, z forward) and its pose is
     world-to-camera, so R, t map directly; pixel coordinates put the first pixel's centre at
-    (0.5, 0.5), as DESIGN.md does. Models PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL/RADIAL/OPENCV
+    (0.5, 0.5), as docs/design.md does. Models PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL/RADIAL/OPENCV
     (distortion ignored, with the principal point and focal lengths kept)."""
     cams_path = os.path.join(model_dir, "cameras.txt")
     imgs_path = os.path.join(model_dir, "images.txt")

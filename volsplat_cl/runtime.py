@@ -1,5 +1,7 @@
-"""OpenCL runtime: device choice, context and queue, program build + cache, torch <-> buffer
-exchange, and the backend switch ("auto" | "opencl" | "torch").
+"""OpenCL runtime: device choice, context and queue, program build + cache, the launch layer
+(kernel arguments typed from each kernel's signature; defines, vector width and local size from
+the device limits), torch <-> buffer exchange, and the backend switch ("auto" | "opencl" |
+"torch"). The contract is docs/design.md, "The launch layer".
 
 Every op calls :func:`resolve_backend` first. "auto" uses OpenCL when a device is found and
 falls back to the torch reference with one warning when none is; "opencl" raises

@@ -1,16 +1,10 @@
 """Camera geometry shared by the model stages (OpenCV axes, world-to-camera viewmats, pixel
-centres at (j + 0.5, i + 0.5) as DESIGN.md fixes them)."""
+centres at (j + 0.5, i + 0.5) as docs/design.md fixes them)."""
 from __future__ import annotations
 
 import torch
 
-
-def pixel_centers(height: int, width: int, dtype=torch.float32) -> torch.Tensor:
-    """[H, W, 2] (x, y) of pixel centres."""
-    ys = torch.arange(height, dtype=dtype) + 0.5
-    xs = torch.arange(width, dtype=dtype) + 0.5
-    yy, xx = torch.meshgrid(ys, xs, indexing="ij")
-    return torch.stack([xx, yy], -1)
+from ..gaussian_math import pixel_centers
 
 
 def unproject_depth(depth: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Plane-sweep cost volume (DESIGN.md, kernel family 1) and its depth helpers.
+"""Plane-sweep cost volume (docs/design.md, kernel family 1) and its depth helpers.
 
 ``plane_sweep_cost_volume`` runs cl/cost_volume.cl: one fused kernel that projects, samples and
 correlates without materialising the warped S*D*C*h*w volume, and a backward to both feature
@@ -8,7 +8,7 @@ deterministic). ``plane_sweep_cost_volume_reference`` is the same function writt
 MVSplat writes it (grid_sample of each source over the [D] candidate planes, then a channel
 dot product): the CPU fallback and the tests' oracle.
 
-Conventions (DESIGN.md): the centre of pixel (row i, column j) is (j + 0.5, i + 0.5); bilinear
+Conventions (docs/design.md): the centre of pixel (row i, column j) is (j + 0.5, i + 0.5); bilinear
 sampling is grid_sample(align_corners=False, padding_mode="zeros"); a sample with camera depth
 z <= 1e-6 in the source view contributes 0; the cost is averaged over the S sources and scaled by
 1 / sqrt(C).
@@ -367,7 +367,7 @@ def plane_sweep_cost_volume(ref_feats: torch.Tensor, src_feats: torch.Tensor,
                             depths: torch.Tensor, backend: Optional[str] = None,
                             return_stats: bool = False
                             ) -> Union[torch.Tensor, Tuple[torch.Tensor, CostVolumeStats]]:
-    """Plane-sweep correlation cost volume [B, D, h, w] (DESIGN.md, family 1).
+    """Plane-sweep correlation cost volume [B, D, h, w] (docs/design.md, family 1).
 
     ref_feats [B,C,h,w], src_feats [B,S,C,h,w] (float32 or float64, same dtype; both carry
     gradients), K_ref [B,3,3], K_src [B,S,3,3] pixel intrinsics of the feature maps, ref_to_src

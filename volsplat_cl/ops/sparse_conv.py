@@ -1,4 +1,4 @@
-"""Sparse 3D convolution as gather-GEMM-scatter (DESIGN.md, kernel family 3).
+"""Sparse 3D convolution as gather-GEMM-scatter (docs/design.md, kernel family 3).
 
 ``sparse_conv3d`` builds (or reuses) a :class:`KernelMap` -- per kernel offset the (input row,
 output row) pairs -- and runs cl/sparse_conv.cl: a fused gather-GEMM-scatter, one launch per

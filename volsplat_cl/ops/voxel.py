@@ -1,4 +1,5 @@
-"""Voxel scatter-average: average point features into a sparse voxel grid (DESIGN.md, family 2).
+"""Voxel scatter-average: average point features into a sparse voxel grid (docs/design.md,
+kernel family 2).
 
 ``voxel_scatter_mean`` runs cl/voxel.cl (key packing, radix sort, segmented means) or the torch
 reference ``voxel_scatter_mean_reference`` (torch.unique + index_add), which is also the CPU
