@@ -513,10 +513,10 @@ def _launch_shape(rt, cfg: RasterConfig, channels: int, dtype) -> Tuple[int, int
 
 @dataclasses.dataclass(frozen=True)
 class _Programs:
-    """The -D specialisations of the three programs (one per stage) and the tile group size."""
+    """The -D specialisations of the differentiable stages' programs and the tile group size
+    (stage 2's program takes only real_t and TILE: see intersect_tiles_opencl)."""
 
     project: Dict[str, object]
-    tiles: Dict[str, object]
     composite: Dict[str, object]
     local: int
 
@@ -541,7 +541,7 @@ def _programs(rt, cfg: RasterConfig, channels: int, dtype) -> _Programs:
             defines = composite(local, local if local > 1 else 64)
     project = rt.defines(dtype, CHANNELS=channels, DEPTH_CHANNEL=int(cfg.with_depth),
                          TILE=cfg.tile_size)
-    return _Programs(project, rt.defines(dtype, TILE=cfg.tile_size), defines, local)
+    return _Programs(project, defines, local)
 
 
 # ---- stage 1: projection (differentiable) ----------------------------------------------------
