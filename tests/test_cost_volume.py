@@ -16,6 +16,7 @@ import torch
 from volsplat_cl.ops import (CostVolumeStats, inverse_depth_candidates, plane_sweep_cost_volume,
                              plane_sweep_cost_volume_reference, soft_argmax_depth)
 from volsplat_cl.runtime import opencl_available
+from volsplat_cl.testing import assert_close_scaled
 from conftest import requires_fp64
 
 needs_opencl = pytest.mark.skipif(not opencl_available(), reason="no OpenCL device found")
@@ -89,12 +90,6 @@ def run_both(args, dtype=torch.float32, seed=1):
         g_ref, g_src = torch.autograd.grad(cost, (ref, src), grad)
         outs.append((cost.detach(), g_ref, g_src, stats))
     return outs
-
-
-def assert_close_scaled(got, want, tol=TOL, what=""):
-    scale = max(float(want.abs().max()), 1e-30)
-    err = float((got - want).abs().max())
-    assert err <= tol * scale, f"{what}: max abs error {err:.3g} > {tol:g} * {scale:.3g}"
 
 
 def check_against_reference(args, tol=TOL, stats_slack=0.0):
@@ -374,8 +369,15 @@ def test_bad_inputs_raise(backend):
     pytest.param(v, d, marks=pytest.mark.slow)
     for v in (1, 2, 4, 8) for d in (torch.float32, torch.float64) if (v, d) != (1, torch.float32)])
 def test_other_vector_widths(monkeypatch, vec, dtype):
-    import volsplat_cl.ops.cost_volume as cost_volume_module
-    monkeypatch.setattr(cost_volume_module, "_vector_width", lambda rt, dt: vec)
+    import dataclasses
+    from volsplat_cl.runtime import get_runtime
+    rt = get_runtime()
+    if vec > (rt.limits.vector_width_double if dtype == torch.float64
+              else rt.limits.vector_width_float):
+        pytest.skip(f"the device's native width is below {vec}")
+    # the width the launch layer reads (as VOLSPLAT_CL_LIMITS=vector_width_float=... would set)
+    monkeypatch.setattr(rt, "limits", dataclasses.replace(
+        rt.limits, vector_width_float=vec, vector_width_double=vec))
     tol = TOL if dtype == torch.float32 else 1e-10
     args = make_case(B=1, S=2, C=5, h=7, w=9, D=18, per_pixel=vec % 2 == 0, seed=20 + vec)
     (c1, r1, s1, _), (c2, r2, s2, _) = run_both(args, dtype=dtype)

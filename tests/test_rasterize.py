@@ -12,6 +12,7 @@ import torch
 import volsplat_cl
 from volsplat_cl.ops import rasterization, rasterization_reference, rasterization_torch
 from volsplat_cl.runtime import opencl_available
+from volsplat_cl.testing import assert_close_scaled
 from conftest import requires_fp64
 
 needs_opencl = pytest.mark.skipif(not opencl_available(), reason="no OpenCL device")
@@ -52,7 +53,7 @@ def make_scene(n, cams, width, height, dtype=torch.float32, seed=0, sh_degree=No
     scene = dict(means=means, quats=quats, scales=scales, opacities=opacities, colors=colors,
                  viewmats=viewmats, Ks=Ks)
     if covars:
-        from volsplat_cl.ops.rasterize import quat_scale_to_covar
+        from volsplat_cl.gaussian_math import quat_scale_to_covar
         scene["covars"] = quat_scale_to_covar(quats, scales)
         scene["quats"] = scene["scales"] = None
     return scene
@@ -88,16 +89,6 @@ def ocl(**fixed):
     return fn
 
 
-def assert_close_scaled(name, got, want, rtol):
-    """|got - want| <= rtol * max|want| (fp32 sums of many pixel terms in a different order)."""
-    if got is None or want is None:  # an input that does not reach the output (colors in "D")
-        assert got is None and want is None, name
-        return
-    scale = float(want.abs().max()) or 1.0
-    err = float((got - want).abs().max())
-    assert err <= rtol * scale, f"{name}: max abs error {err:.3g} vs scale {scale:.3g}"
-
-
 # ---------------------------------------------------------------------------------------------
 # the references agree with each other (no OpenCL needed)
 
@@ -112,7 +103,7 @@ def test_tiled_torch_matches_dense_reference(mode, sh):
     # same operations on the same values in fp64: only summation order differs
     assert torch.allclose(r1, r2, atol=1e-12) and torch.allclose(a1, a2, atol=1e-12)
     for k in g1:
-        assert_close_scaled(k, g2[k], g1[k], 1e-10)
+        assert_close_scaled(g2[k], g1[k], 1e-10, k)
 
 
 def test_torch_backend_is_the_vectorised_reference():
@@ -127,8 +118,10 @@ def test_torch_backend_is_the_vectorised_reference():
 
 
 def test_exported_names():
+    from volsplat_cl.model.volsplat import VolSplat
     assert volsplat_cl.rasterization is rasterization
     assert volsplat_cl.ops.rasterization is rasterization
+    assert volsplat_cl.VolSplat is VolSplat
 
 
 # ---------------------------------------------------------------------------------------------
@@ -162,7 +155,7 @@ def test_opencl_matches_dense_reference(n, cams, W, H, tile, mode, sh, covars, b
     assert (a1 - a2).abs().max() <= IMG_ATOL
     assert set(g1) == set(g2)
     for k in g1:
-        assert_close_scaled(k, g1[k], g2[k], GRAD_RTOL)
+        assert_close_scaled(g1[k], g2[k], GRAD_RTOL, k)
     assert meta["backend"] == "opencl" and meta["means2d"].shape == (cams, n, 2)
 
 
@@ -175,7 +168,7 @@ def test_opencl_matches_vectorised_reference_20k():
     r2, a2, g2, _ = render_and_grads(rasterization_torch, scene, W, H, **kw)
     assert (r1 - r2).abs().max() <= IMG_ATOL and (a1 - a2).abs().max() <= IMG_ATOL
     for k in g1:
-        assert_close_scaled(k, g1[k], g2[k], GRAD_RTOL)
+        assert_close_scaled(g1[k], g2[k], GRAD_RTOL, k)
     assert meta["pixels_stopped_early"] > 0  # the scene is dense enough to saturate pixels
 
 
@@ -189,7 +182,7 @@ def test_gpu_shaped_work_groups_match(work_items, tile):
     r2, a2, g2, _ = render_and_grads(ocl(work_items=1), scene, 41, 30, **kw)
     assert torch.equal(r1, r2) and torch.equal(a1, a2)  # same per-pixel arithmetic
     for k in g1:
-        assert_close_scaled(k, g1[k], g2[k], 1e-5)  # only the per-pair sum order differs
+        assert_close_scaled(g1[k], g2[k], 1e-5, k)  # only the per-pair sum order differs
 
 
 # ---------------------------------------------------------------------------------------------
@@ -275,23 +268,166 @@ def test_deterministic():
     assert torch.equal(r1, r2) and all(torch.equal(g1[k], g2[k]) for k in g1)
 
 
+# ---------------------------------------------------------------------------------------------
+# each stage alone against its torch reference (the same inputs, the other stages left out)
+
+
+def _stage_inputs(mode="RGB+ED", sh=1, covars=False, seed=3, dtype=torch.float32):
+    from volsplat_cl.ops.rasterize import RasterConfig
+    scene = make_scene(120, 2, 37, 29, dtype=dtype, seed=seed, sh_degree=sh, covars=covars)
+    cfg = RasterConfig(37, 29, tile_size=8, render_mode=mode, sh_degree=sh)
+    return scene, cfg
+
+
+def _projection_args(scene):
+    from volsplat_cl.ops.rasterize import covars_upper_triangle
+    leaves = {k: (v.clone().requires_grad_(True) if v is not None and k in _DIFF else v)
+              for k, v in scene.items()}
+    covars6 = None if leaves.get("covars") is None else covars_upper_triangle(leaves["covars"])
+    args = (leaves["means"], leaves["quats"], leaves["scales"], covars6, leaves["opacities"],
+            leaves["colors"], leaves["viewmats"], leaves["Ks"])
+    return leaves, args
+
+
+@needs_opencl
+@pytest.mark.parametrize("mode,sh,covars", [("RGB+ED", 1, False), ("RGB", None, True),
+                                            ("D", 3, False)])
+def test_projection_stage_matches_reference(mode, sh, covars):
+    from volsplat_cl.ops.rasterize import project_opencl, project_reference
+    scene, cfg = _stage_inputs(mode, sh, covars)
+    outs, grads = [], []
+    for project in (project_opencl, project_reference):
+        leaves, args = _projection_args(scene)
+        proj = project(*args, cfg)
+        proj = proj[0] if isinstance(proj, tuple) else proj
+        outs.append(proj)
+        g = torch.Generator().manual_seed(7)
+        loss = sum((getattr(proj, k) * torch.randn(getattr(proj, k).shape, generator=g)).sum()
+                   for k in ("means2d", "conics", "feats"))
+        loss.backward()
+        grads.append({k: v.grad for k, v in leaves.items()
+                      if isinstance(v, torch.Tensor) and v.requires_grad})
+    got, want = outs
+    assert torch.equal(got.valid, want.valid) and got.valid.any()
+    v = want.valid
+    for k in ("means2d", "conics", "feats", "extents"):
+        assert_close_scaled(getattr(got, k)[v], getattr(want, k)[v], 1e-4, k)
+    assert_close_scaled(got.depths, want.depths, 1e-5, "depths")
+    for k in grads[1]:
+        if k == "opacities":  # the projection passes no gradient to them (compositing does)
+            assert grads[0][k] is None
+            continue
+        assert_close_scaled(grads[0][k], grads[1][k], 2e-4, f"grad {k}")
+
+
+@needs_opencl
+@pytest.mark.parametrize("ellipse_test", [False, True])
+def test_tile_stage_matches_reference(ellipse_test):
+    import dataclasses
+    from volsplat_cl.ops.rasterize import (intersect_tiles_opencl, intersect_tiles_reference,
+                                           project_opencl)
+    scene, cfg = _stage_inputs()
+    cfg = dataclasses.replace(cfg, ellipse_test=ellipse_test)
+    with torch.no_grad():
+        proj, coverage = project_opencl(*_projection_args(scene)[1], cfg)
+    got = intersect_tiles_opencl(proj, coverage, scene["opacities"], cfg)
+    want = intersect_tiles_reference(proj, cfg)  # the bounding-box pairs
+    assert want.n_pairs > 100
+    if not ellipse_test:
+        for k in ("tile_start", "tile_end", "sorted_gid", "order", "offsets", "counts"):
+            assert torch.equal(getattr(got, k), getattr(want, k)), k
+        return
+    # the exact test keeps a subset of the box pairs, in the same (tile, depth) order
+    assert 0 < got.n_pairs < want.n_pairs
+    assert bool((got.counts <= want.counts).all())
+    for t in torch.nonzero(got.tile_end > got.tile_start).squeeze(1).tolist():
+        kept = got.sorted_gid[got.tile_start[t]:got.tile_end[t]].tolist()
+        box = want.sorted_gid[want.tile_start[t]:want.tile_end[t]].tolist()
+        position = [box.index(g) for g in kept]
+        assert position == sorted(position), t
+
+
+@needs_opencl
+@pytest.mark.parametrize("mode,bg", [("RGB+ED", True), ("RGB", False)])
+def test_composite_stage_matches_reference(mode, bg):
+    from volsplat_cl.ops.rasterize import (Projection, composite_dense_reference,
+                                           composite_opencl, intersect_tiles_reference,
+                                           project_reference)
+    scene, cfg = _stage_inputs(mode)
+    with torch.no_grad():
+        proj = project_reference(*_projection_args(scene)[1], cfg)
+    tiles = intersect_tiles_reference(proj, cfg)  # the torch stage 2: stage 3 alone
+    outs, grads = [], []
+    for composite in (composite_opencl, composite_dense_reference):
+        leaves = {k: getattr(proj, k).clone().requires_grad_(True)
+                  for k in ("means2d", "conics", "feats")}
+        opac = scene["opacities"].clone().requires_grad_(True)
+        # backgrounds of the composited channels: the depth channel's is 0 (as rasterization's)
+        back = torch.rand(2, proj.feats.shape[-1], generator=torch.Generator().manual_seed(2))
+        back[:, proj.feats.shape[-1] - int(cfg.with_depth):] = 0
+        back = back.requires_grad_(True) if bg else None
+        p = Projection(leaves["means2d"], leaves["conics"], proj.depths, leaves["feats"],
+                       proj.extents, proj.valid)
+        args = (p, opac, back, tiles, cfg) if composite is composite_opencl else (p, opac, back,
+                                                                                  cfg)
+        render, alphas = composite(*args)[:2]
+        g = torch.Generator().manual_seed(9)
+        loss = ((render * torch.randn(render.shape, generator=g)).sum()
+                + (alphas * torch.randn(alphas.shape, generator=g)).sum())
+        loss.backward()
+        outs.append((render.detach(), alphas.detach()))
+        grads.append(dict(leaves, opacities=opac, **({"backgrounds": back} if bg else {})))
+    assert_close_scaled(outs[0][0], outs[1][0], 1e-5, "render")
+    assert_close_scaled(outs[0][1], outs[1][1], 1e-5, "alphas")
+    for k in grads[1]:
+        assert_close_scaled(grads[0][k].grad, grads[1][k].grad, 1e-4, f"grad {k}")
+
+
+def _stage_state(output, inputs):
+    """Weak references to what the rasterizer's stage nodes saved for the backward, less the
+    caller's own input tensors (which outlive the graph anyway)."""
+    import weakref
+
+    seen, todo, refs = set(), [output.grad_fn], []
+    while todo:
+        node = todo.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        if type(node).__name__.endswith("OpenCLBackward"):
+            refs += [weakref.ref(t) for t in node.saved_tensors
+                     if t is not None and not any(t is x for x in inputs)]
+        todo += [f for f, _ in node.next_functions]
+    return refs
+
+
 @needs_opencl
 def test_forward_state_is_freed_with_the_graph():
     """The device buffers of a forward live exactly as long as its autograd graph: without gc
-    (a cycle through the C++ graph is invisible to it), dropping the outputs after the
-    backward frees them. Training leaked a few MB per step before this held."""
-    import weakref
+    (a cycle through the C++ graph is invisible to it), dropping the outputs frees them, after
+    a backward or without one. Training leaked a few MB per step before this held."""
+    import gc
 
     scene = make_scene(300, 1, 32, 32, seed=5, sh_degree=1)
     params = {k: scene[k].clone().requires_grad_() for k in
               ("means", "quats", "scales", "opacities", "colors")}
-    img, alpha, _ = rasterization(**params, viewmats=scene["viewmats"], Ks=scene["Ks"], width=32,
-                                  height=32, sh_degree=1, backend="opencl")
-    state = weakref.ref(img.grad_fn.f)
-    (img.sum() + alpha.sum()).backward()
-    assert state() is not None  # until the outputs go
-    del img, alpha
-    assert state() is None
+    inputs = list(params.values()) + [scene["viewmats"], scene["Ks"]]
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for with_backward in (True, False):
+            img, alpha, _ = rasterization(**params, viewmats=scene["viewmats"], Ks=scene["Ks"],
+                                          width=32, height=32, sh_degree=1, backend="opencl")
+            state = _stage_state(img, inputs)
+            # both stage nodes (projection, compositing) hold state until the outputs go
+            assert len(state) >= 10 and all(r() is not None for r in state)
+            if with_backward:
+                (img.sum() + alpha.sum()).backward()
+            del img, alpha
+            assert all(r() is None for r in state), with_backward
+    finally:
+        if gc_was_enabled:
+            gc.enable()
 
 
 @needs_opencl
@@ -327,7 +463,7 @@ def _stress_scenes():
     base = make_scene(60, 1, W, H, seed=21)
     out = {}
     # covariances with condition number 1e8 (eigenvalues 1e-4 .. 1e4 times 1e-4), rotated
-    from volsplat_cl.ops.rasterize import quat_scale_to_covar
+    from volsplat_cl.gaussian_math import quat_scale_to_covar
     s = base["scales"].clone()
     s[:, 0], s[:, 1], s[:, 2] = 1e-4, 1e-2 * 1e-0, 1.0
     out["cond1e8"] = dict(base, covars=quat_scale_to_covar(base["quats"], s * 0.1), quats=None,

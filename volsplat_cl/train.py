@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig, read_index
-from .data.dataset import ChunkCache, _example
+from .data.dataset import ChunkCache, make_example
 from .io import atomic_output, write_json
 from .model.volsplat import VolSplat, VolSplatConfig
 from .runtime import use_backend
@@ -122,7 +122,7 @@ class StepExamples(Dataset):
         else:
             raise ValueError(f"{self.cfg.data}: no scene has enough frames for a context gap "
                              f"of {self.cfg.min_gap}")
-        out = _example(raw, path, self.dataset_config, context, target, 0)
+        out = make_example(raw, path, self.dataset_config, context, target, 0)
         if self.flip and bool(torch.rand((), generator=gen) < 0.5):
             out["context"], out["target"] = flip_views(out["context"]), flip_views(out["target"])
         if self.augment:
@@ -468,22 +468,26 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None)
     scope = use_backend(cfg.backend) if cfg.backend else contextlib.nullcontext()
     with scope:
         for batch in loader:
+            t_step = time.perf_counter()
             if cfg.stage == "depth":
                 loss, parts = depth_stage_loss(model, batch)
-                num_gaussians, images = 0.0, batch["context"]["images"].shape[:2]
+                num_gaussians, views = 0.0, batch["context"]["images"].shape[:2]
             else:
                 pred, gaussians, aux = render_targets(model, batch)
                 loss, parts = compute_loss(cfg, pred, batch, aux)
                 num_gaussians = gaussians.num / max(1, gaussians.batch_size)
-                images = pred.shape[:2]
+                views = pred.shape[:2]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
             sched.step()
             step += 1
-            images_since += images[0] * images[1] * world
+            images = views[0] * views[1] * world
+            images_since += images
+            seconds = time.perf_counter() - t_step  # this step's compute, data loading excluded
             record = {"step": step, "loss": float(loss.detach()), "grad_norm": float(grad_norm),
+                      "sec_per_step": seconds, "images_per_sec": images / max(1e-9, seconds),
                       "gaussians": num_gaussians,
                       "lr": sched.get_last_lr()[0], **{k: float(v) for k, v in parts.items()}}
             if cfg.eval_every and step % cfg.eval_every == 0 and rank == 0:

@@ -13,7 +13,7 @@ from torch import nn
 
 from ..ops.cost_volume import (inverse_depth_candidates, plane_sweep_cost_volume,
                                soft_argmax_depth)
-from .backbone import _norm
+from .backbone import group_norm
 from .geometry import nearest_views, relative_pose
 from .matching import ncc_cost_volume
 
@@ -40,8 +40,8 @@ class DepthConfig:
 class _ResBlock(nn.Module):
     def __init__(self, c: int, groups: int):
         super().__init__()
-        self.body = nn.Sequential(nn.Conv2d(c, c, 3, 1, 1), _norm(c, groups), nn.GELU(),
-                                  nn.Conv2d(c, c, 3, 1, 1), _norm(c, groups))
+        self.body = nn.Sequential(nn.Conv2d(c, c, 3, 1, 1), group_norm(c, groups), nn.GELU(),
+                                  nn.Conv2d(c, c, 3, 1, 1), group_norm(c, groups))
 
     def forward(self, x):
         return F.gelu(x + self.body(x))
