@@ -364,16 +364,16 @@ def export_checkpoint(src: str, dst: str, command: Optional[str] = None) -> Dict
 # the loop
 
 
-TRAIN_STAGES = ("full", "depth")
-
-
 def init_weights(model: VolSplat, path: str) -> List[str]:
-    """Copy the weights of the checkpoint at ``path`` whose names and shapes match ``model``'s
-    (a depth-stage run into a full model, for one); returns the names left at initialisation."""
+    """Copy into ``model`` the weights the checkpoint at ``path`` trained: all of them, or for
+    a depth-stage run the backbone and depth stages only (its other weights never learned).
+    Returns the names left at initialisation."""
     state = torch.load(path, map_location="cpu", weights_only=False)
     weights = state.get("model") if isinstance(state, dict) else None
     if not isinstance(weights, dict):
         raise ValueError(f"--init-from {path}: not a volsplat-cl checkpoint (no 'model' weights)")
+    if state.get("train_config", {}).get("stage") == "depth":
+        weights = {k: v for k, v in weights.items() if k.startswith(("backbone.", "depth."))}
     own = model.state_dict()
     mismatched = [k for k, v in weights.items() if k in own and own[k].shape != v.shape]
     if mismatched:
@@ -384,6 +384,9 @@ def init_weights(model: VolSplat, path: str) -> List[str]:
         raise ValueError(f"--init-from {path}: no weight matches this model")
     model.load_state_dict(taken, strict=False)
     return sorted(set(own) - set(taken))
+
+
+TRAIN_STAGES = ("full", "depth")
 
 
 def _distributed() -> bool:
