@@ -87,7 +87,8 @@ __kernel void cost_volume_pack(__global const real_t *feats, const uint images, 
     /* 3D launch (pixel block, channel block, image): neighbouring work-items stream along the
      * same input rows; no div/rem index arithmetic */
     const uint pb = get_global_id(0), cb = get_global_id(1), img = get_global_id(2);
-    if (cb >= NVEC || pb * VEC >= rows || img >= images) return;
+    /* dim 1 is launched as exactly NVEC with local size 1 (no cb test: see cost_volume_unpack) */
+    if (pb * VEC >= rows || img >= images) return;
     const uint c0 = cb * VEC, p0 = pb * VEC;
     real_t tile[VEC][VEC]; /* [pixel][channel] */
     for (uint ci = 0; ci < VEC; ++ci) {
@@ -113,7 +114,10 @@ __kernel void cost_volume_pack(__global const real_t *feats, const uint images, 
 __kernel void cost_volume_unpack(__global const real_t *rows, const uint images, const uint c_out,
                                  const uint hw, const ulong out_offset, __global real_t *out) {
     const uint pb = get_global_id(0), cb = get_global_id(1), img = get_global_id(2);
-    if (pb * VEC >= hw || cb >= NVEC || img >= images) return;
+    /* dim 1 is launched as exactly NVEC with local size 1. A `cb >= NVEC` test here, redundant,
+     * crashes Intel's CPU compiler 2025.3-2026.2 for NVEC=1 (SimplifyCFG: "Illegal instruction",
+     * tests/intel_ocl_nvec1_repro.py) */
+    if (pb * VEC >= hw || img >= images) return;
     const uint c0 = cb * VEC, p0 = pb * VEC;
     real_t tile[VEC][VEC]; /* [channel][pixel] */
     for (uint pi = 0; pi < VEC; ++pi) {
