@@ -145,6 +145,17 @@ def test_per_pixel_depths_odd_sizes_and_channels():
 
 
 @needs_opencl
+@pytest.mark.parametrize("B,S,C,h,w,D", [(2, 3, 33, 17, 23, 12), (1, 1, 1, 7, 5, 3),
+                                         (3, 2, 65, 9, 31, 4)])
+def test_odd_shapes_values_and_gradients(B, S, C, h, w, D):
+    # Channel counts one past a vector width, prime image sides, several sources and batches:
+    # every tail of the packing, binning and tile loops. (2, 3, 33, 17, 23, 12) once gave the
+    # right costs and gradients off by 0.8 relative on rusticl 22.3.6 (llvmpipe's loop limit).
+    check_against_reference(make_case(B=B, S=S, C=C, h=h, w=w, D=D, seed=B * S + C),
+                            stats_slack=1e-3)
+
+
+@needs_opencl
 def test_far_and_near_points():
     args = make_case(B=1, S=2, C=20, h=12, w=10, D=4, seed=7)
     args[5] = torch.tensor([[1e-3, 2e-3, 1e3, 1e4]], dtype=torch.float64)

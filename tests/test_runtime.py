@@ -121,7 +121,11 @@ def test_program_cache_and_build_error():
     rt = runtime.get_runtime()
     a = rt.program("scan_sort")
     assert rt.program("scan_sort") is a
-    assert rt.program("scan_sort", {"REAL_IS_DOUBLE": 1}) is not a or not rt.limits.fp64
+    if rt.limits.fp64:  # the fp64 specialisation only builds where the device has cl_khr_fp64
+        assert rt.program("scan_sort", {"REAL_IS_DOUBLE": 1}) is not a
+    else:
+        with pytest.raises(runtime.DeviceFeatureError, match="fp64"):
+            rt.real_defines(torch.float64)
     with pytest.raises(FileNotFoundError):
         rt.program("no_such_family")
     # a specialisation that does not compile: the error carries the compiler's log
@@ -163,6 +167,11 @@ def test_radix_sort_pairs_stable(n, bits):
 
 @requires_opencl
 def test_fallback_warning_is_not_raised_when_device_exists():
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    # Only the fallback is under test: a driver may print a build log (Intel's is never empty),
+    # which pyopencl passes on as a warning of its own.
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert runtime.resolve_backend("auto", torch.float32) == "opencl"
         voxel_scatter_mean(torch.rand(20, 3), torch.rand(20, 2), 0.2, backend="auto")
+    fallback = [str(w.message) for w in caught if str(w.message).startswith("volsplat-cl")]
+    assert not fallback, fallback

@@ -13,6 +13,15 @@ import numpy as np
 import torch
 
 
+def cache_dir() -> pathlib.Path:
+    """``$VOLSPLAT_CACHE`` if set, else ``$XDG_CACHE_HOME/volsplat-cl`` (default ~/.cache/volsplat-cl)."""
+    env = os.environ.get("VOLSPLAT_CACHE")
+    if env:
+        return pathlib.Path(env).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return pathlib.Path(xdg) / "volsplat-cl"
+
+
 @contextlib.contextmanager
 def atomic_output(path: str, suffix: Optional[str] = None) -> Iterator[str]:
     """A temp file name beside ``path`` to write to; on a clean exit it is renamed over ``path``
