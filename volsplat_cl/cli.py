@@ -8,7 +8,7 @@ from typing import List, Optional
 
 
 def _cmd_devices(args: argparse.Namespace) -> int:
-    from . import runtime
+    from . import device_choice, runtime
 
     devices = runtime.list_devices()
     oclgrind = runtime.OCLGRIND_ICD
@@ -19,27 +19,62 @@ def _cmd_devices(args: argparse.Namespace) -> int:
     if not devices:
         print("no OpenCL platform/device found; ops run on the torch backend")
         return 0
+    cl_dir = runtime.find_cl_dir()
+    checked = []
+    if args.check:
+        spec = os.environ.get("VOLSPLAT_CL_DEVICE")
+        real = [d for d in devices if not runtime._is_simulator(d)]
+        checked = [runtime._choose([(d, None) for d in devices], spec)[0]] if spec else real
+        for d in checked:
+            print(f"checking [{d.index}] {d.label} ...", flush=True)
+            _print_checks(device_choice.run_selftest(d, cl_dir))
     try:
-        chosen = runtime.get_runtime().info.index
+        rt = runtime.get_runtime()
+        chosen = rt.info.index
     except runtime.OpenCLUnavailable as exc:
-        chosen = None
+        rt, chosen = None, None
         print(f"no device chosen: {exc}")
     for d in devices:
         lim = d.limits
         mark = "*" if d.index == chosen else " "
         print(f"{mark} [{d.index}] {d.platform}: {d.name}")
-        print(f"      type {d.type}, {d.version}, compute units {lim.compute_units}, "
-              f"max work-group {lim.max_work_group_size}, local mem {lim.local_mem_size // 1024} KiB")
+        print(f"      type {d.type}, {d.version}, driver {d.driver}, compute units "
+              f"{lim.compute_units}, max work-group {lim.max_work_group_size}, local mem "
+              f"{lim.local_mem_size // 1024} KiB")
         print(f"      fp64 {'yes' if lim.fp64 else 'no'}, fp16 {'yes' if lim.fp16 else 'no'}, "
               f"int64 atomics {'yes' if lim.int64_atomics else 'no'}, "
               f"host-unified memory {'yes' if lim.host_unified_memory else 'no'}")
-    if chosen is not None:
-        rt = runtime.get_runtime()
-        print(f"chosen: [{chosen}] {rt.device_name} (VOLSPLAT_CL_DEVICE="
-              f"{os.environ.get('VOLSPLAT_CL_DEVICE', '<unset>')})")
+        print(f"      self-test: {_verdict_line(device_choice.cached_verdict(d, cl_dir), d, runtime)}")
+    if rt is not None:
+        print(f"chosen: [{chosen}] {rt.device_name}: {rt.choice_reason}")
         if rt.limits != rt.info.limits:
             print(f"limits narrowed by VOLSPLAT_CL_LIMITS: {rt.limits}")
-    return 0
+    untrusted = [d for d in checked if not (device_choice.cached_verdict(d, cl_dir) or {}).get("trusted")]
+    return 1 if untrusted else 0
+
+
+def _verdict_line(verdict, device, runtime) -> str:
+    if runtime._is_simulator(device):
+        return "not run (a simulator)"
+    if verdict is None:
+        return "not run yet for this driver and these kernels (volsplat-cl devices --check)"
+    if verdict.get("trusted"):
+        return (f"trustworthy ({verdict.get('reason')}; calibration "
+                f"{float(verdict.get('calibration_ms') or 0):.1f} ms)")
+    return f"NOT trustworthy: {verdict.get('reason')}"
+
+
+def _print_checks(verdict) -> None:
+    """One line per check with its max errors (relative to the largest fp64 value)."""
+    for row in verdict.get("cases", []):
+        errors = "".join(f", {what} {row[key]:.2g} (tol {row[tol]:g})"
+                         for what, key, tol in (("values", "fwd_rel_err", "fwd_tol"),
+                                                ("gradients", "bwd_rel_err", "bwd_tol"))
+                         if key in row)
+        note = f": {row['error']}" if row.get("error") else ""
+        print(f"    {'ok  ' if row['ok'] else 'FAIL'} {row['family']}/{row['case']}{errors}{note}")
+    verdict_text = "trustworthy" if verdict.get("trusted") else "NOT trustworthy"
+    print(f"  -> {verdict_text}: {verdict.get('reason')}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,6 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="OpenCL device index or name substring (default: $VOLSPLAT_CL_DEVICE)")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("devices", help="list OpenCL platforms/devices and the chosen one")
+    p.add_argument("--check", action="store_true",
+                   help="self-test every device (or the one --device names) against the torch "
+                        "references, values and gradients; exit status 1 if one is not "
+                        "trustworthy")
     p.set_defaults(func=_cmd_devices)
     # Sub-commands with parsers of their own take the rest of the command line verbatim.
     for name, helptext in (("train", "train VolSplat (torchrun for several processes)"),

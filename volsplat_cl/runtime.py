@@ -7,6 +7,11 @@ falls back to the torch reference with one warning when none is; "opencl" raises
 
 * ``VOLSPLAT_BACKEND``   default backend for ops called with ``backend=None``.
 * ``VOLSPLAT_CL_DEVICE`` device index (as ``volsplat-cl devices`` numbers them) or a name substring.
+  Without it the default is the fastest device that passes the self-test (see
+  :mod:`volsplat_cl.device_choice`); a named device that fails it is refused, with the reason.
+* ``VOLSPLAT_CL_SKIP_SELFTEST=1`` trusts devices without their self-test verdict (a device
+  known to give wrong values can then be used, to study it); the default is then the first GPU,
+  else the first CPU driver.
 * ``VOLSPLAT_CL_LIMITS`` pretend the device is smaller than it is, e.g.
   ``max_work_group_size=64,local_mem_size=16384,fp64=0,int64_atomics=0``; kernels choose launch
   shapes from :attr:`Runtime.limits`, so this exercises the paths of small mobile GPUs
@@ -159,6 +164,7 @@ class DeviceInfo:
     version: str
     type: str
     limits: DeviceLimits
+    driver: str = ""
 
     @property
     def label(self) -> str:
@@ -252,7 +258,7 @@ def _enumerate() -> List[Tuple[DeviceInfo, object]]:
         for dev in devices:
             info = DeviceInfo(index=len(found), platform=plat.name.strip(), name=dev.name.strip(),
                               version=dev.version.strip(), type=_type_name(cl, dev.type),
-                              limits=_device_limits(dev))
+                              limits=_device_limits(dev), driver=dev.driver_version.strip())
             found.append((info, dev))
     return found
 
@@ -289,6 +295,30 @@ def _choose(found, spec: Optional[str]):
     gpus = [f for f in real if "GPU" in f[0].type]
     cpus = [f for f in real if "CPU" in f[0].type]
     return (gpus or cpus or real)[0]
+
+
+def _choose_trusted(found, spec: Optional[str]):
+    """(info, device, why): the named device if it passes the self-test, else the fastest that
+    does (see volsplat_cl.device_choice); OpenCLUnavailable with the reason otherwise."""
+    from . import device_choice  # noqa: WPS433 (it needs the package's io helpers)
+    skip = os.environ.get("VOLSPLAT_CL_SKIP_SELFTEST", "0").strip() not in ("", "0")
+    if spec or skip or not found:
+        info, dev = _choose(found, spec)
+        if skip or _is_simulator(info):
+            return info, dev, ("VOLSPLAT_CL_SKIP_SELFTEST=1" if skip else "a simulator, by name")
+        verdict = device_choice.verdict(info, find_cl_dir())
+        if not verdict.get("trusted"):
+            raise OpenCLUnavailable(f"VOLSPLAT_CL_DEVICE={spec}: {info.label} failed the "
+                                    f"self-test: {verdict.get('reason')} (volsplat-cl devices "
+                                    "--check; VOLSPLAT_CL_SKIP_SELFTEST=1 uses it anyway)")
+        return info, dev, f"VOLSPLAT_CL_DEVICE={spec}; it passed the self-test"
+    real = [f for f in found if not _is_simulator(f[0])]
+    if not real:
+        return found[0] + ("the only device found (a simulator)",)
+    best, why = device_choice.choose_default([f[0] for f in real], find_cl_dir())
+    if best is None:
+        raise OpenCLUnavailable(why)
+    return best, dict((f[0].index, f[1]) for f in real)[best.index], why
 
 
 # --------------------------------------------------------------------------------------------
@@ -378,6 +408,7 @@ class Runtime:
         self._kernels: Dict[Tuple[int, str], object] = {}
         self._lock = threading.Lock()
         self.cl_dir = find_cl_dir()
+        self.choice_reason = ""  # why get_runtime chose this device (volsplat-cl devices shows it)
         self.synchronous = os.environ.get("VOLSPLAT_CL_SYNC", "0").strip() not in ("", "0")
         self._in_flight: List[torch.Tensor] = []
 
@@ -579,8 +610,9 @@ def get_runtime() -> Runtime:
         if _runtime_error is not None:
             raise _runtime_error
         try:
-            info, dev = _choose(_enumerate(), os.environ.get("VOLSPLAT_CL_DEVICE"))
+            info, dev, why = _choose_trusted(_enumerate(), os.environ.get("VOLSPLAT_CL_DEVICE"))
             _runtime = Runtime(info, dev)
+            _runtime.choice_reason = why
         except OpenCLUnavailable as exc:
             _runtime_error = exc
             raise
