@@ -35,10 +35,12 @@ _CHILD_UNSET = ("VOLSPLAT_CL_LIMITS", "VOLSPLAT_CL_SYNC", "VOLSPLAT_BACKEND")
 
 
 def _sources_hash(cl_dir: pathlib.Path) -> str:
+    """The kernels and the checks run on them: a change to either calls for a new verdict."""
+    here = pathlib.Path(__file__).resolve().parent
+    paths = [p for p in sorted(cl_dir.iterdir()) if p.suffix in (".cl", ".h")]
     digest = hashlib.sha256()
-    for path in sorted(cl_dir.iterdir()):
-        if path.suffix in (".cl", ".h"):
-            digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    for path in paths + [here / "selftest.py", here / "stress.py"]:
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
     return digest.hexdigest()[:16]
 
 

@@ -1,0 +1,130 @@
+"""The device self-test and the default-device choice built on it.
+
+The choice tests give every device a verdict in a private cache (VOLSPLAT_CACHE), so they test
+the policy (which device, which reason, refusal, fallback) without running a self-test; the
+self-test itself runs for real on the chosen device."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from conftest import requires_opencl
+from volsplat_cl import device_choice, runtime, selftest, stress
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _cli(args, env_extra):
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("VOLSPLAT_CL_DEVICE", "VOLSPLAT_CL_SKIP_SELFTEST")}
+    env.update(env_extra)
+    return subprocess.run([sys.executable, "-m", "volsplat_cl.cli", *args], env=env, cwd=REPO,
+                          capture_output=True, text=True, timeout=600)
+
+
+def _write_verdicts(cache, verdicts):
+    """verdicts: {device index: (trusted, calibration_ms)} for every non-simulator device."""
+    cl_dir = runtime.find_cl_dir()
+    devices = {d.index: d for d in runtime.list_devices()}
+    for index, (trusted, ms) in verdicts.items():
+        d = devices[index]
+        key = device_choice.fingerprint(d, cl_dir)
+        path = cache / "devices" / device_choice._verdict_path(key).name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"fingerprint": key, "trusted": trusted, "calibration_ms": ms,
+                                    "reason": "all checks passed" if trusted else "planted failure",
+                                    "cases": []}))
+
+
+def _real_devices():
+    return [d for d in runtime.list_devices() if not runtime._is_simulator(d)]
+
+
+@requires_opencl
+def test_loop_probe_passes_on_the_chosen_device():
+    assert selftest.loop_probe(runtime.get_runtime()) is None
+
+
+@requires_opencl
+def test_self_test_flags_wrong_gradients(monkeypatch):
+    # A voxel backward off by 1e-3 relative (as from a sum cut short) must fail its cases.
+    exact = stress._vox_run
+
+    def skewed(inputs, backend, upstream=None):
+        outs, grads = exact(inputs, backend, upstream)
+        return outs, [g * (1 + 1e-3) for g in grads] if backend == "opencl" else grads
+    monkeypatch.setattr(stress, "_vox_run", skewed)
+    voxel_cases = [c for c in selftest.cases() if c.family == "voxel"]
+    monkeypatch.setattr(selftest, "cases", lambda: voxel_cases)
+    report = selftest.check_current_device()
+    failed = {(r["family"], r["case"]) for r in report["cases"] if not r["ok"]}
+    assert failed == {("voxel", "2000 points"), ("voxel", "1e5 points in one voxel")}
+    assert not report["trusted"] and "voxel" in report["reason"]
+
+
+@pytest.fixture
+def planted_cache(tmp_path, monkeypatch):
+    """A private verdict cache for this process; the process's runtime is chosen afresh after."""
+    monkeypatch.setenv("VOLSPLAT_CACHE", str(tmp_path))
+    monkeypatch.delenv("VOLSPLAT_CL_DEVICE", raising=False)
+    monkeypatch.delenv("VOLSPLAT_CL_SKIP_SELFTEST", raising=False)
+    runtime.reset_runtime()
+    yield tmp_path
+    monkeypatch.undo()
+    runtime.reset_runtime()
+
+
+@requires_opencl
+def test_default_is_the_fastest_trusted_device(planted_cache):
+    real = _real_devices()
+    _write_verdicts(planted_cache, {d.index: (True, 100.0 - d.index) for d in real})
+    info, _, why = runtime._choose_trusted(runtime._enumerate(), None)
+    assert info.index == real[-1].index
+    assert ("fastest" if len(real) > 1 else "only device") in why
+
+
+@requires_opencl
+def test_untrusted_devices_are_never_chosen(planted_cache, monkeypatch):
+    real = _real_devices()
+    # every device but the slowest fails: the slowest is the default
+    first = real[0].index
+    _write_verdicts(planted_cache, {d.index: (d.index == first, 50.0 if d.index == first else 1.0)
+                                    for d in real})
+    info, _, why = runtime._choose_trusted(runtime._enumerate(), None)
+    assert info.index == first and ("planted failure" in why) == (len(real) > 1)
+    # none trusted: "auto" falls back to torch with one warning; named, a device is refused
+    _write_verdicts(planted_cache, {d.index: (False, None) for d in real})
+    with pytest.warns(RuntimeWarning, match="planted failure.*using the torch backend") as caught:
+        for _ in range(3):
+            assert runtime.resolve_backend("auto", torch.float32) == "torch"
+    assert len([w for w in caught if str(w.message).startswith("volsplat-cl")]) == 1
+    with pytest.raises(runtime.OpenCLUnavailable, match="VOLSPLAT_CL_DEVICE=.*planted failure"):
+        runtime._choose_trusted(runtime._enumerate(), str(first))
+    # the escape hatch
+    monkeypatch.setenv("VOLSPLAT_CL_SKIP_SELFTEST", "1")
+    _, _, why = runtime._choose_trusted(runtime._enumerate(), str(first))
+    assert "VOLSPLAT_CL_SKIP_SELFTEST" in why
+
+
+@requires_opencl
+def test_devices_check_reports_errors(tmp_path, monkeypatch):
+    index = runtime.get_runtime().info.index
+    out = _cli(["--device", str(index), "devices", "--check"], {"VOLSPLAT_CACHE": str(tmp_path)})
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "-> trustworthy" in out.stdout
+    for family in ("cost_volume", "voxel", "sparse_conv", "rasterize"):
+        assert f"ok   {family}/" in out.stdout
+    assert "values " in out.stdout and "gradients " in out.stdout
+    assert f"chosen: [{index}]" in out.stdout and "passed the self-test" in out.stdout
+    # the verdict it wrote is the one the next process start reads
+    monkeypatch.setenv("VOLSPLAT_CACHE", str(tmp_path))
+    d = runtime.list_devices()[index]
+    verdict = device_choice.cached_verdict(d, runtime.find_cl_dir())
+    assert verdict["trusted"] is True and verdict["calibration_ms"] > 0
+    rows = [r for r in verdict["cases"] if "fwd_rel_err" in r]
+    assert {r["family"] for r in rows} == {"cost_volume", "voxel", "sparse_conv", "rasterize"}
+    for r in rows:
+        assert r["ok"] and r["fwd_rel_err"] <= r["fwd_tol"] and r["bwd_rel_err"] <= r["bwd_tol"]
