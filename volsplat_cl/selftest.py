@@ -9,7 +9,7 @@
 * each kernel family's small case, values and gradients in float32 against the float64 torch
   reference, with the cases' machinery and tolerances of :mod:`volsplat_cl.stress` (a relative
   max error per case);
-* on a device that passes, a calibration: the median time of a small sparse-convolution
+* on a device that passes, a calibration: the shortest time of a small sparse-convolution
   forward+backward (the hottest kernel in training), which ranks the trusted devices.
 
 ``python -m volsplat_cl.selftest`` prints the report of the device VOLSPLAT_CL_DEVICE names as
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import statistics
 import sys
 import time
 from typing import Dict, List, Optional
@@ -91,11 +90,13 @@ def cases() -> List[StressCase]:
     ]
 
 
-def calibration_ms(repeats: int = 5) -> float:
-    """Median ms of a sparse-conv forward+backward: 4000 sites in 32^3, 32 -> 32 channels."""
+def calibration_ms(repeats: int = 7) -> float:
+    """The fastest of ``repeats`` sparse-conv forward+backward passes (8000 sites in 40^3,
+    32 -> 32 channels, ~10 ms on a 2-core CPU driver): large enough that the GEMMs, not the
+    launches, take the time; the minimum, because a busy machine only ever adds time."""
     from .ops import sparse_conv3d
     g = stress._gen(12)
-    ijk = torch.unique(torch.randint(0, 32, (4000, 3), generator=g), dim=0)
+    ijk = torch.unique(torch.randint(0, 40, (8000, 3), generator=g), dim=0)
     coords = torch.cat([torch.zeros(ijk.shape[0], 1, dtype=torch.long), ijk], 1).int()
     feats = torch.randn(coords.shape[0], 32, generator=g).requires_grad_(True)
     weight = (torch.randn(27, 32, 32, generator=g) / math.sqrt(27 * 32)).requires_grad_(True)
@@ -110,7 +111,7 @@ def calibration_ms(repeats: int = 5) -> float:
         t0 = time.perf_counter()
         step()
         times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
+    return min(times)
 
 
 def check_current_device() -> Dict[str, object]:
