@@ -36,6 +36,8 @@ from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from . import device_choice
+
 BACKENDS = ("auto", "opencl", "torch")
 # Where Debian's oclgrind package puts its ICD library (the simulator the Oclgrind tests use).
 OCLGRIND_ICD = os.environ.get("VOLSPLAT_OCLGRIND_ICD", "/usr/lib/oclgrind/liboclgrind-rt-icd.so")
@@ -300,7 +302,6 @@ def _choose(found, spec: Optional[str]):
 def _choose_trusted(found, spec: Optional[str]):
     """(info, device, why): the named device if it passes the self-test, else the fastest that
     does (see volsplat_cl.device_choice); OpenCLUnavailable with the reason otherwise."""
-    from . import device_choice  # noqa: WPS433 (it needs the package's io helpers)
     skip = os.environ.get("VOLSPLAT_CL_SKIP_SELFTEST", "0").strip() not in ("", "0")
     if spec or skip or not found:
         info, dev = _choose(found, spec)
