@@ -3,8 +3,6 @@ import os
 import pytest
 import torch
 
-from volsplat_cl.runtime import opencl_available
-
 
 def pytest_report_header(config):
     from volsplat_cl.runtime import default_backend, get_runtime
@@ -22,9 +20,20 @@ def _seed():
 
 # Tests that exercise the OpenCL path by name skip (with a reason) when no device is found,
 # and when VOLSPLAT_BACKEND=torch asks for a run of the suite without OpenCL.
-requires_opencl = pytest.mark.skipif(
-    os.environ.get("VOLSPLAT_BACKEND", "").lower() == "torch" or not opencl_available(),
-    reason="no OpenCL device (or VOLSPLAT_BACKEND=torch)")
+def _why_no_opencl():
+    """None where the OpenCL cases can run, else why not (a refused device says why)."""
+    from volsplat_cl.runtime import OpenCLUnavailable, get_runtime
+    if os.environ.get("VOLSPLAT_BACKEND", "").lower() == "torch":
+        return "VOLSPLAT_BACKEND=torch"
+    try:
+        get_runtime()
+    except OpenCLUnavailable as exc:
+        return f"no OpenCL device: {exc}"
+    return None
+
+
+_NO_OPENCL = _why_no_opencl()
+requires_opencl = pytest.mark.skipif(_NO_OPENCL is not None, reason=str(_NO_OPENCL))
 
 
 def requires_fp64():
