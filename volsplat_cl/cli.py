@@ -20,14 +20,14 @@ def _cmd_devices(args: argparse.Namespace) -> int:
         print("no OpenCL platform/device found; ops run on the torch backend")
         return 0
     cl_dir = runtime.find_cl_dir()
-    checked = []
+    checked = {}  # device index -> the fresh verdict
     if args.check:
         spec = os.environ.get("VOLSPLAT_CL_DEVICE")
         real = [d for d in devices if not runtime._is_simulator(d)]
-        checked = [runtime._choose([(d, None) for d in devices], spec)[0]] if spec else real
-        for d in checked:
+        for d in [runtime._choose([(d, None) for d in devices], spec)[0]] if spec else real:
             print(f"checking [{d.index}] {d.label} ...", flush=True)
-            _print_checks(device_choice.run_selftest(d, cl_dir))
+            checked[d.index] = device_choice.run_selftest(d, cl_dir)
+            _print_checks(checked[d.index])
     try:
         rt = runtime.get_runtime()
         chosen = rt.info.index
@@ -44,13 +44,13 @@ def _cmd_devices(args: argparse.Namespace) -> int:
         print(f"      fp64 {'yes' if lim.fp64 else 'no'}, fp16 {'yes' if lim.fp16 else 'no'}, "
               f"int64 atomics {'yes' if lim.int64_atomics else 'no'}, "
               f"host-unified memory {'yes' if lim.host_unified_memory else 'no'}")
-        print(f"      self-test: {_verdict_line(device_choice.cached_verdict(d, cl_dir), d, runtime)}")
+        verdict = checked.get(d.index) or device_choice.cached_verdict(d, cl_dir)
+        print(f"      self-test: {_verdict_line(verdict, d, runtime)}")
     if rt is not None:
         print(f"chosen: [{chosen}] {rt.device_name}: {rt.choice_reason}")
         if rt.limits != rt.info.limits:
             print(f"limits narrowed by VOLSPLAT_CL_LIMITS: {rt.limits}")
-    untrusted = [d for d in checked if not (device_choice.cached_verdict(d, cl_dir) or {}).get("trusted")]
-    return 1 if untrusted else 0
+    return 0 if all(v.get("trusted") for v in checked.values()) else 1
 
 
 def _verdict_line(verdict, device, runtime) -> str:

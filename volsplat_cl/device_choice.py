@@ -124,12 +124,14 @@ def choose_default(candidates: Sequence, cl_dir: pathlib.Path) -> Tuple[Optional
     if not trusted:
         return None, f"no OpenCL device passed the self-test ({refused})"
     trusted.sort(key=lambda cv: float(cv[1].get("calibration_ms") or float("inf")))
-    best, best_v = trusted[0]
+    best = trusted[0][0]
     timings = ", ".join(f"[{c.index}] {float(v.get('calibration_ms') or float('nan')):.1f} ms"
                         for c, v in trusted)
-    why = (f"passed the self-test and is the fastest of {len(trusted)} that did "
-           f"(sparse-conv calibration: {timings})" if len(trusted) > 1 else
-           f"the only device that passed the self-test ({float(best_v.get('calibration_ms') or 0):.1f} ms calibration)")
+    if len(trusted) > 1:
+        why = (f"passed the self-test and is the fastest of {len(trusted)} that did "
+               f"(sparse-conv calibration: {timings})")
+    else:
+        why = f"the only device that passed the self-test (calibration: {timings})"
     if refused:
         why += f"; not trusted: {refused}"
     return best, why
