@@ -24,7 +24,12 @@ def _cmd_devices(args: argparse.Namespace) -> int:
     if args.check:
         spec = os.environ.get("VOLSPLAT_CL_DEVICE")
         real = [d for d in devices if not runtime._is_simulator(d)]
-        for d in [runtime._choose([(d, None) for d in devices], spec)[0]] if spec else real:
+        try:
+            targets = [runtime._choose([(d, None) for d in devices], spec)[0]] if spec else real
+        except runtime.OpenCLUnavailable as exc:  # --device names no device
+            print(f"volsplat-cl devices: error: {exc}", file=sys.stderr)
+            return 2
+        for d in targets:
             print(f"checking [{d.index}] {d.label} ...", flush=True)
             checked[d.index] = device_choice.run_selftest(d, cl_dir)
             _print_checks(checked[d.index])
