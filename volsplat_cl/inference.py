@@ -15,10 +15,12 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import torch
 import torch.nn.functional as F
 
+from .checkpoint import CheckpointError, first_line, read_checkpoint
+from .config import restore
 from .io import (image_size_of, interpolate_cameras, read_cameras_json, read_colmap_text,
                  read_image, save_image, save_video, write_json)
 from .model.gaussians import Gaussians
-from .model.volsplat import VolSplat, render
+from .model.volsplat import VolSplat, VolSplatConfig, render
 from .runtime import use_backend
 
 SHIPPED_CHECKPOINT = "volsplat-cpu-small.pt"
@@ -70,26 +72,65 @@ class LoadedModel:
 
 def load_model(checkpoint: Optional[str] = None) -> LoadedModel:
     """A checkpoint written by ``volsplat-cl train`` (or the shipped one when ``None``), in eval
-    mode, with the near/far and image size of its training run as inference defaults."""
-    from .train import load_model_config
+    mode, with the near/far and image size of its training run as inference defaults.
 
+    The file is read as plain data (:func:`volsplat_cl.checkpoint.read_checkpoint`); its weights
+    are checked against its ``model_config`` on a model without storage before the model is
+    built, so a config claiming a huge model allocates nothing."""
     path = str(shipped_checkpoint()) if checkpoint is None else checkpoint
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # pickle/zip errors carry no file name
-        raise ValueError(f"checkpoint {path} could not be read ({exc})") from None
-    if not isinstance(state, dict) or "model" not in state or "model_config" not in state:
-        raise ValueError(f"checkpoint {path} is not a volsplat-cl checkpoint "
-                         "(needs 'model' and 'model_config')")
-    model = VolSplat(load_model_config(state["model_config"]))
-    model.load_state_dict(state["model"])
+    state = read_checkpoint(path)
+    if "model" not in state or "model_config" not in state:
+        raise CheckpointError(f"checkpoint {path} is not a volsplat-cl checkpoint "
+                              "(needs 'model' and 'model_config')")
+    config = restore(VolSplatConfig, state["model_config"], f"checkpoint {path}: model_config")
+    weights = state["model"]
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        raise CheckpointError(f"checkpoint {path}: 'model' must map parameter names to tensors")
+    _check_weights(path, config, weights)
+    model = VolSplat(config)
+    model.load_state_dict(weights)
     model.eval()
-    tc = state.get("train_config", {})
-    return LoadedModel(model=model, path=path, near=float(tc.get("near", 0.5)),
-                       far=float(tc.get("far", 10.0)),
-                       image_size=tuple(tc.get("image_size", (64, 64))), step=int(state.get("step", 0)))
+    near, far, size = _training_defaults(path, state.get("train_config", {}))
+    step = state.get("step", 0)
+    if not isinstance(step, int) or isinstance(step, bool):
+        raise CheckpointError(f"checkpoint {path}: step must be an integer, got {step!r:.40}")
+    return LoadedModel(model=model, path=path, near=near, far=far, image_size=size, step=step)
+
+
+def _check_weights(path: str, config: VolSplatConfig, weights: Dict[str, torch.Tensor]) -> None:
+    """The checkpoint's tensors against the names and shapes its config implies."""
+    try:
+        with torch.device("meta"):  # parameters without storage: nothing is allocated
+            expected = {k: tuple(v.shape) for k, v in VolSplat(config).state_dict().items()}
+    except (ValueError, RuntimeError, TypeError, ZeroDivisionError) as exc:
+        raise CheckpointError(f"checkpoint {path}: its model_config builds no model "
+                              f"({type(exc).__name__}: {first_line(exc)})") from None
+    missing = sorted(set(expected) - set(weights))
+    unexpected = sorted(set(weights) - set(expected))
+    if missing or unexpected:
+        raise CheckpointError(f"checkpoint {path}: weights do not match its model_config "
+                              f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+    for name, shape in expected.items():
+        if tuple(weights[name].shape) != shape:
+            raise CheckpointError(f"checkpoint {path}: weight {name} has shape "
+                                  f"{list(weights[name].shape)}, its model_config implies {list(shape)}")
+
+
+def _training_defaults(path: str, tc: object) -> Tuple[float, float, Tuple[int, int]]:
+    """near, far and image size of the training run (``train_config``), checked."""
+    if not isinstance(tc, dict):
+        raise CheckpointError(f"checkpoint {path}: train_config must be a dict")
+    near, far, size = tc.get("near", 0.5), tc.get("far", 10.0), tc.get("image_size", (64, 64))
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (near, far)) \
+            or not 0 < near < far < float("inf"):
+        raise CheckpointError(f"checkpoint {path}: train_config needs 0 < near < far, got "
+                              f"near={near!r:.40}, far={far!r:.40}")
+    if not (isinstance(size, (list, tuple)) and len(size) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 1 << 15
+                    for v in size)):
+        raise CheckpointError(f"checkpoint {path}: train_config image_size must be two positive "
+                              f"integers, got {size!r:.60}")
+    return float(near), float(far), (int(size[0]), int(size[1]))
 
 
 # ------------------------------------------------------------------------------ views

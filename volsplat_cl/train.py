@@ -24,6 +24,9 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
+from .checkpoint import (CheckpointError, first_line, numpy_rng_state, read_checkpoint,
+                         set_numpy_rng_state)
+from .config import restore
 from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig, read_index
 from .data.dataset import ChunkCache, _example
 from .io import atomic_output, write_json
@@ -213,13 +216,14 @@ def make_optimizer(cfg: TrainConfig, model):
 
 
 def _rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+    """Every RNG's state as plain data (checkpoints are read with weights_only=True)."""
+    return {"torch": torch.get_rng_state(), "numpy": numpy_rng_state(),
             "python": random.getstate()}
 
 
 def _set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
+    set_numpy_rng_state(state["numpy"])
     random.setstate(state["python"])
 
 
@@ -234,16 +238,10 @@ def save_checkpoint(path: str, model, opt, sched, step: int, cfg: TrainConfig) -
         torch.save(state, tmp)
 
 
-def load_model_config(d: dict) -> VolSplatConfig:
-    from .model.backbone import BackboneConfig
-    from .model.depth import DepthConfig
-    from .model.heads import HeadConfig
-    from .model.lifting import LiftConfig
-    d = dict(d)
-    return VolSplatConfig(backbone=BackboneConfig(**d.pop("backbone")),
-                          depth=DepthConfig(**d.pop("depth")), lift=LiftConfig(**d.pop("lift")),
-                          head=HeadConfig(**d.pop("head")),
-                          unet_channels=tuple(d.pop("unet_channels")), **d)
+def load_model_config(d: dict, where: str = "model_config") -> VolSplatConfig:
+    """A stored ``model_config`` (plain data) as a VolSplatConfig: see :mod:`volsplat_cl.config`
+    (missing keys take their defaults, legacy keys are dropped, others refused)."""
+    return restore(VolSplatConfig, d, where)
 
 
 def export_checkpoint(src: str, dst: str, command: Optional[str] = None) -> Dict[str, object]:
@@ -251,10 +249,11 @@ def export_checkpoint(src: str, dst: str, command: Optional[str] = None) -> Dict
     optimizer, scheduler or RNG state), at ``dst``; beside it ``<dst stem>.json`` records the
     configs, the parameter count and ``command`` (how the run was made). Both written
     atomically. Returns the JSON record."""
-    state = torch.load(src, map_location="cpu", weights_only=False)
+    state = read_checkpoint(src)
     missing = {"model", "model_config", "train_config", "step"} - set(state)
     if missing:
-        raise ValueError(f"{src}: not a volsplat-cl training checkpoint (missing {sorted(missing)})")
+        raise CheckpointError(f"{src}: not a volsplat-cl training checkpoint (missing "
+                              f"{sorted(missing)})")
     slim = {k: state[k] for k in ("model", "model_config", "train_config", "step")}
     with atomic_output(dst, ".pt") as tmp:
         torch.save(slim, tmp)
@@ -268,6 +267,24 @@ def export_checkpoint(src: str, dst: str, command: Optional[str] = None) -> Dict
 
 # --------------------------------------------------------------------------------------------
 # the loop
+
+
+def _resume(path: str, model, opt, sched) -> int:
+    """Weights, optimizer, scheduler and RNG states from training checkpoint ``path``; its step."""
+    state = read_checkpoint(path)
+    missing = {"model", "optimizer", "scheduler", "step", "rng"} - set(state)
+    if missing:
+        raise CheckpointError(f"--resume: {path} is not a training checkpoint (missing "
+                              f"{sorted(missing)})")
+    try:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        _set_rng_state(state["rng"])
+        return int(state["step"])
+    except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as exc:
+        raise CheckpointError(f"--resume: {path} does not fit this run's model or optimizer "
+                              f"({type(exc).__name__}: {first_line(exc)})") from None
 
 
 def _distributed() -> bool:
@@ -315,12 +332,7 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None)
     ckpt = os.path.join(cfg.out, "checkpoint.pt")
     start = 0
     if resume and os.path.exists(ckpt):
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        start = int(state["step"])
-        _set_rng_state(state["rng"])
+        start = _resume(ckpt, model, opt, sched)
     elif resume:
         warnings.warn(f"--resume: no checkpoint at {ckpt}; starting from step 0", RuntimeWarning)
     if world > 1:
