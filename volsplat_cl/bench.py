@@ -782,7 +782,7 @@ def main_from_args(args: argparse.Namespace) -> int:
     ops = [o.strip() for o in args.ops.split(",") if o.strip()]
     bad = [o for o in ops if o not in OPS]
     if bad:
-        raise SystemExit(f"--ops: unknown {bad}; choose from {','.join(OPS)}")
+        raise ValueError(f"--ops: unknown {bad}; choose from {','.join(OPS)}")
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     results = run_bench(ops, args.quick, args.detail, log)
     print(report(results))

@@ -6,6 +6,9 @@ import os
 import sys
 from typing import List, Optional
 
+from .arguments import USER_ERRORS, ArgumentParser
+from .checkpoint import TRUSTED_FOR_CONVERSION
+
 
 def _cmd_devices(args: argparse.Namespace) -> int:
     from . import runtime
@@ -43,7 +46,7 @@ def _cmd_devices(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="volsplat-cl", description=__doc__)
+    parser = ArgumentParser(prog="volsplat-cl", description=__doc__)
     parser.add_argument("--backend", choices=["auto", "opencl", "torch"], default=None,
                         help="kernel backend (default: $VOLSPLAT_BACKEND or auto)")
     parser.add_argument("--device", default=None,
@@ -57,6 +60,14 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.set_defaults(func=_DELEGATES[name], delegate=True)
     _add_inference_commands(sub)
+    p = sub.add_parser("convert-checkpoint", help="rewrite a checkpoint of an earlier "
+                       "volsplat-cl (numpy RNG state) as plain data",
+                       description="Rewrite SRC as plain data at DST. Trusts in SRC only "
+                       f"{TRUSTED_FOR_CONVERSION}: any other object is refused, so no code "
+                       "in SRC runs.")
+    p.add_argument("src", help="the checkpoint to convert")
+    p.add_argument("dst", help="where to write the plain-data checkpoint")
+    p.set_defaults(func=_cmd_convert_checkpoint)
     from . import bench, stress
     p = sub.add_parser("bench", help="kernel and pipeline benchmarks: run time against error")
     bench.add_arguments(p)
@@ -94,6 +105,16 @@ def _size(text: str):
     return size
 
 
+def _video_frames(text: str) -> int:
+    try:
+        frames = int(text)
+    except ValueError:
+        frames = 0
+    if frames < 2:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 2 (frames), got {text!r}")
+    return frames
+
+
 def _add_inference_commands(sub) -> None:
     p = sub.add_parser("demo", help="reconstruct the bundled test scene with the shipped "
                        "checkpoint: PLY, target renders, fly-through video, metrics")
@@ -104,7 +125,8 @@ def _add_inference_commands(sub) -> None:
     p.add_argument("--context-views", type=int, choices=[2, 6], default=2,
                    help="context views (the index evaluation_index_ctxN.json; default 2)")
     p.add_argument("--scene", default=None, help="scene key (default: the index's first)")
-    p.add_argument("--video-frames", type=int, default=48)
+    p.add_argument("--video-frames", type=_video_frames, default=48,
+                   help="frames of the fly-through video (default 48)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_demo)
 
@@ -136,7 +158,8 @@ def _add_inference_commands(sub) -> None:
                    help="image size N or HxW (default: each camera's width/height)")
     p.add_argument("--video", default=None,
                    help="also write a fly-through MP4 along the cameras to this path")
-    p.add_argument("--video-frames", type=int, default=48)
+    p.add_argument("--video-frames", type=_video_frames, default=48,
+                   help="frames of the fly-through video (default 48)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_render)
 
@@ -264,6 +287,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_convert_checkpoint(args: argparse.Namespace) -> int:
+    from .checkpoint import convert_checkpoint
+
+    converted = convert_checkpoint(args.src, args.dst)
+    print(f"wrote {args.dst} (trusted in {args.src}: {TRUSTED_FOR_CONVERSION}; converted: "
+          f"{', '.join(converted) or 'nothing, it was plain data already'})")
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .train import train_main
     return train_main(args.rest)
@@ -275,7 +307,6 @@ def _cmd_make_data(args: argparse.Namespace) -> int:
 
 
 _DELEGATES = {"train": _cmd_train, "make-data": _cmd_make_data}
-_USER_ERRORS_REPORTED = ("demo", "reconstruct", "render", "eval")
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -293,11 +324,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         os.environ["VOLSPLAT_CL_DEVICE"] = args.device
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, ValueError) as exc:
-        if args.command not in _USER_ERRORS_REPORTED:
-            raise
-        # Bad input to a user-facing command: one line naming what was wrong, no traceback.
-        print(f"volsplat-cl {args.command}: error: {exc}", file=sys.stderr)
+    except USER_ERRORS as exc:
+        # Bad input: one line naming what was wrong, no traceback.
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"volsplat-cl {args.command}: error: {message}", file=sys.stderr)
         return 2
 
 

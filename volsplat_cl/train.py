@@ -24,6 +24,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
+from .arguments import ArgumentParser
 from .checkpoint import (CheckpointError, first_line, numpy_rng_state, read_checkpoint,
                          set_numpy_rng_state)
 from .config import restore
@@ -321,8 +322,7 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None)
 
     ``stop_at`` ends this run after that global step (as an interruption would; the schedule
     still spans ``cfg.steps``)."""
-    if not cfg.data:
-        raise ValueError("TrainConfig.data: a dataset directory is required")
+    check_config(cfg)
     rank, world = _init_distributed()
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -390,24 +390,104 @@ def _append_log(out: str, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
+# --help of every `volsplat-cl train` option (one per TrainConfig field; tests check that none
+# is missing). %(default)s is argparse's.
+OPTION_HELP = {
+    "data": "dataset directory: RE10K-format chunks and index.json (volsplat-cl make-data)",
+    "out": "directory for checkpoint.pt and log.jsonl (default %(default)s)",
+    "preset": "model size (default %(default)s)",
+    "head": "Gaussian head (default %(default)s)",
+    "image_size": "training image height and width, multiples of 4 (default 64 64)",
+    "context_views": "context views per example (default %(default)s)",
+    "target_views": "target views rendered per example (default %(default)s)",
+    "min_gap": "smallest frame gap between the outer context views (default %(default)s)",
+    "max_gap": "largest frame gap between the outer context views (default %(default)s)",
+    "gap_warm_up_steps": "steps over which the context gap widens to min/max-gap "
+                         "(default %(default)s: from the start)",
+    "near": "nearest depth of the cost volume, world units (default %(default)s)",
+    "far": "farthest depth of the cost volume, world units (default %(default)s)",
+    "voxel_size": "voxel edge, world units (default: the preset's)",
+    "batch_size": "examples per step and process (default %(default)s)",
+    "steps": "optimizer steps of the whole run, also the schedule length (default %(default)s)",
+    "lr": "peak learning rate of the one-cycle schedule (default %(default)s)",
+    "weight_decay": "AdamW weight decay (default %(default)s)",
+    "grad_clip": "gradient norm clip (default %(default)s)",
+    "lpips_weight": "weight of the LPIPS loss, 0 to skip it (default %(default)s)",
+    "lpips_net": "LPIPS network of the loss (default %(default)s)",
+    "depth_weight": "weight of the L1 inverse-depth loss against the chunks' depth maps, 0 to "
+                    "skip it (default %(default)s)",
+    "flip": "mirror half the examples left-right (default: on)",
+    "overfit": "repeat example 0 at every step (debugging; default: off)",
+    "eval_every": "validation PSNR every N steps, 0 never (default %(default)s)",
+    "eval_examples": "validation examples per evaluation (default %(default)s)",
+    "checkpoint_every": "write OUT/checkpoint.pt every N steps and at the end (default %(default)s)",
+    "log_every": "steps per progress-bar throughput window (default %(default)s)",
+    "seed": "seed of the weights and of the data order (default %(default)s)",
+    "workers": "DataLoader worker processes (default %(default)s)",
+    "backend": "kernel backend (default: $VOLSPLAT_BACKEND or auto)",
+    "progress": "progress bar (default: on)",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="volsplat-cl train", description="Train VolSplat.")
+    from .model.heads import HEAD_KINDS
+    from .model.volsplat import PRESETS
+
+    p = ArgumentParser(prog="volsplat-cl train", description="Train VolSplat.")
     defaults = TrainConfig()
+    choices = {"preset": PRESETS, "head": HEAD_KINDS, "lpips_net": ("alex", "vgg"),
+               "backend": ("auto", "opencl", "torch")}
     for field in dataclasses.fields(TrainConfig):
         name = "--" + field.name.replace("_", "-")
         default = getattr(defaults, field.name)
+        helptext = OPTION_HELP.get(field.name)
         if field.name == "image_size":
-            p.add_argument(name, type=int, nargs=2, default=list(default), metavar=("H", "W"))
+            p.add_argument(name, type=int, nargs=2, default=list(default), metavar=("H", "W"),
+                           help=helptext)
         elif isinstance(default, bool):
-            p.add_argument(name, action=argparse.BooleanOptionalAction, default=default)
+            p.add_argument(name, action=argparse.BooleanOptionalAction, default=default,
+                           help=helptext)
         elif field.name in ("voxel_size",):
-            p.add_argument(name, type=float, default=default)
-        elif field.name == "backend":
-            p.add_argument(name, choices=["auto", "opencl", "torch"], default=default)
+            p.add_argument(name, type=float, default=default, help=helptext)
+        elif field.name in choices:
+            p.add_argument(name, choices=choices[field.name], default=default, help=helptext)
         else:
-            p.add_argument(name, type=type(default), default=default)
+            p.add_argument(name, type=type(default), default=default, help=helptext)
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     return p
+
+
+def check_config(cfg: TrainConfig) -> None:
+    """Bad values of a run fail here, before any work, in one line naming the option."""
+    if not cfg.data:
+        raise ValueError("--data: a dataset directory is required")
+    if not os.path.isdir(cfg.data):
+        raise FileNotFoundError(f"--data {cfg.data}: no such dataset directory")
+    if not os.path.isfile(os.path.join(cfg.data, "index.json")):
+        raise FileNotFoundError(f"--data {cfg.data}: the directory has no index.json "
+                                "(make one with volsplat-cl make-data)")
+    size = tuple(cfg.image_size)
+    if len(size) != 2 or any(not isinstance(v, int) or v < 4 or v % 4 for v in size):
+        raise ValueError(f"--image-size: expected two positive multiples of 4, got {list(size)}")
+    if not 0 < cfg.near < cfg.far < float("inf"):
+        raise ValueError(f"--near/--far: expected 0 < near < far, got {cfg.near} and {cfg.far}")
+    if cfg.voxel_size is not None and not cfg.voxel_size > 0:
+        raise ValueError(f"--voxel-size: expected > 0, got {cfg.voxel_size}")
+    at_least = {"context_views": 2, "target_views": 1, "min_gap": 1, "batch_size": 1, "steps": 1,
+                "eval_examples": 1, "checkpoint_every": 1, "log_every": 1, "gap_warm_up_steps": 0,
+                "eval_every": 0, "workers": 0}
+    for name, low in at_least.items():
+        if getattr(cfg, name) < low:
+            raise ValueError(f"--{name.replace('_', '-')}: expected >= {low}, "
+                             f"got {getattr(cfg, name)}")
+    if cfg.max_gap < cfg.min_gap:
+        raise ValueError(f"--max-gap: expected >= --min-gap {cfg.min_gap}, got {cfg.max_gap}")
+    for name in ("lr", "grad_clip"):
+        if not getattr(cfg, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')}: expected > 0, got {getattr(cfg, name)}")
+    for name in ("weight_decay", "lpips_weight", "depth_weight"):
+        if not getattr(cfg, name) >= 0:
+            raise ValueError(f"--{name.replace('_', '-')}: expected >= 0, got {getattr(cfg, name)}")
 
 
 def train_main(argv=None) -> int:

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..arguments import ArgumentParser
 from .re10k import encode_depth, encode_image, pixel_to_cameras, write_index, write_re10k_chunk
 from .sampling import EvaluationEntry, write_evaluation_index
 
@@ -729,29 +730,48 @@ def _parse_size(text: str) -> Tuple[int, int]:
 
 
 def make_data_parser(parser: Optional[argparse.ArgumentParser] = None) -> argparse.ArgumentParser:
-    parser = parser or argparse.ArgumentParser(
+    parser = parser or ArgumentParser(
         prog="volsplat-cl make-data",
         description="Render synthetic RealEstate10K-format scenes (chunks + index.json + depth).")
     parser.add_argument("--scenes", type=int, default=16, help="number of scenes (default 16)")
     parser.add_argument("--frames", type=int, default=32, help="frames per scene (default 32)")
-    parser.add_argument("--size", type=_parse_size, default=(128, 128), help="N or HxW (default 128)")
+    parser.add_argument("--size", type=_parse_size, default=(128, 128),
+                        help="image size N or HxW, sides >= 8 (default 128)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--out", required=True, help="output directory")
-    parser.add_argument("--scenes-per-chunk", type=int, default=16)
-    parser.add_argument("--format", choices=("jpeg", "png"), default="jpeg")
-    parser.add_argument("--jpeg-quality", type=int, default=95)
+    parser.add_argument("--scenes-per-chunk", type=int, default=16,
+                        help="scenes per .torch chunk file (default 16)")
+    parser.add_argument("--format", choices=("jpeg", "png"), default="jpeg",
+                        help="encoding of the frames in the chunks (default jpeg)")
+    parser.add_argument("--jpeg-quality", type=int, default=95,
+                        help="JPEG quality 1-100 for --format jpeg (default 95)")
     parser.add_argument("--supersample", type=int, default=2, help="rays per pixel per axis (default 2)")
     parser.add_argument("--eval-contexts", type=int, nargs="*", default=[2, 6],
-                        help="write evaluation_index_ctx<N>.json for these context counts")
-    parser.add_argument("--eval-targets", type=int, default=3, help="target views per evaluation scene")
+                        help="write evaluation_index_ctx<N>.json for these context counts "
+                        "(default 2 6)")
+    parser.add_argument("--eval-targets", type=int, default=3,
+                        help="target views per evaluation scene (default 3)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
 def make_data_main(argv: Optional[Sequence[str]] = None) -> int:
-    args = make_data_parser().parse_args(argv)
-    if args.scenes < 1:
-        raise SystemExit(f"--scenes must be >= 1, got {args.scenes}")
+    parser = make_data_parser()
+    args = parser.parse_args(argv)
+    for name, low in (("scenes", 1), ("frames", 2), ("scenes_per_chunk", 1), ("jpeg_quality", 1),
+                      ("supersample", 1), ("eval_targets", 1)):
+        if getattr(args, name) < low:
+            parser.error(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    if args.jpeg_quality > 100:
+        parser.error(f"--jpeg-quality must be <= 100, got {args.jpeg_quality}")
+    for n in args.eval_contexts:  # fail before rendering if the frames cannot hold the views
+        if n < 2:
+            parser.error(f"--eval-contexts: each count must be >= 2, got {n}")
+        try:
+            make_evaluation_index(["check"], args.frames, n, args.eval_targets, args.seed)
+        except ValueError as exc:
+            parser.error(f"--frames {args.frames} is too few for --eval-contexts {n} with "
+                         f"--eval-targets {args.eval_targets} ({exc})")
     config = SyntheticConfig(frames=args.frames, height=args.size[0], width=args.size[1],
                              supersample=args.supersample, image_format=args.format,
                              jpeg_quality=args.jpeg_quality)

@@ -1,0 +1,16 @@
+"""Command-line conventions shared by every ``volsplat-cl`` command: bad input ends in one line
+on stderr and exit status 2, never a traceback."""
+from __future__ import annotations
+
+import argparse
+
+# Errors that bad input raises (a missing or unreadable file, a value out of range); the CLI
+# reports them in one line. Anything else is a bug and keeps its traceback.
+USER_ERRORS = (OSError, ValueError)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser with a one-line error (no usage block): ``PROG: error: MESSAGE``."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
