@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import pathlib
 import tempfile
@@ -92,16 +93,55 @@ def write_text(path: str, text: str) -> None:
         f.write(text)
 
 
+# Image sides a camera file may claim (renders allocate H x W); 32768 is beyond any camera.
+MAX_IMAGE_SIDE = 1 << 15
+
+
+def _read_text(path: str, what: str) -> str:
+    try:
+        return pathlib.Path(path).read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: {what} is not UTF-8 text (byte {exc.start})") from None
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _matrix(value, rows: int, cols: int) -> Optional[torch.Tensor]:
+    """A rows x cols list of finite numbers as a float32 tensor, else None."""
+    if not (isinstance(value, list) and len(value) == rows
+            and all(isinstance(r, list) and len(r) == cols and all(map(_is_number, r))
+                    for r in value)):
+        return None
+    return torch.tensor(value, dtype=torch.float64).float()
+
+
+def check_camera(K: torch.Tensor, viewmat: torch.Tensor) -> Optional[str]:
+    """Why (K, viewmat) is not a pinhole camera with a rigid world-to-camera pose, or None."""
+    if not (float(K[0, 0]) > 0 and float(K[1, 1]) > 0) or K[2].tolist() != [0.0, 0.0, 1.0]:
+        return "K must have positive fx, fy and last row 0 0 1"
+    rot = viewmat[:3, :3].double()
+    if viewmat[3].tolist() != [0.0, 0.0, 0.0, 1.0] or not torch.allclose(
+            rot @ rot.T, torch.eye(3, dtype=torch.float64), atol=1e-3):
+        return "viewmat must be rigid (a rotation and a translation, last row 0 0 0 1)"
+    return None
+
+
 def read_cameras_json(path: str) -> List[Dict[str, object]]:
     """cameras.json: ``[{"image": name, "K": 3x3 pixels, "viewmat": 4x4 world-to-camera}, ...]``
     (OpenCV axes) or ``{"frames": [...]}``; each entry becomes {"image", "K", "viewmat"} plus
-    "width" and "height" (pixels) where the entry gives them."""
+    "width" and "height" (pixels) where the entry gives them. Anything else (non-finite
+    numbers, a non-rigid viewmat, sides beyond :data:`MAX_IMAGE_SIDE`) is a ValueError naming
+    the file and the camera."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"cameras file {path} does not exist")
     try:
-        data = json.loads(pathlib.Path(path).read_text())
+        data = json.loads(_read_text(path, "cameras.json"))
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: JSON nested too deeply") from None
     frames = data.get("frames") if isinstance(data, dict) else data
     if not isinstance(frames, list) or not frames:
         raise ValueError(f"{path}: expected a non-empty list of cameras (or {{'frames': [...]}})")
@@ -109,25 +149,52 @@ def read_cameras_json(path: str) -> List[Dict[str, object]]:
     for i, fr in enumerate(frames):
         if not isinstance(fr, dict) or "K" not in fr or "viewmat" not in fr:
             raise ValueError(f"{path}: camera #{i} needs 'K' (3x3) and 'viewmat' (4x4)")
-        K = torch.tensor(fr["K"], dtype=torch.float32)
-        vm = torch.tensor(fr["viewmat"], dtype=torch.float32)
-        if K.shape != (3, 3) or vm.shape != (4, 4):
-            raise ValueError(f"{path}: camera #{i}: K must be 3x3 and viewmat 4x4, got "
-                             f"{list(K.shape)} and {list(vm.shape)}")
+        K, vm = _matrix(fr["K"], 3, 3), _matrix(fr["viewmat"], 4, 4)
+        if K is None or vm is None:
+            raise ValueError(f"{path}: camera #{i}: K must be 3x3 and viewmat 4x4 lists of "
+                             "finite numbers")
+        why = check_camera(K, vm)
+        if why:
+            raise ValueError(f"{path}: camera #{i}: {why}")
         size = {}
         for key in ("width", "height"):
             if key in fr:
-                if not isinstance(fr[key], int) or fr[key] < 1:
-                    raise ValueError(f"{path}: camera #{i}: {key} must be a positive integer, "
-                                     f"got {fr[key]!r}")
-                size[key] = fr[key]
-        out.append({"image": fr.get("image"), "K": K, "viewmat": vm, **size})
+                v = fr[key]
+                if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= MAX_IMAGE_SIDE:
+                    raise ValueError(f"{path}: camera #{i}: {key} must be a positive integer "
+                                     f"(at most {MAX_IMAGE_SIDE}), got {str(v)[:20]}")
+                size[key] = v
+        image = fr.get("image")
+        if image is not None and not isinstance(image, str):
+            raise ValueError(f"{path}: camera #{i}: image must be a file name")
+        out.append({"image": image, "K": K, "viewmat": vm, **size})
     return out
 
 
 def _qvec_to_rotmat(q: Sequence[float]) -> torch.Tensor:
     from .model.gaussians import quat_to_rotmat
     return quat_to_rotmat(torch.tensor(q, dtype=torch.float64)).float()
+
+
+# COLMAP camera models read, with their parameter counts (distortion is ignored).
+_COLMAP_MODELS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5,
+                  "OPENCV": 8, "FULL_OPENCV": 12}
+
+
+def _colmap_numbers(tokens: Sequence[str], where: str) -> List[float]:
+    try:
+        values = [float(t) for t in tokens]
+    except ValueError:
+        values = [math.nan]
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{where}: expected finite numbers, got {' '.join(tokens)[:60]!r}")
+    return values
+
+
+def _colmap_int(token: str, where: str, low: int = 0, high: int = 1 << 62) -> int:
+    if not token.isascii() or not token.isdigit() or not low <= int(token) <= high:
+        raise ValueError(f"{where}: expected an integer in [{low}, {high}], got {token[:20]!r}")
+    return int(token)
 
 
 def read_colmap_text(model_dir: str) -> List[Dict[str, object]]:
@@ -137,42 +204,63 @@ def read_colmap_text(model_dir: str) -> List[Dict[str, object]]:
     COLMAP's camera frame is OpenCV's (x right, y down, z forward) and its pose is
     world-to-camera, so R, t map directly; pixel coordinates put the first pixel's centre at
     (0.5, 0.5), as DESIGN.md does. Models PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL/RADIAL/OPENCV
-    (distortion ignored, with the principal point and focal lengths kept)."""
+    (distortion ignored, with the principal point and focal lengths kept). A malformed line is
+    a ValueError naming the file and the line."""
     cams_path = os.path.join(model_dir, "cameras.txt")
     imgs_path = os.path.join(model_dir, "images.txt")
     for p in (cams_path, imgs_path):
         if not os.path.isfile(p):
             raise FileNotFoundError(f"COLMAP model {model_dir} lacks {os.path.basename(p)}")
     cameras = {}
-    for line in pathlib.Path(cams_path).read_text().splitlines():
+    for n, line in enumerate(_read_text(cams_path, "cameras.txt").splitlines(), 1):
         if not line.strip() or line.startswith("#"):
             continue
+        where = f"{cams_path} line {n}"
         parts = line.split()
-        cam_id, model, params = int(parts[0]), parts[1], [float(x) for x in parts[4:]]
-        width, height = int(parts[2]), int(parts[3])
+        if len(parts) < 4 or parts[1] not in _COLMAP_MODELS:
+            raise ValueError(f"{where}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS with MODEL "
+                             f"one of {sorted(_COLMAP_MODELS)}, got {line[:60]!r}")
+        model = parts[1]
+        cam_id = _colmap_int(parts[0], where)
+        width = _colmap_int(parts[2], where, 1, MAX_IMAGE_SIDE)
+        height = _colmap_int(parts[3], where, 1, MAX_IMAGE_SIDE)
+        params = _colmap_numbers(parts[4:], where)
+        if len(params) != _COLMAP_MODELS[model]:
+            raise ValueError(f"{where}: {model} has {_COLMAP_MODELS[model]} parameters, got "
+                             f"{len(params)}")
         if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
             fx = fy = params[0]
             cx, cy = params[1], params[2]
-        elif model in ("PINHOLE", "OPENCV", "FULL_OPENCV"):
-            fx, fy, cx, cy = params[:4]
         else:
-            raise ValueError(f"{cams_path}: camera model {model} is not supported")
+            fx, fy, cx, cy = params[:4]
+        if not (fx > 0 and fy > 0):
+            raise ValueError(f"{where}: focal lengths must be > 0, got {fx} and {fy}")
+        if cam_id in cameras:
+            raise ValueError(f"{where}: camera {cam_id} is defined twice")
         cameras[cam_id] = (torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float32),
                            width, height)
     out = []
-    lines = [ln for ln in pathlib.Path(imgs_path).read_text().splitlines() if not ln.startswith("#")]
+    lines = [(n, ln) for n, ln in enumerate(_read_text(imgs_path, "images.txt").splitlines(), 1)
+             if not ln.startswith("#")]
     # images.txt alternates a pose line and a 2D-points line (possibly empty)
     i = 0
     while i < len(lines):
-        if not lines[i].strip():
+        n, line = lines[i]
+        if not line.strip():
             i += 1
             continue
-        parts = lines[i].split()
-        q = [float(x) for x in parts[1:5]]
-        t = torch.tensor([float(x) for x in parts[5:8]])
-        cam_id, name = int(parts[8]), parts[9]
+        where = f"{imgs_path} line {n}"
+        parts = line.split()
+        if len(parts) < 10:
+            raise ValueError(f"{where}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, "
+                             f"got {line[:60]!r}")
+        q = _colmap_numbers(parts[1:5], where)
+        t = torch.tensor(_colmap_numbers(parts[5:8], where))
+        cam_id, name = _colmap_int(parts[8], where), " ".join(parts[9:])
         if cam_id not in cameras:
-            raise ValueError(f"{imgs_path}: image {name} names unknown camera {cam_id}")
+            raise ValueError(f"{where}: image {name} names unknown camera {cam_id}")
+        if math.hypot(*q) < 1e-6:
+            raise ValueError(f"{where}: image {name} has a zero quaternion")
         vm = torch.eye(4)
         vm[:3, :3] = _qvec_to_rotmat(q)
         vm[:3, 3] = t
