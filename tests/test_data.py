@@ -420,7 +420,7 @@ def test_synthetic_reproducible_and_seeded():
     assert float(a[0].min()) >= 0 and float(a[0].max()) <= 1 and bool((a[1] > 0).all())
 
 
-def test_make_data_cli(tmp_path):
+def test_make_data_cli(tmp_path, capsys):
     out = tmp_path / "synth"
     assert syn.make_data_main(["--scenes", "3", "--frames", "12", "--size", "24x32", "--seed", "1",
                                "--out", str(out), "--scenes-per-chunk", "2", "--quiet"]) == 0
@@ -436,8 +436,11 @@ def test_make_data_cli(tmp_path):
             assert min(e.context) < min(e.target) and max(e.target) < max(e.context)
     with pytest.raises(SystemExit):
         syn.make_data_main(["--size", "4", "--out", str(out)])
-    with pytest.raises(ValueError, match="8 frames leave 1 target views, need 3"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:  # before rendering anything: one line, status 2
         syn.make_data_main(["--frames", "8", "--out", str(tmp_path / "none"), "--quiet"])
+    assert exit_.value.code == 2 and not (tmp_path / "none").exists()
+    assert "--frames 8 is too few" in capsys.readouterr().err
 
 
 def test_packaged_split_is_small_and_consistent():

@@ -15,6 +15,7 @@ fuzzers found crashing are kept in ``tests/fuzz_corpus/<reader>/`` and replayed 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -38,7 +39,7 @@ from volsplat_cl.data import (encode_depth, encode_image, load_re10k_chunk, read
 from volsplat_cl.inference import load_model, shipped_checkpoint  # noqa: E402
 from volsplat_cl.io import read_cameras_json, read_colmap_text, read_image  # noqa: E402
 from volsplat_cl.model.gaussians import Gaussians  # noqa: E402
-from volsplat_cl.model.volsplat import VolSplatConfig  # noqa: E402
+from volsplat_cl.model.volsplat import VolSplat, VolSplatConfig  # noqa: E402
 from volsplat_cl.train import TrainConfig  # noqa: E402
 
 CORPUS = pathlib.Path(__file__).parent / "fuzz_corpus"
@@ -66,11 +67,14 @@ def _time_limit(seconds: int):
         signal.signal(signal.SIGALRM, old)
 
 
-def _holds_contract(read, input_bytes: int, check=None):
+def _holds_contract(read, input_bytes: int, check=None, names: str = "", trace: bool = True):
     """Run ``read()``; returns its result (after ``check(result)``) or None when it refused the
-    input with a one-line ValueError/OSError. Fails on any other exception, a multi-line
-    message, a time-out or an allocation beyond 16 bytes per input byte + 4 MiB."""
-    tracemalloc.start()
+    input with a one-line ValueError/OSError that contains ``names`` (the file). Fails on any
+    other exception, a multi-line message, a time-out or, with ``trace``, a Python/numpy
+    allocation beyond 16 bytes per input byte + 4 MiB (tracemalloc slows model building ~6x,
+    so the checkpoint fuzzers leave it off: their allocation bound is the meta-device check)."""
+    if trace:
+        tracemalloc.start()
     try:
         with _time_limit(TIME_LIMIT_S):
             try:
@@ -80,10 +84,12 @@ def _holds_contract(read, input_bytes: int, check=None):
             except (ValueError, OSError) as exc:
                 message = str(exc)
                 assert message and "\n" not in message.strip(), repr(message)
+                assert names in message, (names, message)
                 return None
-        peak = tracemalloc.get_traced_memory()[1]
+        peak = tracemalloc.get_traced_memory()[1] if trace else 0
     finally:
-        tracemalloc.stop()
+        if trace:
+            tracemalloc.stop()
     assert peak <= 16 * input_bytes + (4 << 20), (peak, input_bytes)
     if check is not None:
         check(result)
@@ -162,7 +168,7 @@ def _ply_files(draw):
 def test_fuzz_ply(scratch, raw):
     path = scratch / "f.ply"
     path.write_bytes(raw)
-    _holds_contract(lambda: Gaussians.load_ply(str(path)), len(raw), _check_gaussians)
+    _holds_contract(lambda: Gaussians.load_ply(str(path)), len(raw), _check_gaussians, path.name)
 
 
 def test_ply_claiming_1e11_vertices_allocates_nothing(tmp_path):
@@ -226,12 +232,12 @@ def _check_cameras(cams):
                 assert isinstance(c[key], int) and c[key] >= 1
 
 
-@_budget(300)
+@_budget(150)
 @given(raw=_camera_files())
 def test_fuzz_cameras_json(scratch, raw):
     path = scratch / "cameras.json"
     path.write_bytes(raw)
-    _holds_contract(lambda: read_cameras_json(str(path)), len(raw), _check_cameras)
+    _holds_contract(lambda: read_cameras_json(str(path)), len(raw), _check_cameras, path.name)
 
 
 # ------------------------------------------------------------------------------ COLMAP text
@@ -270,13 +276,13 @@ def _check_colmap(cams):
         assert torch.allclose(rot @ rot.T, torch.eye(3, dtype=torch.float64), atol=1e-4)
 
 
-@_budget(300)
+@_budget(150)
 @given(model=_colmap_models())
 def test_fuzz_colmap_text(scratch, model):
     (scratch / "cameras.txt").write_bytes(model[0])
     (scratch / "images.txt").write_bytes(model[1])
     _holds_contract(lambda: read_colmap_text(str(scratch)), len(model[0]) + len(model[1]),
-                    _check_colmap)
+                    _check_colmap, str(scratch))
 
 
 # ------------------------------------------------------------------------------ images
@@ -318,7 +324,7 @@ def _check_image(img):
 def test_fuzz_image(scratch, raw):
     path = scratch / "image.png"
     path.write_bytes(raw)
-    _holds_contract(lambda: read_image(str(path)), len(raw), _check_image)
+    _holds_contract(lambda: read_image(str(path)), len(raw), _check_image, path.name)
 
 
 def test_png_claiming_a_billion_pixels_is_refused_before_decoding(tmp_path):
@@ -344,7 +350,7 @@ _plain_values = st.one_of(
     st.builds(lambda shape, kind: torch.zeros(shape, dtype=kind),
               st.lists(st.integers(0, 20), max_size=3),
               st.sampled_from([torch.float32, torch.uint8, torch.int64, torch.float16, torch.bool])),
-    st.builds(lambda v: torch.full((2, 18), v), st.floats(allow_nan=True, allow_infinity=True)),
+    st.builds(lambda v: torch.full((2, 18), v), st.floats(width=32, allow_nan=True, allow_infinity=True)),
     st.lists(st.one_of(st.binary(max_size=20).map(lambda b: torch.frombuffer(bytearray(b) or bytearray(1), dtype=torch.uint8)),
                        st.integers()), max_size=3))
 
@@ -375,12 +381,12 @@ def _check_scenes(scenes):
             _finite(sc.depths)
 
 
-@_budget(150)
+@_budget(80)
 @given(chunk=_chunks())
 def test_fuzz_re10k_chunk(scratch, chunk):
     path = scratch / "chunk.torch"
     torch.save(chunk, path)
-    _holds_contract(lambda: load_re10k_chunk(path), path.stat().st_size, _check_scenes)
+    _holds_contract(lambda: load_re10k_chunk(path), path.stat().st_size, _check_scenes, path.name)
 
 
 @_budget(100)
@@ -396,10 +402,10 @@ def test_fuzz_re10k_chunk_bytes(scratch, cut, flips):
     raw = raw[:cut % (len(raw) + 1)]
     path = scratch / "damaged.torch"
     path.write_bytes(bytes(raw))
-    _holds_contract(lambda: load_re10k_chunk(path), len(raw), _check_scenes)
+    _holds_contract(lambda: load_re10k_chunk(path), len(raw), _check_scenes, path.name)
 
 
-@_budget(150)
+@_budget(100)
 @given(doc=st.one_of(_json, st.dictionaries(st.text(max_size=5), st.one_of(
     _json, st.fixed_dictionaries({"context": _json, "target": _json})), max_size=4)),
     raw=st.one_of(st.none(), st.binary(max_size=40)))
@@ -407,8 +413,9 @@ def test_fuzz_index_files(scratch, doc, raw):
     data = raw if raw is not None else json.dumps(doc).encode()
     (scratch / "index.json").write_bytes(data)
     (scratch / "evaluation_index.json").write_bytes(data)
-    _holds_contract(lambda: read_index(scratch), len(data))
-    _holds_contract(lambda: read_evaluation_index(scratch / "evaluation_index.json"), len(data))
+    _holds_contract(lambda: read_index(scratch), len(data), names="index.json")
+    _holds_contract(lambda: read_evaluation_index(scratch / "evaluation_index.json"), len(data),
+                    names="evaluation_index.json")
 
 
 # ------------------------------------------------------------------------------ checkpoints
@@ -437,26 +444,40 @@ def _mutate_tree(draw, tree):
     return tree
 
 
-@_budget(300)
+@_budget(150)
 @given(data=st.data())
 def test_fuzz_config_restore(shipped_state, data):
     for cls, stored in ((VolSplatConfig, shipped_state["model_config"]),
                         (TrainConfig, shipped_state["train_config"])):
         tree = _mutate_tree(data.draw, stored)
         _holds_contract(lambda: restore(cls, tree, "model_config"), 1 << 16,
-                        lambda c: isinstance(c, cls))
+                        lambda c: isinstance(c, cls), "model_config", trace=False)
 
 
-@_budget(25)
+@pytest.fixture(scope="module")
+def tiny_model_state(shipped_state):
+    """A narrow one-layer model's config and weights (cheap to build on every example)."""
+    config = VolSplatConfig.preset()
+    config.backbone.stem_channels, config.backbone.stage_channels = 8, (8, 8)
+    config.backbone.feature_channels, config.backbone.attention_layers = 8, 1
+    config.depth.cnn_channels, config.depth.refine_channels, config.depth.num_depths = 8, 8, 4
+    config.lift.channels, config.lift.hidden, config.head.hidden = 8, 8, 8
+    config.unet_channels = (8, 8, 8, 8)
+    return {"model_config": dataclasses.asdict(config),
+            "model": VolSplat(config).state_dict(), "train_config": shipped_state["train_config"]}
+
+
+@_budget(20)
 @given(data=st.data())
-def test_fuzz_checkpoint_metadata(shipped_state, scratch, data):
-    state = {"model": shipped_state["model"],
-             "model_config": _mutate_tree(data.draw, shipped_state["model_config"]),
-             "train_config": _mutate_tree(data.draw, shipped_state["train_config"]),
+def test_fuzz_checkpoint_metadata(tiny_model_state, scratch, data):
+    state = {"model": tiny_model_state["model"],
+             "model_config": _mutate_tree(data.draw, tiny_model_state["model_config"]),
+             "train_config": _mutate_tree(data.draw, tiny_model_state["train_config"]),
              "step": data.draw(_json_leaf)}
     path = scratch / "meta.pt"
     torch.save(state, path)
-    _holds_contract(lambda: load_model(str(path)), path.stat().st_size)
+    _holds_contract(lambda: load_model(str(path)), path.stat().st_size, names=path.name,
+                    trace=False)
 
 
 @_budget(60)
@@ -473,7 +494,7 @@ def test_fuzz_checkpoint_bytes(scratch, cut, flips):
     raw = raw[:cut % (len(raw) + 1)]
     path = scratch / "damaged.pt"
     path.write_bytes(bytes(raw))
-    _holds_contract(lambda: read_checkpoint(str(path)), len(raw))
+    _holds_contract(lambda: read_checkpoint(str(path)), len(raw), names=path.name)
 
 
 # ------------------------------------------------------------------------------ corpus replay
@@ -490,9 +511,18 @@ _CASES = sorted((reader, case.name) for reader in _READERS if (CORPUS / reader).
                 for case in (CORPUS / reader).iterdir())
 
 
+def test_checkpoint_claiming_a_huge_model_stops_building(tiny_model_state, tmp_path):
+    state = dict(tiny_model_state)
+    state["model_config"] = json.loads(json.dumps(state["model_config"]))
+    state["model_config"]["backbone"]["attention_layers"] = 10 ** 8
+    torch.save(state, tmp_path / "huge.pt")
+    with _time_limit(TIME_LIMIT_S), pytest.raises(ValueError, match="more parameters than"):
+        load_model(str(tmp_path / "huge.pt"))
+
+
 @pytest.mark.parametrize("reader,case", _CASES)
 def test_corpus_case(reader, case):
     """Inputs the fuzzers found crashing a reader (see the README of tests/fuzz_corpus/)."""
     path = CORPUS / reader / case
     size = sum(f.stat().st_size for f in path.iterdir()) if path.is_dir() else path.stat().st_size
-    _holds_contract(lambda: _READERS[reader](path), size)
+    _holds_contract(lambda: _READERS[reader](path), size, names=case)

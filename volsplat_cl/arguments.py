@@ -3,6 +3,7 @@ on stderr and exit status 2, never a traceback."""
 from __future__ import annotations
 
 import argparse
+import reprlib
 
 # Errors that bad input raises (a missing or unreadable file, a value out of range); the CLI
 # reports them in one line. Anything else is a bug and keeps its traceback.
@@ -14,3 +15,13 @@ class ArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def short_repr(value) -> str:
+    """``value`` as shown inside a one-line error: bounded in depth and length, no newlines
+    (a file's content may be any plain structure, a tensor included)."""
+    return " ".join(_SHORT.repr(value).split())
+
+
+_SHORT = reprlib.Repr()
+_SHORT.maxlevel, _SHORT.maxstring, _SHORT.maxother = 3, 40, 40

@@ -22,19 +22,27 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be opened as plain data; the message names the file and why."""
 
 
+def load_plain(path: str, what: str = "checkpoint", error: type = None) -> Any:
+    """What ``torch.save`` stored at ``path``, read as plain data only (tensors on the CPU);
+    ``error`` (a ValueError subclass, default :class:`CheckpointError`) carries a one-line
+    refusal naming ``what`` and the file."""
+    error = error or CheckpointError
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{what} {path} does not exist")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        hint = _conversion_hint(path) if what == "checkpoint" else ""
+        raise error(f"{what} {path} is refused: it is not plain data (it needs "
+                    f"{_needed_globals(path)}, and building that could run code){hint}") from None
+    except Exception as exc:  # zip, pickle and storage errors of a damaged file
+        raise error(f"{what} {path} could not be read "
+                    f"({type(exc).__name__}: {first_line(exc)})") from None
+
+
 def read_checkpoint(path: str) -> Dict[str, Any]:
     """The dict stored at ``path`` (tensors on the CPU), read as plain data only."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        raise CheckpointError(f"checkpoint {path} is refused: it is not plain data (it needs "
-                              f"{_needed_globals(path)}, and building that could run code)"
-                              f"{_conversion_hint(path)}") from None
-    except Exception as exc:  # zip, pickle and storage errors of a damaged file
-        raise CheckpointError(f"checkpoint {path} could not be read "
-                              f"({type(exc).__name__}: {first_line(exc)})") from None
+    state = load_plain(path)
     if not isinstance(state, dict) or not all(isinstance(k, str) for k in state):
         raise CheckpointError(f"checkpoint {path} is not a volsplat-cl checkpoint (a dict of "
                               f"named entries), got {type(state).__name__}")

@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import collections.abc
 import dataclasses
-import reprlib
 import typing
 from typing import Any, Dict, Mapping, Type, TypeVar
+
+from .arguments import short_repr
 
 T = TypeVar("T")
 
@@ -24,11 +25,6 @@ T = TypeVar("T")
 LEGACY_KEYS: Dict[str, str] = {
     "backend": "the kernel backend is chosen where a process starts, not stored in configs",
 }
-
-
-# Bounded depth and length: a stored value may be any (deep, long) plain structure.
-_SHORT = reprlib.Repr()
-_SHORT.maxlevel, _SHORT.maxstring, _SHORT.maxother = 3, 40, 40
 
 
 class ConfigError(ValueError):
@@ -71,7 +67,7 @@ def _restore(tp: Any, value: Any, where: str) -> Any:
         if not isinstance(value, Mapping):
             raise _mismatch(tp, value, where)
         kt, vt = args if args else (Any, Any)
-        return {_restore(kt, k, f"{where} key"): _restore(vt, v, f"{where}[{k!r}]")
+        return {_restore(kt, k, f"{where} key"): _restore(vt, v, f"{where}[{short_repr(k)}]")
                 for k, v in value.items()}
     if tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
@@ -95,7 +91,7 @@ def _restore_dataclass(cls: type, value: Any, where: str) -> Any:
     kwargs = {}
     for key, v in value.items():
         if not isinstance(key, str):
-            raise ConfigError(f"{where}: keys must be strings, got {key!r}")
+            raise ConfigError(f"{where}: keys must be strings, got {short_repr(key)}")
         if key not in hints:
             if key in LEGACY_KEYS:
                 continue
@@ -116,7 +112,7 @@ def _field_types(cls: type) -> Dict[str, Any]:
 
 
 def _mismatch(tp: Any, value: Any, where: str) -> ConfigError:
-    return ConfigError(f"{where}: expected {_type_name(tp)}, got {type(value).__name__} {_SHORT.repr(value)}")
+    return ConfigError(f"{where}: expected {_type_name(tp)}, got {type(value).__name__} {short_repr(value)}")
 
 
 def _type_name(tp: Any) -> str:

@@ -15,6 +15,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import torch
 import torch.nn.functional as F
 
+from .arguments import short_repr
 from .checkpoint import CheckpointError, first_line, read_checkpoint
 from .config import restore
 from .io import (image_size_of, interpolate_cameras, read_cameras_json, read_colmap_text,
@@ -93,18 +94,33 @@ def load_model(checkpoint: Optional[str] = None) -> LoadedModel:
     near, far, size = _training_defaults(path, state.get("train_config", {}))
     step = state.get("step", 0)
     if not isinstance(step, int) or isinstance(step, bool):
-        raise CheckpointError(f"checkpoint {path}: step must be an integer, got {step!r:.40}")
+        raise CheckpointError(f"checkpoint {path}: step must be an integer, got {short_repr(step)}")
     return LoadedModel(model=model, path=path, near=near, far=far, image_size=size, step=step)
 
 
 def _check_weights(path: str, config: VolSplatConfig, weights: Dict[str, torch.Tensor]) -> None:
-    """The checkpoint's tensors against the names and shapes its config implies."""
+    """The checkpoint's tensors against the names and shapes its config implies. The model is
+    built without storage, and the build stops once it has made more parameters than the
+    checkpoint holds tensors (a config claiming 10^8 layers would otherwise take hours)."""
+    made = [0]
+
+    def count(module, name, param):
+        made[0] += 1
+        if made[0] > len(weights):
+            raise CheckpointError(f"checkpoint {path}: its model_config makes more parameters "
+                                  f"than the {len(weights)} tensors it holds")
+
+    hook = torch.nn.modules.module.register_module_parameter_registration_hook(count)
     try:
         with torch.device("meta"):  # parameters without storage: nothing is allocated
             expected = {k: tuple(v.shape) for k, v in VolSplat(config).state_dict().items()}
-    except (ValueError, RuntimeError, TypeError, ZeroDivisionError) as exc:
+    except CheckpointError:
+        raise
+    except (ValueError, RuntimeError, TypeError, ZeroDivisionError, IndexError) as exc:
         raise CheckpointError(f"checkpoint {path}: its model_config builds no model "
                               f"({type(exc).__name__}: {first_line(exc)})") from None
+    finally:
+        hook.remove()
     missing = sorted(set(expected) - set(weights))
     unexpected = sorted(set(weights) - set(expected))
     if missing or unexpected:
@@ -124,12 +140,12 @@ def _training_defaults(path: str, tc: object) -> Tuple[float, float, Tuple[int, 
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (near, far)) \
             or not 0 < near < far < float("inf"):
         raise CheckpointError(f"checkpoint {path}: train_config needs 0 < near < far, got "
-                              f"near={near!r:.40}, far={far!r:.40}")
+                              f"near={short_repr(near)}, far={short_repr(far)}")
     if not (isinstance(size, (list, tuple)) and len(size) == 2
             and all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 1 << 15
                     for v in size)):
         raise CheckpointError(f"checkpoint {path}: train_config image_size must be two positive "
-                              f"integers, got {size!r:.60}")
+                              f"integers, got {short_repr(size)}")
     return float(near), float(far), (int(size[0]), int(size[1]))
 
 

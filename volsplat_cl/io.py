@@ -7,6 +7,7 @@ import json
 import math
 import os
 import pathlib
+import struct
 import tempfile
 from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 
@@ -55,15 +56,74 @@ def save_image(path: str, image: torch.Tensor) -> None:
             raise OSError(f"could not encode {path}")
 
 
+# Decoded pixels an image file may claim: at most 2^27 (e.g. 16384 x 8192), and no more than
+# ~1100 per byte of file beyond the first 2^20 (deflate expands at most ~1032:1, so a PNG that
+# claims more cannot hold it; a JPEG, coding an 8x8 block in a few bits at best, holds less).
+MAX_IMAGE_PIXELS = 1 << 27
+_PIXELS_PER_BYTE = 1100
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _image_header_size(buf: bytes) -> Optional[Tuple[str, int, int]]:
+    """(format, height, width) from a PNG's IHDR or a JPEG's start-of-frame, read without
+    decoding; None when ``buf`` is neither."""
+    if buf[:8] == b"\x89PNG\r\n\x1a\n" and buf[12:16] == b"IHDR" and len(buf) >= 24:
+        width, height = struct.unpack(">II", buf[16:24])
+        return "PNG", height, width
+    if buf[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 4 <= len(buf):
+        if buf[pos] != 0xFF:
+            return None
+        marker = buf[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:
+            pos += 2
+            continue
+        length = struct.unpack(">H", buf[pos + 2:pos + 4])[0]
+        if marker in _JPEG_SOF:
+            if pos + 9 > len(buf):
+                return None
+            height, width = struct.unpack(">HH", buf[pos + 5:pos + 9])
+            return "JPEG", height, width
+        if marker == 0xDA or length < 2:  # image data before any frame header
+            return None
+        pos += 2 + length
+    return None
+
+
+def decode_image_bytes(buf: np.ndarray, where: str, flags: Optional[int] = None) -> np.ndarray:
+    """A PNG or JPEG held in the uint8 array ``buf`` -> OpenCV's decoded array (``flags``:
+    cv2.IMREAD_*, default IMREAD_UNCHANGED). Other formats, and headers claiming more pixels
+    than :data:`MAX_IMAGE_PIXELS` or than the file could hold, are refused before decoding; a
+    ValueError names ``where``."""
+    import cv2
+
+    header = _image_header_size(buf[:1 << 16].tobytes())
+    if header is None:
+        raise ValueError(f"{where}: not a PNG or JPEG image ({buf.size} bytes)")
+    fmt, h, w = header
+    budget = min(MAX_IMAGE_PIXELS, _PIXELS_PER_BYTE * buf.size + (1 << 20))
+    if not (1 <= h <= MAX_IMAGE_SIDE and 1 <= w <= MAX_IMAGE_SIDE) or h * w > budget:
+        raise ValueError(f"{where}: the {fmt} header claims {w}x{h} pixels, more than "
+                         f"{buf.size} bytes can hold or sides outside [1, {MAX_IMAGE_SIDE}]")
+    arr = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED if flags is None else flags)
+    if arr is None or arr.shape[:2] != (h, w):
+        raise ValueError(f"{where}: cannot decode the {fmt} image ({buf.size} bytes)")
+    return arr
+
+
 def read_image(path: str) -> torch.Tensor:
-    """[3, H, W] float32 in [0, 1]; a clear error for a missing or unreadable file."""
+    """A PNG or JPEG file -> [3, H, W] float32 in [0, 1]; a clear error for a missing or
+    unreadable file (see :func:`decode_image_bytes`)."""
     import cv2
 
     if not os.path.isfile(path):
         raise FileNotFoundError(f"image {path} does not exist")
-    arr = cv2.imread(path, cv2.IMREAD_COLOR)
-    if arr is None:
-        raise ValueError(f"image {path} could not be decoded")
+    arr = decode_image_bytes(np.fromfile(path, dtype=np.uint8), f"image {path}", cv2.IMREAD_COLOR)
     return torch.from_numpy(arr[..., ::-1].copy()).permute(2, 0, 1).float() / 255.0
 
 
@@ -104,6 +164,20 @@ def _read_text(path: str, what: str) -> str:
         raise ValueError(f"{path}: {what} is not UTF-8 text (byte {exc.start})") from None
 
 
+def read_json(path, what: str = "JSON file"):
+    """The JSON document at ``path``; a one-line FileNotFoundError or ValueError naming it (and
+    ``what`` it should be) for a missing file, bytes that are not UTF-8, bad or too deeply
+    nested JSON."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{what} {path} does not exist")
+    try:
+        return json.loads(_read_text(path, what))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: JSON nested too deeply") from None
+
+
 def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
@@ -134,14 +208,7 @@ def read_cameras_json(path: str) -> List[Dict[str, object]]:
     "width" and "height" (pixels) where the entry gives them. Anything else (non-finite
     numbers, a non-rigid viewmat, sides beyond :data:`MAX_IMAGE_SIDE`) is a ValueError naming
     the file and the camera."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"cameras file {path} does not exist")
-    try:
-        data = json.loads(_read_text(path, "cameras.json"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from None
-    except RecursionError:
-        raise ValueError(f"{path}: JSON nested too deeply") from None
+    data = read_json(path, "cameras file")
     frames = data.get("frames") if isinstance(data, dict) else data
     if not isinstance(frames, list) or not frames:
         raise ValueError(f"{path}: expected a non-empty list of cameras (or {{'frames': [...]}})")

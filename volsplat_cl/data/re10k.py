@@ -23,6 +23,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..arguments import short_repr
+from ..checkpoint import load_plain
+from ..io import decode_image_bytes, read_json
+
 PathLike = Union[str, os.PathLike]
 
 __all__ = ["ChunkError", "Scene", "load_re10k_chunk", "write_re10k_chunk", "read_index", "write_index",
@@ -111,8 +115,8 @@ def encode_image(image: Union[np.ndarray, torch.Tensor], fmt: str = "jpeg", qual
 
 
 def _as_bytes(encoded) -> np.ndarray:
-    if isinstance(encoded, torch.Tensor):
-        return encoded.detach().cpu().reshape(-1).to(torch.uint8).numpy()
+    if isinstance(encoded, torch.Tensor) and encoded.dtype == torch.uint8:
+        return encoded.detach().cpu().reshape(-1).numpy()
     if isinstance(encoded, (bytes, bytearray)):
         return np.frombuffer(bytes(encoded), dtype=np.uint8)
     raise TypeError(f"an encoded image must be a uint8 tensor or bytes, got {type(encoded).__name__}")
@@ -121,16 +125,15 @@ def _as_bytes(encoded) -> np.ndarray:
 def decode_image(encoded, where: str = "image") -> torch.Tensor:
     """Encoded JPEG/PNG -> [3, H, W] float32 in [0, 1]; ChunkError naming ``where`` if it fails."""
     try:
-        buf = _as_bytes(encoded)
-    except TypeError as e:
-        raise ChunkError(f"{where}: {e}") from None
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
-    if img is None:
-        raise ChunkError(f"{where}: cannot decode image ({buf.size} bytes, not a valid JPEG/PNG)")
+        img = decode_image_bytes(_as_bytes(encoded), where)
+    except (TypeError, ValueError) as e:
+        raise ChunkError(str(e) if isinstance(e, ValueError) else f"{where}: {e}") from None
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, axis=2)
     elif img.shape[2] == 4:
         img = img[:, :, :3]
+    elif img.shape[2] != 3:
+        raise ChunkError(f"{where}: an image of {img.shape[2]} channels")
     scale = 65535.0 if img.dtype == np.uint16 else 255.0
     rgb = np.ascontiguousarray(img[:, :, ::-1]).astype(np.float32) / scale
     return torch.from_numpy(rgb).permute(2, 0, 1).contiguous()
@@ -152,12 +155,11 @@ def encode_depth(depth: Union[np.ndarray, torch.Tensor], depth_scale: float) -> 
 
 def decode_depth(encoded, depth_scale: float, where: str = "depth") -> torch.Tensor:
     try:
-        buf = _as_bytes(encoded)
-    except TypeError as e:
-        raise ChunkError(f"{where}: {e}") from None
-    d = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
-    if d is None or d.ndim != 2 or d.dtype != np.uint16:
-        raise ChunkError(f"{where}: cannot decode a 16-bit single-channel depth PNG ({buf.size} bytes)")
+        d = decode_image_bytes(_as_bytes(encoded), where)
+    except (TypeError, ValueError) as e:
+        raise ChunkError(str(e) if isinstance(e, ValueError) else f"{where}: {e}") from None
+    if d.ndim != 2 or d.dtype != np.uint16:
+        raise ChunkError(f"{where}: not a 16-bit single-channel depth PNG")
     return torch.from_numpy(d.astype(np.float32) / float(depth_scale))
 
 
@@ -184,12 +186,7 @@ def write_re10k_chunk(path: PathLike, scenes: Sequence[dict]) -> pathlib.Path:
 def read_raw_chunk(path: PathLike) -> List[dict]:
     """The raw list of scene dicts of one chunk (images still encoded)."""
     path = pathlib.Path(path)
-    try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise  # already names the file
-    except Exception as e:  # torch raises several types for truncated / non-zip / pickled-object files
-        raise ChunkError(f"{path}: cannot read chunk ({type(e).__name__}: {e})") from e
+    raw = load_plain(str(path), "chunk", ChunkError)
     if not isinstance(raw, list):
         raise ChunkError(f"{path}: a chunk must be a list of scene dicts, got {type(raw).__name__}")
     for i, s in enumerate(raw):
@@ -197,12 +194,12 @@ def read_raw_chunk(path: PathLike) -> List[dict]:
             raise ChunkError(f"{path}: scene #{i} is a {type(s).__name__}, not a dict")
         missing = [k for k in ("key", "cameras", "images") if k not in s]
         if missing:
-            raise ChunkError(f"{path}: scene #{i} ({s.get('key', '?')}) lacks {missing}")
+            raise ChunkError(f"{path}: scene #{i} ({short_repr(s.get('key', '?'))}) lacks {missing}")
     return raw
 
 
 def _scene_where(path, raw: dict) -> str:
-    return f"{path}: scene {raw.get('key', '?')!r}"
+    return f"{path}: scene {short_repr(raw.get('key', '?'))}"
 
 
 def load_scene_frames(raw: dict, path: PathLike = "", frames: Optional[Sequence[int]] = None,
@@ -211,14 +208,24 @@ def load_scene_frames(raw: dict, path: PathLike = "", frames: Optional[Sequence[
     where = _scene_where(path, raw)
     cams = raw["cameras"]
     images_enc = raw["images"]
-    if not isinstance(cams, torch.Tensor) or cams.dim() != 2 or cams.shape[1] != 18:
+    if not isinstance(raw["key"], str):
+        raise ChunkError(f"{where}: the scene key must be a string")
+    if not isinstance(cams, torch.Tensor) or cams.dim() != 2 or cams.shape[1] != 18 \
+            or not cams.is_floating_point():
         got = list(cams.shape) if isinstance(cams, torch.Tensor) else type(cams).__name__
-        raise ChunkError(f"{where}: cameras must be a [T, 18] tensor, got {got}")
+        raise ChunkError(f"{where}: cameras must be a [T, 18] float tensor, got {got}")
+    if not isinstance(images_enc, (list, tuple)):
+        raise ChunkError(f"{where}: images must be a list of encoded images, got "
+                         f"{type(images_enc).__name__}")
     if len(images_enc) != cams.shape[0]:
         raise ChunkError(f"{where}: {len(images_enc)} images but {cams.shape[0]} cameras")
+    cams = cams.to(torch.float32)
     if not bool(torch.isfinite(cams).all()):
         raise ChunkError(f"{where}: cameras contain NaN/inf")
     t_all = cams.shape[0]
+    timestamps = raw.get("timestamps", torch.arange(t_all))
+    if not isinstance(timestamps, torch.Tensor) or tuple(timestamps.shape) != (t_all,):
+        raise ChunkError(f"{where}: timestamps must be a tensor of one value per camera")
     if t_all == 0:
         raise ChunkError(f"{where}: the scene has no frames")
     idx = list(range(t_all)) if frames is None else [int(i) for i in frames]
@@ -235,11 +242,15 @@ def load_scene_frames(raw: dict, path: PathLike = "", frames: Optional[Sequence[
     ks, viewmats = cameras_to_pixel(cams[idx], h, w)
     depths = None
     if with_depth and "depths" in raw:
-        scale = float(raw.get("depth_scale", 1000.0))
+        scale = raw.get("depth_scale", 1000.0)
+        if not isinstance(scale, (int, float)) or isinstance(scale, bool) \
+                or not 0 < scale < float("inf"):
+            raise ChunkError(f"{where}: depth_scale must be a positive number, got {short_repr(scale)}")
+        if not isinstance(raw["depths"], (list, tuple)) or len(raw["depths"]) != t_all:
+            raise ChunkError(f"{where}: depths must be a list of one 16-bit PNG per camera")
         depths = torch.stack([decode_depth(raw["depths"][i], scale, where=f"{where} depth {i}") for i in idx])
         if depths.shape[-2:] != (h, w):
             raise ChunkError(f"{where}: depth maps are {list(depths.shape[-2:])}, images {[h, w]}")
-    timestamps = raw.get("timestamps", torch.arange(t_all))
     extras = {k: v for k, v in raw.items()
               if k not in ("key", "url", "timestamps", "cameras", "images", "depths", "depth_scale")}
     return Scene(key=str(raw["key"]), url=str(raw.get("url", "")), timestamps=timestamps[idx],
@@ -260,9 +271,11 @@ def read_index(root: PathLike) -> Dict[str, pathlib.Path]:
     root = pathlib.Path(root)
     path = root / "index.json"
     try:
-        index = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ChunkError(f"{path}: not valid JSON ({e})") from None
+        index = read_json(path, "dataset index")
+    except FileNotFoundError:
+        raise
+    except ValueError as e:
+        raise ChunkError(str(e)) from None
     if not isinstance(index, dict) or not all(isinstance(v, str) for v in index.values()):
         raise ChunkError(f"{path}: must map scene keys to chunk file names")
     return {k: root / v for k, v in index.items()}

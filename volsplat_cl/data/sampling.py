@@ -16,6 +16,9 @@ from typing import Dict, List, Optional, Tuple, Union
 
 import torch
 
+from ..arguments import short_repr
+from ..io import read_json
+
 __all__ = ["ViewSamplerConfig", "ViewSampler", "NotEnoughFrames", "EvaluationEntry",
            "read_evaluation_index", "write_evaluation_index"]
 
@@ -128,10 +131,7 @@ def read_evaluation_index(path: Union[str, os.PathLike]) -> Tuple[Dict[str, Eval
     """``{scene: {"context": [...], "target": [...]}}`` (MVSplat's evaluation index; a null entry
     means the scene is not evaluated). Returns (entries, the keys of the null entries)."""
     path = pathlib.Path(path)
-    try:
-        raw = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    raw = read_json(path, "evaluation index")
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: an evaluation index maps scene keys to {{context, target}}, "
                          f"got {type(raw).__name__}")
@@ -141,12 +141,12 @@ def read_evaluation_index(path: Union[str, os.PathLike]) -> Tuple[Dict[str, Eval
             skipped.append(key)
             continue
         if not isinstance(e, dict) or "context" not in e or "target" not in e:
-            raise ValueError(f"{path}: scene {key!r} must have 'context' and 'target' lists, got {e!r}")
+            raise ValueError(f"{path}: scene {key!r} must have 'context' and 'target' lists, got {short_repr(e)}")
         ctx, tgt = e["context"], e["target"]
         if not (isinstance(ctx, list) and isinstance(tgt, list) and ctx and tgt
                 and all(isinstance(i, int) and i >= 0 for i in ctx + tgt)):
             raise ValueError(f"{path}: scene {key!r} context/target must be non-empty lists of "
-                             f"non-negative ints, got {e!r}")
+                             f"non-negative ints, got {short_repr(e)}")
         entries[key] = EvaluationEntry(list(ctx), list(tgt))
     return entries, skipped
 
