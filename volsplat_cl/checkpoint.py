@@ -49,11 +49,11 @@ def read_checkpoint(path: str) -> Dict[str, Any]:
     return state
 
 
-def _needed_globals(path: str) -> str:
+def _needed_globals(path: str, allowed=frozenset()) -> str:
     try:
-        names = torch.serialization.get_unsafe_globals_in_checkpoint(path)
+        names = set(torch.serialization.get_unsafe_globals_in_checkpoint(path)) - allowed
     except Exception:  # noqa: BLE001 - only for the message; the load has already failed
-        names = []
+        names = set()
     return ", ".join(sorted(names)[:4]) if names else "objects other than tensors and plain values"
 
 
@@ -119,7 +119,8 @@ def convert_checkpoint(src: str, dst: str) -> List[str]:
             state = torch.load(src, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
         raise CheckpointError(f"checkpoint {src} is refused: beyond numpy arrays it needs "
-                              f"{_needed_globals(src)}, and building that could run code") from None
+                              f"{_needed_globals(src, _NUMPY_ARRAY_GLOBAL_NAMES)}, and building that could "
+                              "run code") from None
     except Exception as exc:  # noqa: BLE001
         raise CheckpointError(f"checkpoint {src} could not be read "
                               f"({type(exc).__name__}: {first_line(exc)})") from None

@@ -104,15 +104,16 @@ def decode_image_bytes(buf: np.ndarray, where: str, flags: Optional[int] = None)
 
     header = _image_header_size(buf[:1 << 16].tobytes())
     if header is None:
-        raise ValueError(f"{where}: not a PNG or JPEG image ({buf.size} bytes)")
+        raise ValueError(f"{where} could not be decoded: not a PNG or JPEG ({buf.size} bytes)")
     fmt, h, w = header
     budget = min(MAX_IMAGE_PIXELS, _PIXELS_PER_BYTE * buf.size + (1 << 20))
     if not (1 <= h <= MAX_IMAGE_SIDE and 1 <= w <= MAX_IMAGE_SIDE) or h * w > budget:
-        raise ValueError(f"{where}: the {fmt} header claims {w}x{h} pixels, more than "
-                         f"{buf.size} bytes can hold or sides outside [1, {MAX_IMAGE_SIDE}]")
+        raise ValueError(f"{where} could not be decoded: its {fmt} header claims {w}x{h} "
+                         f"pixels, more than {buf.size} bytes can hold or sides outside "
+                         f"[1, {MAX_IMAGE_SIDE}]")
     arr = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED if flags is None else flags)
     if arr is None or arr.shape[:2] != (h, w):
-        raise ValueError(f"{where}: cannot decode the {fmt} image ({buf.size} bytes)")
+        raise ValueError(f"{where} could not be decoded: a damaged {fmt} ({buf.size} bytes)")
     return arr
 
 
