@@ -58,7 +58,7 @@ def test_a_checkpoint_that_pickles_a_call_runs_nothing(tmp_path, capsys):
         assert "evil.pt is refused" in err and "posix.system" in err, err
     with pytest.raises(CheckpointError, match="checkpoint.pt is refused"):
         from volsplat_cl.train import _resume
-        cfg = TrainConfig(data="unused", image_size=(32, 32), steps=2)
+        cfg = TrainConfig(data="unused", image_size=(32, 32), steps=10)
         model = build_model(cfg)
         _resume(str(tmp_path / "run" / "checkpoint.pt"), model, *make_optimizer(cfg, model))
     with pytest.raises(CheckpointError, match="evil.pt is refused"):
