@@ -16,7 +16,7 @@ from volsplat_cl.cli import main
 from volsplat_cl.config import ConfigError, restore
 from volsplat_cl.inference import shipped_checkpoint
 from volsplat_cl.model.volsplat import VolSplatConfig
-from volsplat_cl.train import (TrainConfig, _rng_state, _set_rng_state, build_model,
+from volsplat_cl.train import (TrainConfig, _resume, _rng_state, _set_rng_state, build_model,
                                export_checkpoint, load_model_config, make_optimizer,
                                save_checkpoint)
 
@@ -42,7 +42,7 @@ def _one_line_error(argv, capsys) -> str:
     return err
 
 
-def test_a_checkpoint_that_pickles_a_call_runs_nothing(tmp_path, capsys):
+def test_a_checkpoint_that_pickles_a_call_runs_nothing(tmp_path, capsys, trained):
     marker = tmp_path / "ran"
     evil = tmp_path / "evil.pt"
     torch.save({"model": {}, "model_config": _RunsACommand(str(marker)), "step": 1}, evil)
@@ -57,17 +57,17 @@ def test_a_checkpoint_that_pickles_a_call_runs_nothing(tmp_path, capsys):
         err = _one_line_error(argv, capsys)
         assert "evil.pt is refused" in err and "posix.system" in err, err
     with pytest.raises(CheckpointError, match="checkpoint.pt is refused"):
-        from volsplat_cl.train import _resume
-        cfg = TrainConfig(data="unused", image_size=(32, 32), steps=10)
-        model = build_model(cfg)
-        _resume(str(tmp_path / "run" / "checkpoint.pt"), model, *make_optimizer(cfg, model))
+        _, model, opt, sched = trained
+        _resume(str(tmp_path / "run" / "checkpoint.pt"), model, opt, sched)
     with pytest.raises(CheckpointError, match="evil.pt is refused"):
         export_checkpoint(str(evil), str(tmp_path / "slim.pt"))
     assert not marker.exists()
     assert not (tmp_path / "converted.pt").exists() and not (tmp_path / "demo").exists()
 
 
-def _trained_state(tmp_path):
+@pytest.fixture(scope="module")
+def trained():
+    """A config, model, optimizer and scheduler one step into a run."""
     cfg = TrainConfig(data="unused", image_size=(32, 32), steps=10)
     model = build_model(cfg)
     opt, sched = make_optimizer(cfg, model)
@@ -77,8 +77,8 @@ def _trained_state(tmp_path):
     return cfg, model, opt, sched
 
 
-def test_training_checkpoints_are_plain_data(tmp_path):
-    cfg, model, opt, sched = _trained_state(tmp_path)
+def test_training_checkpoints_are_plain_data(tmp_path, trained):
+    cfg, model, opt, sched = trained
     np.random.seed(5)
     np.random.standard_normal()  # a cached Gaussian in numpy's state
     save_checkpoint(str(tmp_path / "ckpt.pt"), model, opt, sched, 3, cfg)
@@ -98,8 +98,8 @@ def test_the_shipped_checkpoint_is_plain_data():
     assert load_model_config(state["model_config"]).head.kind == "seed18"
 
 
-def test_a_checkpoint_of_an_earlier_version_converts(tmp_path, capsys):
-    cfg, model, opt, sched = _trained_state(tmp_path)
+def test_a_checkpoint_of_an_earlier_version_converts(tmp_path, capsys, trained):
+    cfg, model, opt, sched = trained
     old = {"model": model.state_dict(), "optimizer": opt.state_dict(),
            "scheduler": sched.state_dict(), "step": 4,
            "rng": dict(_rng_state(), numpy=np.random.get_state()),  # as it was stored
