@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import pickle
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Set
 
 import numpy as np
 import torch
@@ -32,9 +32,12 @@ def load_plain(path: str, what: str = "checkpoint", error: type = None) -> Any:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
-        hint = _conversion_hint(path) if what == "checkpoint" else ""
+        needed = _unsafe_globals(path)
+        hint = (f"; a checkpoint of an earlier volsplat-cl converts with `volsplat-cl "
+                f"convert-checkpoint {path} NEW.pt`" if what == "checkpoint" and needed
+                and needed <= _NUMPY_ARRAY_GLOBAL_NAMES else "")
         raise error(f"{what} {path} is refused: it is not plain data (it needs "
-                    f"{_needed_globals(path)}, and building that could run code){hint}") from None
+                    f"{_listed(needed)}, and building that could run code){hint}") from None
     except Exception as exc:  # zip, pickle and storage errors of a damaged file
         raise error(f"{what} {path} could not be read "
                     f"({type(exc).__name__}: {first_line(exc)})") from None
@@ -49,23 +52,18 @@ def read_checkpoint(path: str) -> Dict[str, Any]:
     return state
 
 
-def _needed_globals(path: str, allowed=frozenset()) -> str:
+def _unsafe_globals(path: str) -> Set[str]:
+    """The globals a refused file asks for, read from its pickle opcodes (nothing is built)."""
     try:
-        names = set(torch.serialization.get_unsafe_globals_in_checkpoint(path)) - allowed
+        return set(torch.serialization.get_unsafe_globals_in_checkpoint(path))
     except Exception:  # noqa: BLE001 - only for the message; the load has already failed
-        names = set()
-    return ", ".join(sorted(names)[:4]) if names else "objects other than tensors and plain values"
+        return set()
 
 
-def _conversion_hint(path: str) -> str:
-    try:
-        names = set(torch.serialization.get_unsafe_globals_in_checkpoint(path))
-    except Exception:  # noqa: BLE001
-        return ""
-    if names and names <= _NUMPY_ARRAY_GLOBAL_NAMES:
-        return (f"; a checkpoint of an earlier volsplat-cl converts with "
-                f"`volsplat-cl convert-checkpoint {path} NEW.pt`")
-    return ""
+def _listed(names: Set[str]) -> str:
+    # a name comes from the file: it may be long or hold newlines
+    shown = [" ".join(n.split())[:60] for n in sorted(names)[:4]]
+    return ", ".join(shown) if shown else "objects other than tensors and plain values"
 
 
 def first_line(exc: BaseException) -> str:
@@ -118,14 +116,17 @@ def convert_checkpoint(src: str, dst: str) -> List[str]:
         with torch.serialization.safe_globals(_NUMPY_ARRAY_GLOBALS + sorted(dtype_classes, key=str)):
             state = torch.load(src, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
+        needed = _unsafe_globals(src) - _NUMPY_ARRAY_GLOBAL_NAMES
         raise CheckpointError(f"checkpoint {src} is refused: beyond numpy arrays it needs "
-                              f"{_needed_globals(src, _NUMPY_ARRAY_GLOBAL_NAMES)}, and building that could "
-                              "run code") from None
+                              f"{_listed(needed)}, and building that could run code") from None
     except Exception as exc:  # noqa: BLE001
         raise CheckpointError(f"checkpoint {src} could not be read "
                               f"({type(exc).__name__}: {first_line(exc)})") from None
     converted: List[str] = []
-    plain = _to_plain(state, "", converted)
+    try:
+        plain = _to_plain(state, "", converted)
+    except (CheckpointError, RecursionError) as exc:
+        raise CheckpointError(f"checkpoint {src}: {first_line(exc)}") from None
     with atomic_output(dst, ".pt") as tmp:
         torch.save(plain, tmp)
         read_checkpoint(tmp)  # what was written is plain data
