@@ -8,6 +8,7 @@ from typing import List, Optional
 
 from .arguments import USER_ERRORS, ArgumentParser
 from .checkpoint import TRUSTED_FOR_CONVERSION
+from .io import MAX_IMAGE_SIDE
 
 
 def _cmd_devices(args: argparse.Namespace) -> int:
@@ -100,8 +101,9 @@ def _size(text: str):
         size = ()
     if len(size) == 1:
         size = (size[0], size[0])
-    if len(size) != 2 or min(size) < 1:
-        raise argparse.ArgumentTypeError(f"expected N or HxW (pixels), got {text!r}")
+    if len(size) != 2 or min(size) < 1 or max(size) > MAX_IMAGE_SIDE:
+        raise argparse.ArgumentTypeError(f"expected N or HxW (pixels, sides 1 to "
+                                         f"{MAX_IMAGE_SIDE}), got {text!r}")
     return size
 
 
@@ -218,6 +220,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         images, Ks = resize_views(images, Ks, size)
     near = loaded.near if args.near is None else args.near
     far = loaded.far if args.far is None else args.far
+    if not 0 < near < far < float("inf"):
+        raise ValueError(f"--near/--far: expected 0 < near < far, got {near} and {far}")
     if args.voxel_size is not None:
         if not args.voxel_size > 0:
             raise ValueError(f"--voxel-size must be > 0, got {args.voxel_size}")
