@@ -6,6 +6,10 @@ import os
 import sys
 from typing import List, Optional
 
+from .arguments import USER_ERRORS, ArgumentParser
+from .checkpoint import TRUSTED_FOR_CONVERSION
+from .io import MAX_IMAGE_SIDE
+
 
 def _cmd_devices(args: argparse.Namespace) -> int:
     from . import device_choice, runtime
@@ -83,7 +87,7 @@ def _print_checks(verdict) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="volsplat-cl", description=__doc__)
+    parser = ArgumentParser(prog="volsplat-cl", description=__doc__)
     parser.add_argument("--backend", choices=["auto", "opencl", "torch"], default=None,
                         help="kernel backend (default: $VOLSPLAT_BACKEND or auto)")
     parser.add_argument("--device", default=None,
@@ -101,6 +105,14 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.set_defaults(func=_DELEGATES[name], delegate=True)
     _add_inference_commands(sub)
+    p = sub.add_parser("convert-checkpoint", help="rewrite a checkpoint of an earlier "
+                       "volsplat-cl (numpy RNG state) as plain data",
+                       description="Rewrite SRC as plain data at DST. Trusts in SRC only "
+                       f"{TRUSTED_FOR_CONVERSION}: any other object is refused, so no code "
+                       "in SRC runs.")
+    p.add_argument("src", help="the checkpoint to convert")
+    p.add_argument("dst", help="where to write the plain-data checkpoint")
+    p.set_defaults(func=_cmd_convert_checkpoint)
     from . import bench, stress
     p = sub.add_parser("bench", help="kernel and pipeline benchmarks: run time against error")
     bench.add_arguments(p)
@@ -133,9 +145,20 @@ def _size(text: str):
         size = ()
     if len(size) == 1:
         size = (size[0], size[0])
-    if len(size) != 2 or min(size) < 1:
-        raise argparse.ArgumentTypeError(f"expected N or HxW (pixels), got {text!r}")
+    if len(size) != 2 or min(size) < 1 or max(size) > MAX_IMAGE_SIDE:
+        raise argparse.ArgumentTypeError(f"expected N or HxW (pixels, sides 1 to "
+                                         f"{MAX_IMAGE_SIDE}), got {text!r}")
     return size
+
+
+def _video_frames(text: str) -> int:
+    try:
+        frames = int(text)
+    except ValueError:
+        frames = 0
+    if frames < 2:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 2 (frames), got {text!r}")
+    return frames
 
 
 def _add_inference_commands(sub) -> None:
@@ -148,7 +171,8 @@ def _add_inference_commands(sub) -> None:
     p.add_argument("--context-views", type=int, choices=[2, 6], default=2,
                    help="context views (the index evaluation_index_ctxN.json; default 2)")
     p.add_argument("--scene", default=None, help="scene key (default: the index's first)")
-    p.add_argument("--video-frames", type=int, default=48)
+    p.add_argument("--video-frames", type=_video_frames, default=48,
+                   help="frames of the fly-through video (default 48)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_demo)
 
@@ -180,7 +204,8 @@ def _add_inference_commands(sub) -> None:
                    help="image size N or HxW (default: each camera's width/height)")
     p.add_argument("--video", default=None,
                    help="also write a fly-through MP4 along the cameras to this path")
-    p.add_argument("--video-frames", type=int, default=48)
+    p.add_argument("--video-frames", type=_video_frames, default=48,
+                   help="frames of the fly-through video (default 48)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_render)
 
@@ -246,6 +271,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         images, Ks = resize_views(images, Ks, size)
     near = loaded.near if args.near is None else args.near
     far = loaded.far if args.far is None else args.far
+    if not 0 < near < far < float("inf"):
+        raise ValueError(f"--near/--far: expected 0 < near < far, got {near} and {far}")
     if args.voxel_size is not None:
         if not args.voxel_size > 0:
             raise ValueError(f"--voxel-size must be > 0, got {args.voxel_size}")
@@ -324,6 +351,15 @@ def _cmd_stereo_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_convert_checkpoint(args: argparse.Namespace) -> int:
+    from .checkpoint import convert_checkpoint
+
+    converted = convert_checkpoint(args.src, args.dst)
+    print(f"wrote {args.dst} (trusted in {args.src}: {TRUSTED_FOR_CONVERSION}; converted: "
+          f"{', '.join(converted) or 'nothing, it was plain data already'})")
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .train import train_main
     return train_main(args.rest)
@@ -335,7 +371,6 @@ def _cmd_make_data(args: argparse.Namespace) -> int:
 
 
 _DELEGATES = {"train": _cmd_train, "make-data": _cmd_make_data}
-_USER_ERRORS_REPORTED = ("demo", "reconstruct", "render", "eval", "stereo-eval")
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -353,11 +388,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         os.environ["VOLSPLAT_CL_DEVICE"] = args.device
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, ValueError) as exc:
-        if args.command not in _USER_ERRORS_REPORTED:
-            raise
-        # Bad input to a user-facing command: one line naming what was wrong, no traceback.
-        print(f"volsplat-cl {args.command}: error: {exc}", file=sys.stderr)
+    except USER_ERRORS as exc:
+        # Bad input: one line naming what was wrong, no traceback.
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"volsplat-cl {args.command}: error: {message}", file=sys.stderr)
         return 2
 
 

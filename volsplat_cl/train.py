@@ -24,6 +24,10 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
+from .arguments import ArgumentParser
+from .checkpoint import (CheckpointError, first_line, numpy_rng_state, read_checkpoint,
+                         set_numpy_rng_state)
+from .config import restore
 from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig, read_index
 from .data.dataset import ChunkCache, make_example
 from .io import atomic_output, write_json
@@ -300,20 +304,21 @@ def make_optimizer(cfg: TrainConfig, model):
     total = max(2, cfg.steps)
     # OneCycleLR divides by its warm-up length in steps: keep it at least 2 steps long
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=total,
-                                                pct_start=max(0.05, 2.5 / total),
+                                                pct_start=min(0.75, max(0.05, 2.5 / total)),
                                                 anneal_strategy="cos",
                                                 cycle_momentum=False)
     return opt, sched
 
 
 def _rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+    """Every RNG's state as plain data (checkpoints are read with weights_only=True)."""
+    return {"torch": torch.get_rng_state(), "numpy": numpy_rng_state(),
             "python": random.getstate()}
 
 
 def _set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
+    set_numpy_rng_state(state["numpy"])
     random.setstate(state["python"])
 
 
@@ -328,16 +333,10 @@ def save_checkpoint(path: str, model, opt, sched, step: int, cfg: TrainConfig) -
         torch.save(state, tmp)
 
 
-def load_model_config(d: dict) -> VolSplatConfig:
-    from .model.backbone import BackboneConfig
-    from .model.depth import DepthConfig
-    from .model.heads import HeadConfig
-    from .model.lifting import LiftConfig
-    d = dict(d)
-    return VolSplatConfig(backbone=BackboneConfig(**d.pop("backbone")),
-                          depth=DepthConfig(**d.pop("depth")), lift=LiftConfig(**d.pop("lift")),
-                          head=HeadConfig(**d.pop("head")),
-                          unet_channels=tuple(d.pop("unet_channels")), **d)
+def load_model_config(d: dict, where: str = "model_config") -> VolSplatConfig:
+    """A stored ``model_config`` (plain data) as a VolSplatConfig: see :mod:`volsplat_cl.config`
+    (missing keys take their defaults, legacy keys are dropped, others refused)."""
+    return restore(VolSplatConfig, d, where)
 
 
 def export_checkpoint(src: str, dst: str, command: Optional[str] = None) -> Dict[str, object]:
@@ -345,10 +344,11 @@ def export_checkpoint(src: str, dst: str, command: Optional[str] = None) -> Dict
     optimizer, scheduler or RNG state), at ``dst``; beside it ``<dst stem>.json`` records the
     configs, the parameter count and ``command`` (how the run was made). Both written
     atomically. Returns the JSON record."""
-    state = torch.load(src, map_location="cpu", weights_only=False)
+    state = read_checkpoint(src)
     missing = {"model", "model_config", "train_config", "step"} - set(state)
     if missing:
-        raise ValueError(f"{src}: not a volsplat-cl training checkpoint (missing {sorted(missing)})")
+        raise CheckpointError(f"{src}: not a volsplat-cl training checkpoint (missing "
+                              f"{sorted(missing)})")
     slim = {k: state[k] for k in ("model", "model_config", "train_config", "step")}
     with atomic_output(dst, ".pt") as tmp:
         torch.save(slim, tmp)
@@ -368,11 +368,12 @@ def init_weights(model: VolSplat, path: str) -> List[str]:
     """Copy into ``model`` the weights the checkpoint at ``path`` trained: all of them, or for
     a depth-stage run the backbone and depth stages only (its other weights never learned).
     Returns the names left at initialisation."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    weights = state.get("model") if isinstance(state, dict) else None
+    state = read_checkpoint(path)
+    weights = state.get("model")
     if not isinstance(weights, dict):
         raise ValueError(f"--init-from {path}: not a volsplat-cl checkpoint (no 'model' weights)")
-    if state.get("train_config", {}).get("stage") == "depth":
+    train_config = state.get("train_config")
+    if isinstance(train_config, dict) and train_config.get("stage") == "depth":
         weights = {k: v for k, v in weights.items() if k.startswith(("backbone.", "depth."))}
     own = model.state_dict()
     mismatched = [k for k, v in weights.items() if k in own and own[k].shape != v.shape]
@@ -387,6 +388,24 @@ def init_weights(model: VolSplat, path: str) -> List[str]:
 
 
 TRAIN_STAGES = ("full", "depth")
+
+
+def _resume(path: str, model, opt, sched) -> int:
+    """Weights, optimizer, scheduler and RNG states from training checkpoint ``path``; its step."""
+    state = read_checkpoint(path)
+    missing = {"model", "optimizer", "scheduler", "step", "rng"} - set(state)
+    if missing:
+        raise CheckpointError(f"--resume: {path} is not a training checkpoint (missing "
+                              f"{sorted(missing)})")
+    try:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        _set_rng_state(state["rng"])
+        return int(state["step"])
+    except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as exc:
+        raise CheckpointError(f"--resume: {path} does not fit this run's model or optimizer "
+                              f"({type(exc).__name__}: {first_line(exc)})") from None
 
 
 def _distributed() -> bool:
@@ -428,10 +447,7 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None)
 
     ``stop_at`` ends this run after that global step (as an interruption would; the schedule
     still spans ``cfg.steps``)."""
-    if not cfg.data:
-        raise ValueError("TrainConfig.data: a dataset directory is required")
-    if cfg.stage not in TRAIN_STAGES:
-        raise ValueError(f"--stage must be one of {TRAIN_STAGES}, got {cfg.stage!r}")
+    check_config(cfg)
     rank, world = _init_distributed()
     if cfg.stage == "depth" and world > 1:
         raise ValueError("--stage depth runs in one process (it calls the depth stages directly)")
@@ -445,12 +461,7 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None)
     ckpt = os.path.join(cfg.out, "checkpoint.pt")
     start = 0
     if resume and os.path.exists(ckpt):
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        start = int(state["step"])
-        _set_rng_state(state["rng"])
+        start = _resume(ckpt, model, opt, sched)
     elif resume:
         warnings.warn(f"--resume: no checkpoint at {ckpt}; starting from step 0", RuntimeWarning)
     if world > 1:
@@ -519,24 +530,122 @@ def _append_log(out: str, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
+# --help of every `volsplat-cl train` option (one per TrainConfig field; tests check that none
+# is missing). %(default)s is argparse's.
+OPTION_HELP = {
+    "data": "dataset directory: RE10K-format chunks and index.json (volsplat-cl make-data)",
+    "out": "directory for checkpoint.pt and log.jsonl (default %(default)s)",
+    "preset": "model size (default %(default)s)",
+    "head": "Gaussian head (default %(default)s)",
+    "image_size": "training image height and width, multiples of 4 (default 64 64)",
+    "context_views_max": "draw each example's context-view count from [--context-views, this] "
+                         "(default 0: always --context-views)",
+    "context_views": "context views per example (default %(default)s)",
+    "target_views": "target views rendered per example (default %(default)s)",
+    "min_gap": "smallest frame gap between the outer context views (default %(default)s)",
+    "max_gap": "largest frame gap between the outer context views (default %(default)s)",
+    "gap_warm_up_steps": "steps over which the context gap widens to min/max-gap "
+                         "(default %(default)s: from the start)",
+    "near": "nearest depth of the cost volume, world units (default %(default)s)",
+    "far": "farthest depth of the cost volume, world units (default %(default)s)",
+    "voxel_size": "voxel edge, world units (default: the preset's)",
+    "model_overrides": "model config fields to change, e.g. 'depth.ncc_prior=false,"
+                       "depth.num_depths=32' (ablations; default: none)",
+    "batch_size": "examples per step and process (default %(default)s)",
+    "steps": "optimizer steps of the whole run, also the schedule length (default %(default)s)",
+    "lr": "peak learning rate of the one-cycle schedule (default %(default)s)",
+    "weight_decay": "AdamW weight decay (default %(default)s)",
+    "grad_clip": "gradient norm clip (default %(default)s)",
+    "lpips_weight": "weight of the LPIPS loss, 0 to skip it (default %(default)s)",
+    "lpips_net": "LPIPS network of the loss (default %(default)s)",
+    "depth_weight": "weight of the L1 inverse-depth loss against the chunks' depth maps, 0 to "
+                    "skip it (default %(default)s)",
+    "flip": "mirror half the examples left-right (default: on)",
+    "photometric_aug": "per context view: exposure, white balance, gamma, sensor noise, blur "
+                       "(default: off)",
+    "stage": "'full': Gaussians and renders; 'depth': the depth stages alone, on ground-truth "
+             "depth (default %(default)s)",
+    "init_from": "start from this checkpoint's weights (a depth-stage run gives its backbone "
+                 "and depth stages; default: none)",
+    "overfit": "repeat example 0 at every step (debugging; default: off)",
+    "eval_every": "validation PSNR every N steps, 0 never (default %(default)s)",
+    "eval_examples": "validation examples per evaluation (default %(default)s)",
+    "checkpoint_every": "write OUT/checkpoint.pt every N steps and at the end (default %(default)s)",
+    "log_every": "steps per progress-bar throughput window (default %(default)s)",
+    "seed": "seed of the weights and of the data order (default %(default)s)",
+    "workers": "DataLoader worker processes (default %(default)s)",
+    "backend": "kernel backend (default: $VOLSPLAT_BACKEND or auto)",
+    "progress": "progress bar (default: on)",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="volsplat-cl train", description="Train VolSplat.")
+    from .model.heads import HEAD_KINDS
+    from .model.volsplat import PRESETS
+
+    p = ArgumentParser(prog="volsplat-cl train", description="Train VolSplat.")
     defaults = TrainConfig()
+    choices = {"preset": PRESETS, "head": HEAD_KINDS, "lpips_net": ("alex", "vgg"),
+               "stage": TRAIN_STAGES,
+               "backend": ("auto", "opencl", "torch")}
     for field in dataclasses.fields(TrainConfig):
         name = "--" + field.name.replace("_", "-")
         default = getattr(defaults, field.name)
+        helptext = OPTION_HELP.get(field.name)
         if field.name == "image_size":
-            p.add_argument(name, type=int, nargs=2, default=list(default), metavar=("H", "W"))
+            p.add_argument(name, type=int, nargs=2, default=list(default), metavar=("H", "W"),
+                           help=helptext)
         elif isinstance(default, bool):
-            p.add_argument(name, action=argparse.BooleanOptionalAction, default=default)
+            p.add_argument(name, action=argparse.BooleanOptionalAction, default=default,
+                           help=helptext)
         elif field.name in ("voxel_size",):
-            p.add_argument(name, type=float, default=default)
-        elif field.name == "backend":
-            p.add_argument(name, choices=["auto", "opencl", "torch"], default=default)
+            p.add_argument(name, type=float, default=default, help=helptext)
+        elif field.name in choices:
+            p.add_argument(name, choices=choices[field.name], default=default, help=helptext)
         else:
-            p.add_argument(name, type=type(default), default=default)
+            p.add_argument(name, type=type(default), default=default, help=helptext)
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     return p
+
+
+def check_config(cfg: TrainConfig) -> None:
+    """Bad values of a run fail here, before any work, in one line naming the option."""
+    if not cfg.data:
+        raise ValueError("--data: a dataset directory is required")
+    if not os.path.isdir(cfg.data):
+        raise FileNotFoundError(f"--data {cfg.data}: no such dataset directory")
+    if not os.path.isfile(os.path.join(cfg.data, "index.json")):
+        raise FileNotFoundError(f"--data {cfg.data}: the directory has no index.json "
+                                "(make one with volsplat-cl make-data)")
+    size = tuple(cfg.image_size)
+    if len(size) != 2 or any(not isinstance(v, int) or v < 4 or v % 4 for v in size):
+        raise ValueError(f"--image-size: expected two positive multiples of 4, got {list(size)}")
+    if not 0 < cfg.near < cfg.far < float("inf"):
+        raise ValueError(f"--near/--far: expected 0 < near < far, got {cfg.near} and {cfg.far}")
+    if cfg.voxel_size is not None and not cfg.voxel_size > 0:
+        raise ValueError(f"--voxel-size: expected > 0, got {cfg.voxel_size}")
+    at_least = {"context_views": 2, "target_views": 1, "min_gap": 1, "batch_size": 1, "steps": 1,
+                "eval_examples": 1, "checkpoint_every": 1, "log_every": 1, "gap_warm_up_steps": 0,
+                "eval_every": 0, "workers": 0}
+    for name, low in at_least.items():
+        if getattr(cfg, name) < low:
+            raise ValueError(f"--{name.replace('_', '-')}: expected >= {low}, "
+                             f"got {getattr(cfg, name)}")
+    if cfg.max_gap < cfg.min_gap:
+        raise ValueError(f"--max-gap: expected >= --min-gap {cfg.min_gap}, got {cfg.max_gap}")
+    if cfg.stage not in TRAIN_STAGES:
+        raise ValueError(f"--stage: expected one of {TRAIN_STAGES}, got {cfg.stage!r}")
+    if cfg.context_views_max and cfg.context_views_max < cfg.context_views:
+        raise ValueError(f"--context-views-max: expected 0 or >= --context-views "
+                         f"{cfg.context_views}, got {cfg.context_views_max}")
+    if cfg.init_from and not os.path.isfile(cfg.init_from):
+        raise FileNotFoundError(f"--init-from {cfg.init_from}: no such checkpoint")
+    for name in ("lr", "grad_clip"):
+        if not getattr(cfg, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')}: expected > 0, got {getattr(cfg, name)}")
+    for name in ("weight_decay", "lpips_weight", "depth_weight"):
+        if not getattr(cfg, name) >= 0:
+            raise ValueError(f"--{name.replace('_', '-')}: expected >= 0, got {getattr(cfg, name)}")
 
 
 def train_main(argv=None) -> int:
