@@ -108,18 +108,28 @@ def _add_inference_commands(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_demo)
 
-    p = sub.add_parser("reconstruct", help="posed images -> scene.ply (3DGS layout)")
+    p = sub.add_parser("reconstruct", help="images (posed, or poses estimated) -> scene.ply "
+                       "(3DGS layout)")
     _backend_options(p)
     _checkpoint_option(p)
     p.add_argument("--images", nargs="+", required=True, help="two or more image files")
-    p.add_argument("--cameras", required=True,
+    p.add_argument("--cameras", default=None,
                    help="cameras.json (per image K in pixels and world-to-camera 4x4 viewmat, "
-                   "OpenCV axes) or a COLMAP text model directory")
+                   "OpenCV axes), a COLMAP model directory (text or binary) or a nerfstudio / "
+                   "instant-ngp transforms.json; without it intrinsics and poses are estimated "
+                   "from the images (3+ images need pycolmap: pip install 'volsplat-cl[poses]') "
+                   "and written to cameras.json beside --out")
+    p.add_argument("--focal", type=float, default=None,
+                   help="with pose estimation: the focal length in pixels of the images as "
+                   "given (default: estimated)")
     p.add_argument("--out", required=True, help="output PLY path")
-    p.add_argument("--near", type=float, default=None, help="nearest depth (default: the checkpoint's)")
-    p.add_argument("--far", type=float, default=None, help="farthest depth (default: the checkpoint's)")
+    p.add_argument("--near", type=float, default=None,
+                   help="nearest depth in scene units (default: from the scene's triangulated "
+                   "features and the checkpoint's trained range)")
+    p.add_argument("--far", type=float, default=None, help="farthest depth (default: as --near)")
     p.add_argument("--voxel-size", type=float, default=None,
-                   help="voxel edge in world units (default: the checkpoint's)")
+                   help="voxel edge in scene units (default: the checkpoint's, in the scene's "
+                   "units after normalising its median depth)")
     p.add_argument("--size", type=_size, default=None,
                    help="resize the images to N or HxW first, K with them (default: the "
                    "checkpoint's training size)")
@@ -130,7 +140,9 @@ def _add_inference_commands(sub) -> None:
     p = sub.add_parser("render", help="render a 3DGS PLY into cameras: PNGs and an optional video")
     _backend_options(p)
     p.add_argument("ply", help="a 3DGS PLY (INRIA layout)")
-    p.add_argument("--cameras", required=True, help="cameras.json or a COLMAP text model directory")
+    p.add_argument("--cameras", required=True,
+                   help="cameras.json, a COLMAP model directory (text or binary) or a "
+                   "transforms.json (nerfstudio / instant-ngp)")
     p.add_argument("--out", required=True, help="output directory for the PNGs")
     p.add_argument("--size", type=_size, default=None,
                    help="image size N or HxW (default: each camera's width/height)")
@@ -184,29 +196,61 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
-    from .inference import StageTimer, load_model, load_posed_images, reconstruct, resize_views
+    import torch
+
+    from .inference import (StageTimer, load_model, load_posed_images, reconstruct_in_units,
+                            resize_views)
+    from .io import atomic_output, cameras_json_entries, read_image, write_json
+    from .poses import estimate_cameras, scene_depths, triangulate_posed_views
+    from .units import choose_units
 
     timer = StageTimer()
     with timer("load checkpoint"):
         loaded = load_model(args.checkpoint)
-    with timer("load images"):
-        images, Ks, viewmats = load_posed_images(args.images, args.cameras)
-        size = None if args.native_size else (args.size or loaded.image_size)
-        images, Ks = resize_views(images, Ks, size)
-    near = loaded.near if args.near is None else args.near
-    far = loaded.far if args.far is None else args.far
-    if args.voxel_size is not None:
-        if not args.voxel_size > 0:
-            raise ValueError(f"--voxel-size must be > 0, got {args.voxel_size}")
-        loaded.model.lifter.cfg.voxel_size = float(args.voxel_size)
-    g = reconstruct(loaded.model, images, Ks, viewmats, near, far, timer=timer,
-                    backend=args.backend)
+    estimated = None
+    if args.cameras is None:
+        with timer("estimate poses"):
+            estimated = estimate_cameras(args.images, focal=args.focal)
+        images = torch.stack([read_image(p) for p in args.images])
+        Ks, viewmats = estimated.Ks, estimated.viewmats
+        print(f"poses: {len(args.images)} of {len(args.images)} cameras registered "
+              f"({estimated.method}), mean reprojection error "
+              f"{estimated.reprojection_error:.3f} px, focal {float(Ks[0, 0, 0]):.1f} px "
+              f"({estimated.focal_source}), {estimated.points.shape[0]} scene points")
+    else:
+        if args.focal is not None:
+            raise ValueError("--focal applies to pose estimation only (no --cameras)")
+        with timer("load images"):
+            images, Ks, viewmats = load_posed_images(args.images, args.cameras)
+    h0, w0 = images.shape[-2:]
+    with timer("scene units"):
+        if estimated is not None:
+            points = estimated.points.numpy()
+        else:
+            points = triangulate_posed_views(images, Ks, viewmats)
+        depths = scene_depths(points, Ks.double().numpy(), viewmats.double().numpy(), w0, h0)
+        units = choose_units(depths, loaded.near, loaded.far,
+                             loaded.model.lifter.cfg.voxel_size, near=args.near, far=args.far,
+                             voxel_size=args.voxel_size)
+    print(units.describe())
+    size = None if args.native_size else (args.size or loaded.image_size)
+    images_in, Ks_in = resize_views(images, Ks.float(), size)
+    g = reconstruct_in_units(loaded.model, images_in, Ks_in, viewmats, units, timer=timer,
+                             backend=args.backend)
     with timer("export PLY"):
-        g.save_ply(args.out)
-    h, w = images.shape[-2:]
-    print(f"{len(args.images)} views at {h}x{w}, depth {near}..{far} -> {g.num} Gaussians")
+        cameras_path = os.path.join(os.path.dirname(os.path.abspath(args.out)), "cameras.json")
+        # both files appear together or not at all
+        with atomic_output(args.out, ".ply") as tmp_ply:
+            g.save_ply(tmp_ply)
+            if estimated is not None:
+                write_json(cameras_path, cameras_json_entries(
+                    args.images, estimated.Ks, estimated.viewmats, w0, h0))
+    h, w = images_in.shape[-2:]
+    print(f"{len(args.images)} views at {h}x{w} -> {g.num} Gaussians")
     print(timer.table())
     print(f"wrote {args.out}")
+    if estimated is not None:
+        print(f"      {cameras_path} (the estimated cameras, for `volsplat-cl render`)")
     return 0
 
 

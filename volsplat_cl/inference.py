@@ -113,9 +113,25 @@ def resize_views(images: torch.Tensor, Ks: torch.Tensor, size: Optional[Sequence
 
 
 def load_cameras(cameras: str) -> List[Dict[str, object]]:
-    """cameras.json or a COLMAP text model directory (cameras.txt + images.txt)."""
+    """A COLMAP model directory (binary cameras.bin + images.bin, else text), a nerfstudio /
+    instant-ngp transforms.json (frames with 'transform_matrix') or our cameras.json."""
+    import json
+
+    from .io import read_colmap_binary, read_transforms_json
+
     if os.path.isdir(cameras):
+        if os.path.isfile(os.path.join(cameras, "cameras.bin")):
+            return read_colmap_binary(cameras)
         return read_colmap_text(cameras)
+    if os.path.isfile(cameras):
+        try:
+            data = json.loads(pathlib.Path(cameras).read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            data = None  # the cameras.json reader says what is wrong
+        frames = data.get("frames") if isinstance(data, dict) else None
+        if isinstance(frames, list) and frames and isinstance(frames[0], dict) \
+                and "transform_matrix" in frames[0]:
+            return read_transforms_json(cameras)
     return read_cameras_json(cameras)
 
 
@@ -130,11 +146,16 @@ def load_posed_images(images: Sequence[str], cameras: str):
     cams = load_cameras(cameras)
     by_name = {os.path.basename(str(c["image"])): c for c in cams if c.get("image")}
     if by_name:
-        missing = [os.path.basename(p) for p in images if os.path.basename(p) not in by_name]
+        # a name without an extension (Blender-style transforms.json) matches by stem
+        def camera_of(p):
+            name = os.path.basename(p)
+            return by_name.get(name, by_name.get(os.path.splitext(name)[0]))
+
+        missing = [os.path.basename(p) for p in images if camera_of(p) is None]
         if missing:
             raise ValueError(f"--cameras {cameras}: no camera for image(s) {missing}; it names "
                              f"{sorted(by_name)[:8]}{'...' if len(by_name) > 8 else ''}")
-        chosen = [by_name[os.path.basename(p)] for p in images]
+        chosen = [camera_of(p) for p in images]
     else:
         if len(cams) != len(images):
             raise ValueError(f"--cameras {cameras}: {len(cams)} unnamed cameras for "
@@ -165,6 +186,26 @@ def reconstruct(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor, viewmat
         return model(images[None].float(), Ks[None].float(), viewmats[None].float(),
                      torch.tensor([float(near)]), torch.tensor([float(far)]),
                      stage_timer=timer)
+
+
+def reconstruct_in_units(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor,
+                         viewmats: torch.Tensor, units, timer: Optional[StageTimer] = None,
+                         backend: Optional[str] = None) -> Gaussians:
+    """:func:`reconstruct` of a scene in the model's trained units (``units``, a
+    :class:`volsplat_cl.units.SceneUnits`): the world divided by ``units.scale`` goes in, its
+    depth range and voxel edge with it, and the Gaussians come back in world units."""
+    from .units import scale_gaussians, scale_viewmats
+
+    s = float(units.scale)
+    lift = model.lifter.cfg
+    trained_voxel_size = lift.voxel_size
+    lift.voxel_size = float(units.voxel_size) / s
+    try:
+        g = reconstruct(model, images, Ks, scale_viewmats(viewmats.double(), 1.0 / s).float(),
+                        units.near / s, units.far / s, timer=timer, backend=backend)
+    finally:
+        lift.voxel_size = trained_voxel_size
+    return scale_gaussians(g, s)
 
 
 def render_views(gaussians: Gaussians, viewmats: torch.Tensor, Ks: torch.Tensor, height: int,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import pathlib
 import tempfile
@@ -130,6 +131,25 @@ def _qvec_to_rotmat(q: Sequence[float]) -> torch.Tensor:
     return quat_to_rotmat(torch.tensor(q, dtype=torch.float64)).float()
 
 
+def colmap_intrinsics(model: str, params: Sequence[float], where: str) -> torch.Tensor:
+    """K [3,3] of a COLMAP camera model's parameters (distortion ignored; focal lengths and
+    principal point kept), for the text and the binary model readers."""
+    counts = {"SIMPLE_PINHOLE": 3, "SIMPLE_RADIAL": 4, "RADIAL": 5, "PINHOLE": 4, "OPENCV": 8,
+              "FULL_OPENCV": 12}
+    if model not in counts:
+        raise ValueError(f"{where}: camera model {model} is not supported "
+                         f"(supported: {', '.join(counts)})")
+    if len(params) < counts[model]:
+        raise ValueError(f"{where}: camera model {model} needs {counts[model]} parameters, "
+                         f"got {len(params)}")
+    if model.startswith("SIMPLE") or model == "RADIAL":
+        fx = fy = params[0]
+        cx, cy = params[1], params[2]
+    else:
+        fx, fy, cx, cy = params[:4]
+    return torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float32)
+
+
 def read_colmap_text(model_dir: str) -> List[Dict[str, object]]:
     """A COLMAP text model (cameras.txt + images.txt) as {"image", "K", "viewmat", "width",
     "height"} entries.
@@ -150,15 +170,7 @@ def read_colmap_text(model_dir: str) -> List[Dict[str, object]]:
         parts = line.split()
         cam_id, model, params = int(parts[0]), parts[1], [float(x) for x in parts[4:]]
         width, height = int(parts[2]), int(parts[3])
-        if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
-            fx = fy = params[0]
-            cx, cy = params[1], params[2]
-        elif model in ("PINHOLE", "OPENCV", "FULL_OPENCV"):
-            fx, fy, cx, cy = params[:4]
-        else:
-            raise ValueError(f"{cams_path}: camera model {model} is not supported")
-        cameras[cam_id] = (torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float32),
-                           width, height)
+        cameras[cam_id] = (colmap_intrinsics(model, params, cams_path), width, height)
     out = []
     lines = [ln for ln in pathlib.Path(imgs_path).read_text().splitlines() if not ln.startswith("#")]
     # images.txt alternates a pose line and a 2D-points line (possibly empty)
@@ -219,3 +231,193 @@ def image_size_of(images: Sequence[torch.Tensor]) -> Tuple[int, int]:
     if len(sizes) != 1:
         raise ValueError(f"all images must have the same size, got {sorted(sizes)}")
     return sizes.pop()
+
+
+# ------------------------------------------------------------------------------ more camera files
+
+class CameraFileError(ValueError):
+    """A camera file that is not what it claims to be: one line naming the file and the fault."""
+
+
+# COLMAP's camera model ids (src/colmap/sensor/models.h) and their parameter counts.
+COLMAP_MODEL_IDS = {0: ("SIMPLE_PINHOLE", 3), 1: ("PINHOLE", 4), 2: ("SIMPLE_RADIAL", 4),
+                    3: ("RADIAL", 5), 4: ("OPENCV", 8), 5: ("OPENCV_FISHEYE", 8),
+                    6: ("FULL_OPENCV", 12), 7: ("FOV", 5), 8: ("SIMPLE_RADIAL_FISHEYE", 4),
+                    9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12),
+                    11: ("RAD_TAN_THIN_PRISM_FISHEYE", 16)}
+
+
+class _BinaryReader:
+    """Little-endian fields of a COLMAP binary file, each checked against the bytes left, so a
+    count in a corrupt file never makes it allocate or loop more than the file's size allows."""
+
+    def __init__(self, data: bytes, path: str):
+        self.data, self.path, self.pos = data, path, 0
+
+    def need(self, nbytes: int, what: str) -> None:
+        if nbytes > len(self.data) - self.pos:
+            raise CameraFileError(f"{self.path}: truncated ({what} needs {nbytes} bytes at offset "
+                                  f"{self.pos}, {len(self.data) - self.pos} left)")
+
+    def unpack(self, fmt: str, what: str):
+        import struct
+
+        size = struct.calcsize("<" + fmt)
+        self.need(size, what)
+        values = struct.unpack_from("<" + fmt, self.data, self.pos)
+        self.pos += size
+        return values
+
+    def name(self) -> str:
+        end = self.data.find(b"\0", self.pos)
+        if end < 0:
+            raise CameraFileError(f"{self.path}: truncated (an image name has no terminator)")
+        raw, self.pos = self.data[self.pos:end], end + 1
+        try:
+            return raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise CameraFileError(f"{self.path}: an image name is not UTF-8") from None
+
+
+def _finite(values: Sequence[float]) -> bool:
+    return all(np.isfinite(v) for v in values)
+
+
+def read_colmap_binary(model_dir: str) -> List[Dict[str, object]]:
+    """A COLMAP binary model (cameras.bin + images.bin) as the entries of
+    :func:`read_colmap_text` (the same conventions and camera models)."""
+    cams_path = os.path.join(model_dir, "cameras.bin")
+    imgs_path = os.path.join(model_dir, "images.bin")
+    for p in (cams_path, imgs_path):
+        if not os.path.isfile(p):
+            raise FileNotFoundError(f"COLMAP model {model_dir} lacks {os.path.basename(p)}")
+    r = _BinaryReader(pathlib.Path(cams_path).read_bytes(), cams_path)
+    (count,) = r.unpack("Q", "the camera count")
+    r.need(count * 24, f"{count} cameras")  # 24 bytes: the smallest camera record
+    cameras = {}
+    for _ in range(count):
+        cam_id, model_id, width, height = r.unpack("iiQQ", "a camera")
+        if model_id not in COLMAP_MODEL_IDS:
+            raise CameraFileError(f"{cams_path}: camera {cam_id} has unknown model id {model_id}")
+        model, nparams = COLMAP_MODEL_IDS[model_id]
+        params = r.unpack(f"{nparams}d", f"camera {cam_id}'s parameters")
+        if not (1 <= width < 2 ** 31 and 1 <= height < 2 ** 31) or not _finite(params):
+            raise CameraFileError(f"{cams_path}: camera {cam_id} has size {width}x{height} and "
+                                  f"parameters {list(params)}; expected a positive size and "
+                                  "finite parameters")
+        cameras[cam_id] = (colmap_intrinsics(model, params, cams_path), int(width), int(height))
+    r = _BinaryReader(pathlib.Path(imgs_path).read_bytes(), imgs_path)
+    (count,) = r.unpack("Q", "the image count")
+    r.need(count * 73, f"{count} images")  # 73 bytes: the smallest image record
+    out = []
+    for _ in range(count):
+        values = r.unpack("i7di", "an image pose")
+        q, t, cam_id = values[1:5], values[5:8], values[8]
+        name = r.name()
+        (points,) = r.unpack("Q", f"image {name}'s point count")
+        r.need(points * 24, f"image {name}'s {points} points")
+        r.pos += points * 24  # 2D points (x, y, point3D id): not needed here
+        out.append(_colmap_image(q, t, cam_id, name, cameras, imgs_path))
+    if not out:
+        raise CameraFileError(f"{imgs_path}: no images")
+    return out
+
+
+def _colmap_image(q, t, cam_id, name, cameras, where) -> Dict[str, object]:
+    if cam_id not in cameras:
+        raise CameraFileError(f"{where}: image {name} names unknown camera {cam_id}")
+    norm = float(np.linalg.norm(q)) if _finite(q) else 0.0
+    if not (norm > 1e-6 and _finite(t)):
+        raise CameraFileError(f"{where}: image {name} has pose q={list(q)} t={list(t)}; "
+                              "expected a non-zero quaternion and a finite translation")
+    vm = torch.eye(4)
+    vm[:3, :3] = _qvec_to_rotmat([v / norm for v in q])
+    vm[:3, 3] = torch.tensor([float(v) for v in t])
+    K, width, height = cameras[cam_id]
+    return {"image": name, "K": K, "viewmat": vm, "width": width, "height": height}
+
+
+# nerfstudio's and instant-ngp's cameras look down -z with y up (OpenGL); OpenCV's down +z, y down.
+_OPENGL_TO_OPENCV = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
+
+
+def read_transforms_json(path: str) -> List[Dict[str, object]]:
+    """A nerfstudio / instant-ngp ``transforms.json`` as {"image", "K", "viewmat", "width",
+    "height"} entries: camera-to-world ``transform_matrix`` in OpenGL axes becomes an OpenCV
+    world-to-camera viewmat; intrinsics ``fl_x``/``fl_y``/``cx``/``cy`` or ``camera_angle_x``
+    (/``_y``), with ``w``/``h``, at the top level or per frame (distortion ignored). Both
+    formats put pixel centres at +0.5, as DESIGN.md does."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"cameras file {path} does not exist")
+    try:
+        data = json.loads(pathlib.Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CameraFileError(f"{path}: not valid JSON ({exc})") from None
+    frames = data.get("frames") if isinstance(data, dict) else None
+    if not isinstance(frames, list) or not frames:
+        raise CameraFileError(f"{path}: expected {{'frames': [...]}} with at least one frame")
+    out = []
+    for i, fr in enumerate(frames):
+        if not isinstance(fr, dict):
+            raise CameraFileError(f"{path}: frame #{i} is not an object")
+        out.append(_transforms_frame(path, i, {**data, **fr}))
+    return out
+
+
+def _transforms_frame(path: str, i: int, fr: dict) -> Dict[str, object]:
+    where = f"{path}: frame #{i}"
+    model = fr.get("camera_model", "OPENCV")
+    if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE"):
+        raise CameraFileError(f"{where}: camera_model {model!r} is not supported "
+                              "(OPENCV, PINHOLE or SIMPLE_PINHOLE)")
+
+    def number(key, positive=True):
+        v = fr.get(key)
+        if v is None:
+            return None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) \
+                or (positive and not v > 0):
+            raise CameraFileError(f"{where}: {key} must be a {'positive ' if positive else ''}"
+                                  f"finite number, got {v!r}")
+        return float(v)
+
+    w, h = number("w"), number("h")
+    if w is None or h is None or w != int(w) or h != int(h) or max(w, h) >= 2 ** 31:
+        raise CameraFileError(f"{where}: needs the image size 'w' and 'h' (positive integers), "
+                              f"got w={fr.get('w')!r} h={fr.get('h')!r}")
+    fx, fy = number("fl_x"), number("fl_y")
+    angle_x, angle_y = number("camera_angle_x"), number("camera_angle_y")
+    for angle, key in ((angle_x, "camera_angle_x"), (angle_y, "camera_angle_y")):
+        if angle is not None and not angle < math.pi:
+            raise CameraFileError(f"{where}: {key} must be below pi radians, got {angle}")
+    if fx is None and angle_x is not None:
+        fx = 0.5 * w / math.tan(0.5 * angle_x)
+    if fy is None and angle_y is not None:
+        fy = 0.5 * h / math.tan(0.5 * angle_y)
+    fx, fy = fx or fy, fy or fx
+    if fx is None:
+        raise CameraFileError(f"{where}: needs 'fl_x' (pixels) or 'camera_angle_x' (radians)")
+    cx, cy = number("cx", positive=False), number("cy", positive=False)
+    cx, cy = w / 2 if cx is None else cx, h / 2 if cy is None else cy
+    name = fr.get("file_path")
+    if not isinstance(name, str) or not name:
+        raise CameraFileError(f"{where}: needs 'file_path' (the image)")
+    try:
+        c2w = torch.tensor(fr.get("transform_matrix"), dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        c2w = None
+    if c2w is None or c2w.shape != (4, 4) or not bool(torch.isfinite(c2w).all()) \
+            or abs(float(torch.linalg.det(c2w[:3, :3])) - 1) > 1e-3:
+        raise CameraFileError(f"{where}: 'transform_matrix' must be a rigid 4x4 camera-to-world "
+                              "matrix of finite numbers")
+    viewmat = torch.linalg.inv(c2w @ _OPENGL_TO_OPENCV).float()
+    K = torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float32)
+    return {"image": name, "K": K, "viewmat": viewmat, "width": int(w), "height": int(h)}
+
+
+def cameras_json_entries(images: Sequence[str], Ks: torch.Tensor, viewmats: torch.Tensor,
+                         width: int, height: int) -> Dict[str, object]:
+    """What :func:`read_cameras_json` reads: per image its file name, K, viewmat and size."""
+    return {"frames": [{"image": os.path.basename(p), "K": K.tolist(), "viewmat": vm.tolist(),
+                        "width": int(width), "height": int(height)}
+                       for p, K, vm in zip(images, Ks.double(), viewmats.double())]}
