@@ -104,7 +104,7 @@ def focal_from_fundamental(F: np.ndarray, width: int, height: int) -> Optional[f
     costs = np.array(costs)
     best = int(np.argmin(costs))
     # Observable only where the best focal lies inside the grid, clearly below both ends.
-    if best in (0, len(focals) - 1) or min(costs[0], costs[-1]) < 2 * costs[best] + 0.01:
+    if best in (0, len(focals) - 1) or min(costs[0], costs[-1]) - costs[best] < 0.005:
         return None
     return float(focals[best])
 
@@ -296,9 +296,17 @@ def estimate_sfm(paths: Sequence[str], focal: Optional[float] = None) -> Estimat
             h, w = imgs[0].shape
             reader.camera_params = f"{focal},{w / 2},{h / 2}"
         mode = pycolmap.CameraMode.SINGLE if len(sizes) == 1 else pycolmap.CameraMode.PER_IMAGE
+        # One thread each: the same images give the same poses. A low peak threshold, as on
+        # the two-view path: small images and soft textures give few features otherwise.
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = 1
+        extraction.sift.peak_threshold = 0.002
         pycolmap.extract_features(db, image_dir, image_names=base, camera_mode=mode,
-                                  reader_options=reader, device=pycolmap.Device.cpu)
-        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+                                  reader_options=reader, extraction_options=extraction,
+                                  device=pycolmap.Device.cpu)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = 1
+        pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
         options = pycolmap.IncrementalPipelineOptions()
         options.ba_refine_focal_length = focal is None
         options.random_seed = 0

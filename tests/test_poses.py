@@ -1,0 +1,252 @@
+"""Pose estimation and scene units against known answers: frames of a synthetic room (known
+cameras) through pycolmap SfM, the real Middlebury motorcycle pair (known calibration) through
+the OpenCV two-view path, reconstructions from estimated against true poses, and a scene scaled
+by 7.3. Tests that need pycolmap skip without it (CI installs the extra ``poses``)."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from volsplat_cl import poses
+from volsplat_cl.cli import main
+from volsplat_cl.inference import (image_metrics, load_model, reconstruct_in_units, render_views,
+                                   resize_views)
+from volsplat_cl.io import read_cameras_json, save_image
+from volsplat_cl.units import choose_units, scale_viewmats
+
+try:
+    import pycolmap  # noqa: F401
+    HAVE_PYCOLMAP = True
+except ImportError:
+    HAVE_PYCOLMAP = False
+requires_pycolmap = pytest.mark.skipif(not HAVE_PYCOLMAP,
+                                       reason="pycolmap missing: pip install 'volsplat-cl[poses]'")
+
+# Scene 0 of seed 1: an orbit through a textured room (photos on the walls), 32 frames; five
+# of them at 256 px (SIFT finds too few features for accurate poses at 128 px).
+FRAMES = (0, 6, 12, 18, 24)
+CONTEXT, TARGETS = (0, 4), (1, 2, 3)  # indices into FRAMES: the model's 2 views, the held-out
+
+
+def _angle(cos):
+    return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+
+
+def _relative_errors(true_vms, est_vms, min_baseline=0.0):
+    """Worst rotation error and translation-direction error (degrees) over all view pairs:
+    the relative poses are what a similarity leaves unchanged (scale aside). Directions count
+    for pairs whose true baseline is at least ``min_baseline`` (a direction between views a
+    few centimetres apart is not what the bar is about)."""
+    worst_rot = worst_dir = 0.0
+    for i in range(len(true_vms)):
+        for j in range(i + 1, len(true_vms)):
+            rel = []
+            for vm in (true_vms, est_vms):
+                R = vm[j, :3, :3] @ vm[i, :3, :3].T
+                rel.append((R, vm[j, :3, 3] - R @ vm[i, :3, 3]))
+            (Rt, tt), (Re, te) = rel
+            worst_rot = max(worst_rot, _angle((np.trace(Rt.T @ Re) - 1) / 2))
+            if np.linalg.norm(tt) >= min_baseline:
+                worst_dir = max(worst_dir, _angle(tt @ te / np.linalg.norm(tt)
+                                                  / np.linalg.norm(te)))
+    return worst_rot, worst_dir
+
+
+@pytest.fixture(scope="module")
+def synthetic_views(tmp_path_factory):
+    from volsplat_cl.data.synthetic import SyntheticConfig, build_scene, render_view, single_threaded
+
+    scene = build_scene(1, 0, SyntheticConfig(frames=32, height=256, width=256))
+    out = tmp_path_factory.mktemp("synthetic")
+    paths, images = [], []
+    with single_threaded():
+        for f in FRAMES:
+            img, _ = render_view(scene, scene.cameras[f], supersample=2)
+            paths.append(str(out / f"frame_{f:02d}.png"))
+            save_image(paths[-1], img)
+            images.append(img.permute(2, 0, 1))
+    from volsplat_cl.io import read_image
+    return {"paths": paths, "images": torch.stack([read_image(p) for p in paths]),
+            "Ks": torch.stack([scene.cameras[f].K for f in FRAMES]).double(),
+            "viewmats": torch.stack([scene.cameras[f].viewmat for f in FRAMES]).double()}
+
+
+@pytest.fixture(scope="module")
+def sfm_estimate(synthetic_views):
+    if not HAVE_PYCOLMAP:
+        pytest.skip("pycolmap missing: pip install 'volsplat-cl[poses]'")
+    return poses.estimate_cameras(synthetic_views["paths"])
+
+
+@requires_pycolmap
+def test_sfm_poses_match_the_synthetic_truth(synthetic_views, sfm_estimate):
+    """With the true focal length given (--focal) the poses meet the bar (measured 2026-12-15:
+    worst pair 0.15 deg rotation, 1.5 deg translation direction; 2.3 deg for the pair only
+    0.11 m apart); with the focal length estimated too (5 % off here) they are looser
+    (measured 1.8 deg, 4.8 deg), so that case has a bound of its own."""
+    true_vms = synthetic_views["viewmats"].numpy()
+    true_f = float(synthetic_views["Ks"][0, 0, 0])
+    given = poses.estimate_cameras(synthetic_views["paths"], focal=true_f)
+    # baselines of at least 0.25 m (a tenth of the scene's median depth): 9 of the 10 pairs
+    rot, direction = _relative_errors(true_vms, given.viewmats.numpy(), min_baseline=0.25)
+    assert rot < 1.0 and direction < 2.0, (rot, direction)
+    assert given.focal_source == "given" and float(given.Ks[0, 0, 0]) == pytest.approx(true_f)
+    est = sfm_estimate
+    assert abs(float(est.Ks[0, 0, 0]) / true_f - 1) < 0.1
+    rot, direction = _relative_errors(true_vms, est.viewmats.numpy())
+    assert rot < 3.0 and direction < 8.0, (rot, direction)
+    assert est.reprojection_error < 1.0 and est.points.shape[0] > 100
+
+
+def _reconstruct(loaded, images, Ks, viewmats, points=None):
+    h, w = images.shape[-2:]
+    if points is None:
+        points = poses.triangulate_posed_views(images, Ks, viewmats)
+    depths = poses.scene_depths(points, Ks.numpy(), viewmats.numpy(), w, h)
+    units = choose_units(depths, loaded.near, loaded.far, loaded.model.lifter.cfg.voxel_size)
+    small, Ks_small = resize_views(images, Ks.float(), loaded.image_size)
+    return reconstruct_in_units(loaded.model, small, Ks_small, viewmats, units,
+                                backend="torch"), units
+
+
+def _target_psnr(loaded, g, images, Ks, viewmats):
+    small, Ks_small = resize_views(images, Ks.float(), loaded.image_size)
+    pred = render_views(g, viewmats.float(), Ks_small, *loaded.image_size, backend="torch")
+    return image_metrics(pred, small.permute(0, 2, 3, 1))["psnr"]
+
+
+@requires_pycolmap
+def test_reconstruction_from_estimated_poses_scores_as_from_true_ones(synthetic_views,
+                                                                      sfm_estimate):
+    """The shipped checkpoint, 2 context views, 3 held-out targets: with estimated cameras the
+    targets are rendered in the estimated cameras (same SfM), with true ones in the true."""
+    loaded = load_model(None)
+    v, ctx, tgt = synthetic_views, list(CONTEXT), list(TARGETS)
+    est = sfm_estimate
+    scores = {}
+    for name, Ks, vms, points in (("true", v["Ks"], v["viewmats"], None),
+                                  ("estimated", est.Ks, est.viewmats, est.points.numpy())):
+        g, _ = _reconstruct(loaded, v["images"][ctx], Ks[ctx], vms[ctx], points)
+        scores[name] = _target_psnr(loaded, g, v["images"][tgt], Ks[tgt], vms[tgt])
+    # measured 2026-12-15: true 19.4 dB, estimated 21.1 dB (the targets are rendered in the
+    # estimated cameras, which agree with the estimated reconstruction)
+    assert scores["estimated"] > scores["true"] - 1.0, scores
+    assert scores["true"] > 12.0, scores
+
+
+def test_a_scene_scaled_by_7_3_gives_the_same_images(synthetic_views):
+    """Cameras in metres and the same cameras in units 7.3 times smaller (positions x 7.3):
+    the same renders of the held-out views, within 1e-3 per pixel (float32 rounding)."""
+    loaded = load_model(None)
+    v, ctx, tgt = synthetic_views, list(CONTEXT), list(TARGETS)
+    renders, units = [], []
+    for factor in (1.0, 7.3):
+        vms = scale_viewmats(v["viewmats"], factor)
+        g, u = _reconstruct(loaded, v["images"][ctx], v["Ks"][ctx], vms[ctx])
+        small, Ks_small = resize_views(v["images"][tgt], v["Ks"][tgt].float(), loaded.image_size)
+        renders.append(render_views(g, vms[tgt].float(), Ks_small, *loaded.image_size,
+                                    backend="torch"))
+        units.append(u)
+    assert units[1].scale == pytest.approx(7.3 * units[0].scale, rel=1e-9)
+    assert units[1].voxel_size == pytest.approx(7.3 * units[0].voxel_size, rel=1e-9)
+    assert units[0].median_depth is not None and units[0].median_depth > 1.0  # metres
+    diff = (renders[0] - renders[1]).abs().max().item()
+    assert diff < 1e-3, diff
+
+
+def _motorcycle(tmp_path, scale=0.5):
+    import cv2
+    import skimage.data
+
+    left, right, _ = skimage.data.stereo_motorcycle()
+    paths = []
+    for name, img in (("left.png", left), ("right.png", right)):
+        img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        paths.append(str(tmp_path / name))
+        cv2.imwrite(paths[-1], np.ascontiguousarray(img[..., ::-1]))
+    return paths
+
+
+def test_two_view_path_on_the_motorcycle_pair(tmp_path):
+    """Middlebury's calibrated pair (scikit-image, half size): a pure translation of 0.193 m
+    along x. The two-view path finds the identity rotation and the x direction; the focal
+    length is unobservable for a pure translation, so it is the prior."""
+    paths = _motorcycle(tmp_path)
+    est = poses.estimate_cameras(paths)
+    R = est.viewmats[1, :3, :3].numpy()
+    t = est.viewmats[1, :3, 3].numpy()
+    assert _angle((np.trace(R) - 1) / 2) < 1.0
+    assert _angle(-t[0] / np.linalg.norm(t)) < 2.0
+    assert est.focal_source == "prior (unobservable)"
+    assert est.reprojection_error < 1.0 and est.points.shape[0] > 100
+
+
+def test_focal_from_the_fundamental_matrix():
+    """Noise-free correspondences: with a rotation the focal length is recovered; a pure
+    translation leaves it unobservable (None)."""
+    rng = np.random.default_rng(0)
+    w, h, f = 320, 240, 300.0
+    K = poses.intrinsics(f, w, h)
+    X = rng.uniform([-2, -2, 3], [2, 2, 8], (200, 3))
+    import cv2
+
+    def pixels(R, t):
+        cam = X @ R.T + t
+        return (cam @ K.T)[:, :2] / cam[:, 2:]
+
+    x1 = pixels(np.eye(3), np.zeros(3))
+    R = cv2.Rodrigues(np.array([0.05, 0.3, 0.02]))[0]
+    F, _ = cv2.findFundamentalMat(x1, pixels(R, np.array([-0.5, 0.05, 0.1])), cv2.FM_8POINT)
+    assert poses.focal_from_fundamental(F, w, h) == pytest.approx(f, rel=0.05)
+    F, _ = cv2.findFundamentalMat(x1, pixels(np.eye(3), np.array([-0.5, 0.0, 0.0])),
+                                  cv2.FM_8POINT)
+    assert poses.focal_from_fundamental(F, w, h) is None
+
+
+def test_midpoint_triangulation_is_exact_and_scale_equivariant():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(50, 3)) + [0, 0, 5]
+    c1, c2 = np.zeros(3), np.array([0.7, 0.1, -0.2])
+    pts, a, b = poses.triangulate_midpoint(c1, X - c1, c2, X - c2)
+    np.testing.assert_allclose(pts, X, atol=1e-12)
+    pts2, _, _ = poses.triangulate_midpoint(7.3 * c1, X * 7.3 - 7.3 * c1, 7.3 * c2,
+                                            X * 7.3 - 7.3 * c2)
+    np.testing.assert_allclose(pts2, 7.3 * X, rtol=1e-10, atol=1e-12)
+
+
+def test_reconstruct_without_cameras_then_render(tmp_path, capsys):
+    """The two-view path end to end through the CLI: PLY and cameras.json, then `render`."""
+    paths = _motorcycle(tmp_path, scale=0.25)
+    ply = tmp_path / "out" / "scene.ply"
+    rc = main(["reconstruct", "--images", *paths, "--out", str(ply), "--backend", "torch"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "2 of 2 cameras registered" in out and "reprojection error" in out and "scale:" in out
+    cams = read_cameras_json(str(tmp_path / "out" / "cameras.json"))
+    assert [c["image"] for c in cams] == ["left.png", "right.png"]
+    assert cams[0]["width"] == 185 and cams[0]["height"] == 125
+    rc = main(["render", str(ply), "--cameras", str(tmp_path / "out" / "cameras.json"),
+               "--out", str(tmp_path / "renders"), "--size", "32x48", "--quiet"])
+    assert rc == 0
+    assert sorted(p.name for p in (tmp_path / "renders").glob("*.png")) == ["left.png",
+                                                                           "right.png"]
+
+
+def test_unregistrable_images_are_one_line_errors(tmp_path, capsys, monkeypatch):
+    rng = np.random.default_rng(0)
+    paths = []
+    for i in range(2):
+        paths.append(str(tmp_path / f"noise_{i}.png"))
+        save_image(paths[-1], torch.from_numpy(rng.random((48, 48, 3)).astype(np.float32)))
+    out = tmp_path / "out" / "scene.ply"
+    rc = main(["reconstruct", "--images", *paths, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert "could not register noise_0.png, noise_1.png" in err
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+    # three or more images without pycolmap: a clear message naming the extra
+    monkeypatch.setitem(__import__("sys").modules, "pycolmap", None)
+    rc = main(["reconstruct", "--images", *paths, paths[0], "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "volsplat-cl[poses]" in err
