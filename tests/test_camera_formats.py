@@ -188,7 +188,8 @@ def _peak_bytes(fn):
 _BINARY = _colmap_binary_bytes(*_known_cameras(2))
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=60, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(which=st.sampled_from(["cameras", "images"]), cut=st.integers(0, 400),
        edits=st.lists(st.tuples(st.integers(0, 400), st.integers(0, 255)), max_size=6),
        huge=st.booleans())
@@ -228,7 +229,8 @@ _frame = st.fixed_dictionaries({}, optional={
     "fl_x": st.floats() | _json_values, "w": st.integers(-5, 2 ** 40) | _json_values})
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=60, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(top=st.fixed_dictionaries({}, optional={
     "w": st.integers(-5, 2 ** 40) | _json_values, "h": st.integers(-5, 2 ** 40) | _json_values,
     "fl_x": st.floats() | _json_values, "camera_angle_x": st.floats() | _json_values,

@@ -110,48 +110,58 @@ def _reconstruct(loaded, images, Ks, viewmats, points=None):
                                 backend="torch"), units
 
 
-def _target_psnr(loaded, g, images, Ks, viewmats):
-    small, Ks_small = resize_views(images, Ks.float(), loaded.image_size)
-    pred = render_views(g, viewmats.float(), Ks_small, *loaded.image_size, backend="torch")
-    return image_metrics(pred, small.permute(0, 2, 3, 1))["psnr"]
+@pytest.fixture(scope="module")
+def shipped():
+    return load_model(None)
+
+
+@pytest.fixture(scope="module")
+def true_pose_targets(synthetic_views, shipped):
+    """The shipped checkpoint on 2 context views with their true cameras: (the held-out
+    targets rendered in their true cameras, the units chosen)."""
+    v, ctx, tgt = synthetic_views, list(CONTEXT), list(TARGETS)
+    g, units = _reconstruct(shipped, v["images"][ctx], v["Ks"][ctx], v["viewmats"][ctx])
+    return _render_targets(shipped, g, v["Ks"][tgt], v["viewmats"][tgt]), units
+
+
+def _render_targets(loaded, g, Ks, viewmats):
+    scale = torch.tensor([loaded.image_size[1] / 256, loaded.image_size[0] / 256, 1.0])
+    return render_views(g, viewmats.float(), Ks.float() * scale[:, None], *loaded.image_size,
+                        backend="torch")
 
 
 @requires_pycolmap
-def test_reconstruction_from_estimated_poses_scores_as_from_true_ones(synthetic_views,
-                                                                      sfm_estimate):
-    """The shipped checkpoint, 2 context views, 3 held-out targets: with estimated cameras the
-    targets are rendered in the estimated cameras (same SfM), with true ones in the true."""
-    loaded = load_model(None)
+def test_reconstruction_from_estimated_poses_scores_as_from_true_ones(
+        synthetic_views, sfm_estimate, shipped, true_pose_targets):
+    """2 context views, 3 held-out targets: with estimated cameras the targets are rendered
+    in the estimated cameras (the same SfM), with true ones in the true."""
     v, ctx, tgt = synthetic_views, list(CONTEXT), list(TARGETS)
     est = sfm_estimate
-    scores = {}
-    for name, Ks, vms, points in (("true", v["Ks"], v["viewmats"], None),
-                                  ("estimated", est.Ks, est.viewmats, est.points.numpy())):
-        g, _ = _reconstruct(loaded, v["images"][ctx], Ks[ctx], vms[ctx], points)
-        scores[name] = _target_psnr(loaded, g, v["images"][tgt], Ks[tgt], vms[tgt])
+    g, _ = _reconstruct(shipped, v["images"][ctx], est.Ks[ctx], est.viewmats[ctx],
+                        est.points.numpy())
+    gt = resize_views(v["images"][tgt], v["Ks"][tgt].float(), shipped.image_size)[0]
+    gt = gt.permute(0, 2, 3, 1)
+    scores = {"true": image_metrics(true_pose_targets[0], gt)["psnr"],
+              "estimated": image_metrics(_render_targets(shipped, g, est.Ks[tgt],
+                                                         est.viewmats[tgt]), gt)["psnr"]}
     # measured 2026-12-15: true 19.4 dB, estimated 21.1 dB (the targets are rendered in the
     # estimated cameras, which agree with the estimated reconstruction)
     assert scores["estimated"] > scores["true"] - 1.0, scores
     assert scores["true"] > 12.0, scores
 
 
-def test_a_scene_scaled_by_7_3_gives_the_same_images(synthetic_views):
+def test_a_scene_scaled_by_7_3_gives_the_same_images(synthetic_views, shipped,
+                                                      true_pose_targets):
     """Cameras in metres and the same cameras in units 7.3 times smaller (positions x 7.3):
     the same renders of the held-out views, within 1e-3 per pixel (float32 rounding)."""
-    loaded = load_model(None)
     v, ctx, tgt = synthetic_views, list(CONTEXT), list(TARGETS)
-    renders, units = [], []
-    for factor in (1.0, 7.3):
-        vms = scale_viewmats(v["viewmats"], factor)
-        g, u = _reconstruct(loaded, v["images"][ctx], v["Ks"][ctx], vms[ctx])
-        small, Ks_small = resize_views(v["images"][tgt], v["Ks"][tgt].float(), loaded.image_size)
-        renders.append(render_views(g, vms[tgt].float(), Ks_small, *loaded.image_size,
-                                    backend="torch"))
-        units.append(u)
-    assert units[1].scale == pytest.approx(7.3 * units[0].scale, rel=1e-9)
-    assert units[1].voxel_size == pytest.approx(7.3 * units[0].voxel_size, rel=1e-9)
-    assert units[0].median_depth is not None and units[0].median_depth > 1.0  # metres
-    diff = (renders[0] - renders[1]).abs().max().item()
+    vms = scale_viewmats(v["viewmats"], 7.3)
+    g, units = _reconstruct(shipped, v["images"][ctx], v["Ks"][ctx], vms[ctx])
+    renders, metric_units = _render_targets(shipped, g, v["Ks"][tgt], vms[tgt]), true_pose_targets[1]
+    assert units.scale == pytest.approx(7.3 * metric_units.scale, rel=1e-9)
+    assert units.voxel_size == pytest.approx(7.3 * metric_units.voxel_size, rel=1e-9)
+    assert metric_units.median_depth is not None and metric_units.median_depth > 1.0  # metres
+    diff = (renders - true_pose_targets[0]).abs().max().item()
     assert diff < 1e-3, diff
 
 
@@ -250,3 +260,38 @@ def test_unregistrable_images_are_one_line_errors(tmp_path, capsys, monkeypatch)
     rc = main(["reconstruct", "--images", *paths, paths[0], "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 2 and "volsplat-cl[poses]" in err
+
+
+@requires_pycolmap
+def test_an_image_sfm_cannot_register_is_named(synthetic_views, tmp_path, capsys):
+    noise = tmp_path / "noise.png"
+    save_image(str(noise), torch.from_numpy(np.random.default_rng(0).random((256, 256, 3))
+                                            .astype(np.float32)))
+    out = tmp_path / "out" / "scene.ply"
+    rc = main(["reconstruct", "--images", *synthetic_views["paths"][:3], str(noise),
+               "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert "could not register noise.png (3 of 4 registered" in err
+    assert not out.exists() and not (tmp_path / "out" / "cameras.json").exists()
+
+
+def test_units_policy_and_overrides():
+    rng = np.random.default_rng(0)
+    depths = rng.uniform(10.0, 30.0, 500)  # a scene about 20 units deep
+    u = choose_units(depths, 0.5, 10.0, 0.1)
+    ref = math.sqrt(0.5 * 10.0)
+    assert u.scale == pytest.approx(np.median(depths) / ref)
+    assert u.voxel_size == pytest.approx(0.1 * u.scale)
+    assert u.near == pytest.approx(0.5 * u.scale) and u.far > np.percentile(depths, 99)
+    o = choose_units(depths, 0.5, 10.0, 0.1, near=2.0, far=50.0, voxel_size=0.3)
+    assert (o.near, o.far, o.voxel_size, o.scale) == (2.0, 50.0, 0.3, u.scale)
+    # no depth samples: --near/--far set the scale; without them the checkpoint's units
+    n = choose_units(depths[:5], 0.5, 10.0, 0.1, near=5.0, far=100.0)
+    assert n.scale == pytest.approx(math.sqrt(500.0) / ref) and n.median_depth is None
+    d = choose_units(np.zeros(0), 0.5, 10.0, 0.1)
+    assert (d.scale, d.near, d.far, d.voxel_size) == (1.0, 0.5, 10.0, 0.1)
+    assert "assuming the checkpoint's units" in d.describe()
+    for bad in ({"near": -1.0}, {"voxel_size": float("nan")}, {"near": 20.0, "far": 10.0}):
+        with pytest.raises(ValueError, match="--near|--voxel-size"):
+            choose_units(depths, 0.5, 10.0, 0.1, **bad)

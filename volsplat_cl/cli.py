@@ -200,7 +200,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
 
     from .inference import (StageTimer, load_model, load_posed_images, reconstruct_in_units,
                             resize_views)
-    from .io import atomic_output, cameras_json_entries, read_image, write_json
+    from .io import atomic_output, cameras_json_entries, image_size_of, read_image, write_json
     from .poses import estimate_cameras, scene_depths, triangulate_posed_views
     from .units import choose_units
 
@@ -211,7 +211,9 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     if args.cameras is None:
         with timer("estimate poses"):
             estimated = estimate_cameras(args.images, focal=args.focal)
-        images = torch.stack([read_image(p) for p in args.images])
+        loaded_images = [read_image(p) for p in args.images]
+        image_size_of(loaded_images)  # one size, else a one-line error
+        images = torch.stack(loaded_images)
         Ks, viewmats = estimated.Ks, estimated.viewmats
         print(f"poses: {len(args.images)} of {len(args.images)} cameras registered "
               f"({estimated.method}), mean reprojection error "
