@@ -13,7 +13,7 @@ from volsplat_cl.cli import main
 from volsplat_cl.inference import (image_metrics, load_model, reconstruct_in_units, render_views,
                                    resize_views)
 from volsplat_cl.io import read_cameras_json, save_image
-from volsplat_cl.units import choose_units, scale_viewmats
+from volsplat_cl.units import MEDIAN_DEPTH_PER_RANGE_CENTRE, choose_units, scale_viewmats
 
 try:
     import pycolmap  # noqa: F401
@@ -137,16 +137,16 @@ def test_reconstruction_from_estimated_poses_scores_as_from_true_ones(
     in the estimated cameras (the same SfM), with true ones in the true."""
     v, ctx, tgt = synthetic_views, list(CONTEXT), list(TARGETS)
     est = sfm_estimate
-    g, _ = _reconstruct(shipped, v["images"][ctx], est.Ks[ctx], est.viewmats[ctx],
-                        est.points.numpy())
+    # units from the context views alone, as for the true cameras (the SfM's points also
+    # come from the targets)
+    g, _ = _reconstruct(shipped, v["images"][ctx], est.Ks[ctx], est.viewmats[ctx])
     gt = resize_views(v["images"][tgt], v["Ks"][tgt].float(), shipped.image_size)[0]
     gt = gt.permute(0, 2, 3, 1)
     scores = {"true": image_metrics(true_pose_targets[0], gt)["psnr"],
               "estimated": image_metrics(_render_targets(shipped, g, est.Ks[tgt],
                                                          est.viewmats[tgt]), gt)["psnr"]}
-    # measured 2026-12-15: true 19.4 dB, estimated 21.1 dB (the targets are rendered in the
-    # estimated cameras, which agree with the estimated reconstruction)
-    assert scores["estimated"] > scores["true"] - 1.0, scores
+    # measured 2026-12-15: true 20.69 dB, estimated 20.76 dB
+    assert abs(scores["estimated"] - scores["true"]) < 1.0, scores
     assert scores["true"] > 12.0, scores
 
 
@@ -280,7 +280,7 @@ def test_units_policy_and_overrides():
     rng = np.random.default_rng(0)
     depths = rng.uniform(10.0, 30.0, 500)  # a scene about 20 units deep
     u = choose_units(depths, 0.5, 10.0, 0.1)
-    ref = math.sqrt(0.5 * 10.0)
+    ref = MEDIAN_DEPTH_PER_RANGE_CENTRE * math.sqrt(0.5 * 10.0)
     assert u.scale == pytest.approx(np.median(depths) / ref)
     assert u.voxel_size == pytest.approx(0.1 * u.scale)
     assert u.near == pytest.approx(0.5 * u.scale) and u.far > np.percentile(depths, 99)

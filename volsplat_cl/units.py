@@ -3,8 +3,12 @@ structure-from-motion reconstruction's arbitrary ones), into the units the model
 
 The policy: the model runs on the scene divided by ``scale = median depth / reference depth``,
 where the median is taken over the z-depths of triangulated scene points in the views that see
-them and the reference depth is the geometric centre ``sqrt(near * far)`` of the checkpoint's
-trained depth range (0.5..10 m gives 2.24 m, near the median depth of its synthetic rooms). In
+them and the reference depth is what that statistic gives on the training data, expressed
+through the checkpoint's trained depth range: ``MEDIAN_DEPTH_PER_RANGE_CENTRE * sqrt(near *
+far)``. Measured 2026-12-15 on 9 rooms of the synthetic training data (seeds 7-9, two views 16
+frames apart at 128 px, SIFT matches triangulated with the true cameras): geometric mean of the
+medians 3.22 m, against the range centre sqrt(0.5 * 10) = 2.24 m, so 1.44. (The range centre
+alone shrank such a room 1.9x and cost 3 dB PSNR on the test scene of tests/test_poses.py.) In
 those units it gets the checkpoint's own voxel size and a depth range that holds both the
 trained one and the scene's (1st..99th percentile depths, with a margin); the Gaussians it
 returns are multiplied back by ``scale``. Why this rather than a voxel size from the pixel
@@ -27,6 +31,7 @@ import numpy as np
 import torch
 
 MIN_DEPTH_SAMPLES = 20
+MEDIAN_DEPTH_PER_RANGE_CENTRE = 1.44  # training rooms' median feature depth / sqrt(near * far)
 DEPTH_MARGIN = 1.25  # the data's depth range is widened by this factor on either side
 
 
@@ -52,7 +57,7 @@ def choose_units(depths: np.ndarray, trained_near: float, trained_far: float,
     for name, value in (("--near", near), ("--far", far), ("--voxel-size", voxel_size)):
         if value is not None and not (math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive number, got {value}")
-    reference = math.sqrt(trained_near * trained_far)
+    reference = MEDIAN_DEPTH_PER_RANGE_CENTRE * math.sqrt(trained_near * trained_far)
     depths = np.asarray(depths, dtype=np.float64)
     depths = depths[np.isfinite(depths) & (depths > 0)]
     median = None
