@@ -109,10 +109,6 @@ def focal_from_fundamental(F: np.ndarray, width: int, height: int) -> Optional[f
     return float(focals[best])
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-
-
 def triangulate_midpoint(c1: np.ndarray, d1: np.ndarray, c2: np.ndarray, d2: np.ndarray
                          ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The midpoints of closest approach of rays c1 + a d1 and c2 + b d2 (d [N,3], centres [3])
@@ -163,7 +159,9 @@ def _refine_two_view(K: np.ndarray, R: np.ndarray, t: np.ndarray, x1: np.ndarray
                      x2: np.ndarray, refine_focal: bool, iterations: int = 100):
     """Bundle adjustment of a two-view rig (view 1 at the origin, unit baseline): rotation,
     baseline direction, inverse depths along view 1's rays and (optionally) the shared focal,
-    minimising a Huber reprojection loss in both views (torch LBFGS, float64)."""
+    minimising a Huber reprojection loss (torch LBFGS, float64). The points stay on view 1's
+    rays, so their residual there is zero and view 2's carries the fit (a common reduced
+    parametrisation: one unknown per point instead of three)."""
     x1t = torch.from_numpy(x1)
     x2t = torch.from_numpy(x2)
     c = torch.tensor(K[:2, 2])
@@ -233,7 +231,7 @@ def estimate_two_view(paths: Sequence[str], focal: Optional[float] = None) -> Es
                                   "feature matches between them (need overlapping, textured views)")
     source = "given"
     if focal is None:
-        F, mask = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, 1.0, 0.9999, 10000)
+        F, _ = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, 1.0, 0.9999, 10000)
         focal = None if F is None or F.shape != (3, 3) else focal_from_fundamental(F, w, h)
         source = "estimated" if focal is not None else "prior (unobservable)"
         if focal is None:
@@ -250,7 +248,8 @@ def estimate_two_view(paths: Sequence[str], focal: Optional[float] = None) -> Es
                                   f"{int(inliers.sum())} matches agree on a relative pose")
     R, t, focal, points, err = _refine_two_view(K, R, t.ravel(), x1[inliers], x2[inliers],
                                                 refine_focal=source == "estimated")
-    good = np.r_[err[:len(points)] < 4.0] & (err[len(points):] < 4.0)
+    err1, err2 = err[:len(points)], err[len(points):]
+    good = (err1 < 4.0) & (err2 < 4.0)  # outliers that RANSAC let through
     vm2 = np.eye(4)
     vm2[:3, :3], vm2[:3, 3] = R, t
     K = intrinsics(focal, w, h)
@@ -258,7 +257,7 @@ def estimate_two_view(paths: Sequence[str], focal: Optional[float] = None) -> Es
         names=list(paths), Ks=torch.from_numpy(np.stack([K, K])),
         viewmats=torch.from_numpy(np.stack([np.eye(4), vm2])),
         points=torch.from_numpy(points[good]),
-        reprojection_error=float(np.r_[err[:len(points)][good], err[len(points):][good]].mean()),
+        reprojection_error=float(np.r_[err1[good], err2[good]].mean()),
         method="two-view essential matrix (OpenCV)", focal_source=source, width=w, height=h)
 
 
