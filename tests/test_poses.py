@@ -10,8 +10,8 @@ import torch
 
 from volsplat_cl import poses
 from volsplat_cl.cli import main
-from volsplat_cl.inference import (image_metrics, load_model, reconstruct_in_units, render_views,
-                                   resize_views)
+from volsplat_cl.inference import (choose_scene_units, image_metrics, load_model,
+                                   reconstruct_in_units, render_views, resize_views)
 from volsplat_cl.io import read_cameras_json, save_image
 from volsplat_cl.units import MEDIAN_DEPTH_PER_RANGE_CENTRE, choose_units, scale_viewmats
 
@@ -99,12 +99,9 @@ def test_sfm_poses_match_the_synthetic_truth(synthetic_views, sfm_estimate):
     assert est.reprojection_error < 1.0 and est.points.shape[0] > 100
 
 
-def _reconstruct(loaded, images, Ks, viewmats, points=None):
-    h, w = images.shape[-2:]
-    if points is None:
-        points = poses.triangulate_posed_views(images, Ks, viewmats)
-    depths = poses.scene_depths(points, Ks.numpy(), viewmats.numpy(), w, h)
-    units = choose_units(depths, loaded.near, loaded.far, loaded.model.lifter.cfg.voxel_size)
+def _reconstruct(loaded, images, Ks, viewmats):
+    """What `reconstruct` does: units from the views, the model at its training size."""
+    units = choose_scene_units(loaded, images, Ks, viewmats)
     small, Ks_small = resize_views(images, Ks.float(), loaded.image_size)
     return reconstruct_in_units(loaded.model, small, Ks_small, viewmats, units,
                                 backend="torch"), units

@@ -198,11 +198,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
     import torch
 
-    from .inference import (StageTimer, load_model, load_posed_images, reconstruct_in_units,
-                            resize_views)
+    from .inference import (StageTimer, choose_scene_units, load_model, load_posed_images,
+                            reconstruct_in_units, resize_views)
     from .io import atomic_output, cameras_json_entries, image_size_of, read_image, write_json
-    from .poses import estimate_cameras, scene_depths, triangulate_posed_views
-    from .units import choose_units
+    from .poses import estimate_cameras
 
     timer = StageTimer()
     with timer("load checkpoint"):
@@ -226,14 +225,9 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
             images, Ks, viewmats = load_posed_images(args.images, args.cameras)
     h0, w0 = images.shape[-2:]
     with timer("scene units"):
-        if estimated is not None:
-            points = estimated.points.numpy()
-        else:
-            points = triangulate_posed_views(images, Ks, viewmats)
-        depths = scene_depths(points, Ks.double().numpy(), viewmats.double().numpy(), w0, h0)
-        units = choose_units(depths, loaded.near, loaded.far,
-                             loaded.model.lifter.cfg.voxel_size, near=args.near, far=args.far,
-                             voxel_size=args.voxel_size)
+        units = choose_scene_units(loaded, images, Ks, viewmats,
+                                   None if estimated is None else estimated.points.numpy(),
+                                   near=args.near, far=args.far, voxel_size=args.voxel_size)
     print(units.describe())
     size = None if args.native_size else (args.size or loaded.image_size)
     images_in, Ks_in = resize_views(images, Ks.float(), size)

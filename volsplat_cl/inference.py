@@ -188,6 +188,24 @@ def reconstruct(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor, viewmat
                      stage_timer=timer)
 
 
+def choose_scene_units(loaded: LoadedModel, images: torch.Tensor, Ks: torch.Tensor,
+                       viewmats: torch.Tensor, points=None, near: Optional[float] = None,
+                       far: Optional[float] = None, voxel_size: Optional[float] = None):
+    """The :class:`volsplat_cl.units.SceneUnits` of a posed scene (images [V,3,H,W] at the
+    size Ks are for): from the depths of ``points`` [N,3] (world; e.g. an SfM's) where given,
+    else of SIFT matches triangulated with the cameras; ``near``/``far``/``voxel_size`` in the
+    scene's units override."""
+    from .poses import scene_depths, triangulate_posed_views
+    from .units import choose_units
+
+    if points is None:
+        points = triangulate_posed_views(images, Ks, viewmats)
+    h, w = images.shape[-2:]
+    depths = scene_depths(points, Ks.double().numpy(), viewmats.double().numpy(), w, h)
+    return choose_units(depths, loaded.near, loaded.far, loaded.model.lifter.cfg.voxel_size,
+                        near=near, far=far, voxel_size=voxel_size)
+
+
 def reconstruct_in_units(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor,
                          viewmats: torch.Tensor, units, timer: Optional[StageTimer] = None,
                          backend: Optional[str] = None) -> Gaussians:
