@@ -189,6 +189,32 @@ def test_two_view_path_on_the_motorcycle_pair(tmp_path):
     assert est.reprojection_error < 1.0 and est.points.shape[0] > 100
 
 
+@pytest.mark.parametrize("index", [0, 2])
+def test_two_view_path_on_a_synthetic_stereo_rig(tmp_path, index):
+    """Rooms 0 and 2 of seed 1 seen by a rig: view 0 of the room's path and a copy 0.3 m to
+    its right (known answer: no rotation, a baseline along x). Measured 2026-12-15: 0.03 and
+    0.04 deg rotation, 0.4 and 1.1 deg direction (with the focal prior, 61 % / 70 % long:
+    a pure translation does not need it). Room 1 fails (5 deg, 49 deg: few matches on a
+    nearly planar view), so it is not a case here."""
+    from volsplat_cl.data.synthetic import (Camera, SyntheticConfig, build_scene, render_view,
+                                            single_threaded)
+
+    scene = build_scene(1, index, SyntheticConfig(frames=32, height=256, width=256))
+    left = scene.cameras[0]
+    right_vm = left.viewmat.clone()
+    right_vm[0, 3] -= 0.3
+    paths = []
+    with single_threaded():
+        for i, cam in enumerate((left, Camera(left.K, right_vm))):
+            paths.append(str(tmp_path / f"view_{i}.png"))
+            save_image(paths[-1], render_view(scene, cam, supersample=2)[0])
+    est = poses.estimate_cameras(paths)
+    R = est.viewmats[1, :3, :3].numpy()
+    t = est.viewmats[1, :3, 3].numpy()
+    assert _angle((np.trace(R) - 1) / 2) < 1.0
+    assert _angle(-t[0] / np.linalg.norm(t)) < 2.0
+
+
 def test_focal_from_the_fundamental_matrix():
     """Noise-free correspondences: with a rotation the focal length is recovered; a pure
     translation leaves it unobservable (None)."""
