@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from volsplat_cl.inference import load_cameras
 from volsplat_cl.io import (cameras_json_entries, read_cameras_json, read_colmap_binary,
                             read_colmap_text, read_transforms_json, write_json)
-from volsplat_cl.model.gaussians import rotmat_to_quat
+from volsplat_cl.gaussian_math import rotmat_to_quat
 
 
 def _known_cameras(n=3, seed=0):
@@ -26,7 +26,7 @@ def _known_cameras(n=3, seed=0):
     for _ in range(n):
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
-        from volsplat_cl.model.gaussians import quat_to_rotmat
+        from volsplat_cl.gaussian_math import quat_to_rotmat
         vm = torch.eye(4, dtype=torch.float64)
         vm[:3, :3] = quat_to_rotmat(torch.from_numpy(q))
         vm[:3, 3] = torch.from_numpy(rng.normal(size=3))

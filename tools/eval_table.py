@@ -1,5 +1,6 @@
 """The README's evaluation table: several checkpoints on the packaged test split (or --data) with
-2 and 6 context views; PSNR, SSIM, LPIPS (VGG), Gaussians per scene, encode and render time.
+2 and 6 context views; PSNR, SSIM, LPIPS (VGG), the context views' depth AbsRel (where the data
+has depth), Gaussians per scene, encode and render time.
 
     python tools/eval_table.py --out runs/eval_table \\
         seed18=runs/seed18/checkpoint.pt sh38=runs/sh38/checkpoint.pt \\
@@ -26,6 +27,8 @@ def main(argv=None) -> int:
     p.add_argument("--contexts", type=int, nargs="+", default=[2, 6])
     p.add_argument("--out", required=True)
     p.add_argument("--backend", default=None, choices=["auto", "opencl", "torch"])
+    p.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="image size (default: each checkpoint's training size)")
     args = p.parse_args(argv)
     data = args.data or str(packaged_test_split())
     rows = []
@@ -36,7 +39,8 @@ def main(argv=None) -> int:
         loaded = load_model(path)
         for ctx in args.contexts:
             index = os.path.join(data, f"evaluation_index_ctx{ctx}.json")
-            result = evaluate(loaded, data, index, backend=args.backend)
+            result = evaluate(loaded, data, index, image_size=args.size, backend=args.backend,
+                              progress=False)
             save_eval(result, os.path.join(args.out, f"{label}_ctx{ctx}"))
             m = result["mean"]
             rows.append({"model": label, "head": loaded.model.config.head.kind,
@@ -44,11 +48,15 @@ def main(argv=None) -> int:
                          "step": loaded.step, **m})
             print(f"{label} ctx{ctx}: PSNR {m['psnr']:.2f} SSIM {m['ssim']:.4f} "
                   f"LPIPS {m['lpips']:.4f} Gaussians {m['gaussians']:.0f}", flush=True)
-    head = ("| model | context views | PSNR ↑ | SSIM ↑ | LPIPS ↓ | Gaussians / scene | "
-            "encode s | render ms / view |\n|---|---|---|---|---|---|---|---|\n")
+    head = ("| model | context views | PSNR ↑ | SSIM ↑ | LPIPS ↓ | depth AbsRel ↓ | "
+            "Gaussians / scene | encode s | render ms / view |\n"
+            "|---|---|---|---|---|---|---|---|---|\n")
+
+    def depth(r):
+        return "–" if r.get("depth_abs_rel") is None else f"{r['depth_abs_rel']:.3f}"
     body = "".join(
         f"| {r['model']} | {r['context_views']} | {r['psnr']:.2f} | {r['ssim']:.4f} | "
-        f"{r['lpips']:.4f} | {r['gaussians']:.0f} | {r['encode_s']:.3f} | "
+        f"{r['lpips']:.4f} | {depth(r)} | {r['gaussians']:.0f} | {r['encode_s']:.3f} | "
         f"{1e3 * r['render_s_per_view']:.1f} |\n" for r in rows)
     write_text(os.path.join(args.out, "table.md"), head + body)
     write_json(os.path.join(args.out, "table.json"), rows)

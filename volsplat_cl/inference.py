@@ -348,7 +348,7 @@ def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Se
     if not os.path.isfile(index):
         raise FileNotFoundError(f"--index {index} does not exist")
     size = tuple(image_size) if image_size else loaded.image_size
-    cfg = DatasetConfig(root=data, image_size=size, with_depth=False,
+    cfg = DatasetConfig(root=data, image_size=size, with_depth=True,
                         near=loaded.near if near is None else near,
                         far=loaded.far if far is None else far)
     ds = Re10kEvalDataset(cfg, index)
@@ -369,10 +369,12 @@ def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Se
             pred = render_views(g, tgt["viewmats"], tgt["Ks"], h, w, backend=backend)
         gt = tgt["images"].permute(0, 2, 3, 1)
         rows.append({"scene": ex["scene"], **image_metrics(pred, gt, lpips_net),
+                     "depth_abs_rel": context_depth_abs_rel(loaded.model, ctx, backend),
                      "gaussians": g.num, "context_views": int(ctx["images"].shape[0]),
                      "encode_s": timer.times["encode"],
                      "render_s_per_view": timer.times["render"] / pred.shape[0]})
-    keys = ("psnr", "ssim", "lpips", "gaussians", "encode_s", "render_s_per_view")
+    keys = ("psnr", "ssim", "lpips", "depth_abs_rel", "gaussians", "encode_s",
+            "render_s_per_view")
     mean = {}
     for k in keys:
         vals = [r[k] for r in rows if r[k] is not None]
@@ -382,11 +384,29 @@ def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Se
             "scenes": rows, "mean": mean, "skipped": [list(s) for s in ds.skipped]}
 
 
+def context_depth_abs_rel(model: VolSplat, ctx: Dict[str, torch.Tensor],
+                          backend: Optional[str] = None) -> Optional[float]:
+    """Mean AbsRel of the predicted depth of the context views against the data's depth maps
+    (pixels with depth > 0), or None where the data has none."""
+    if "depths" not in ctx:
+        return None
+    with torch.no_grad(), _scope(backend):
+        d = model.predict_depth(ctx["images"][None].float(), ctx["Ks"][None].float(),
+                                ctx["viewmats"][None].float(), ctx["near"][:1].float(),
+                                ctx["far"][:1].float())["depth"][0]
+    gt = ctx["depths"].to(d.dtype)
+    valid = gt > 0
+    if not bool(valid.any()):
+        return None
+    return float(((d - gt).abs()[valid] / gt[valid]).mean())
+
+
 def metrics_markdown(result: Dict[str, object]) -> str:
     cols = [("scene", "scene"), ("psnr", "PSNR ↑"), ("ssim", "SSIM ↑"), ("lpips", "LPIPS ↓"),
-            ("gaussians", "Gaussians"), ("encode_s", "encode s"),
-            ("render_s_per_view", "render s/view")]
-    fmt = {"psnr": "{:.2f}", "ssim": "{:.4f}", "lpips": "{:.4f}", "gaussians": "{:.0f}",
+            ("depth_abs_rel", "depth AbsRel ↓"), ("gaussians", "Gaussians"),
+            ("encode_s", "encode s"), ("render_s_per_view", "render s/view")]
+    fmt = {"psnr": "{:.2f}", "ssim": "{:.4f}", "lpips": "{:.4f}", "depth_abs_rel": "{:.3f}",
+           "gaussians": "{:.0f}",
            "encode_s": "{:.3f}", "render_s_per_view": "{:.4f}"}
     lines = ["| " + " | ".join(c[1] for c in cols) + " |", "|" + "---|" * len(cols)]
     for r in list(result["scenes"]) + [dict(result["mean"], scene="**mean**")]:
