@@ -279,7 +279,7 @@ def colmap_intrinsics(model: str, params: Sequence[float], where: str) -> torch.
     """K [3,3] of a COLMAP camera model's parameters (distortion ignored; focal lengths and
     principal point kept), for the text and the binary model readers."""
     if model not in _COLMAP_MODELS:
-        raise ValueError(f"{where}: camera model {model[:30]!r} is not supported "
+        raise ValueError(f"{where}: camera model {model[:30]} is not supported "
                          f"(supported: {', '.join(sorted(_COLMAP_MODELS))})")
     if len(params) != _COLMAP_MODELS[model]:
         raise ValueError(f"{where}: {model} has {_COLMAP_MODELS[model]} parameters, got "
