@@ -17,6 +17,22 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def image_size(text: str):
+    """An ``--size`` value: N or HxW in pixels -> (h, w)."""
+    from .io import MAX_IMAGE_SIDE
+    parts = text.lower().replace("x", " ").split()
+    try:
+        size = tuple(int(v) for v in parts)
+    except ValueError:
+        size = ()
+    if len(size) == 1:
+        size = (size[0], size[0])
+    if len(size) != 2 or min(size) < 1 or max(size) > MAX_IMAGE_SIDE:
+        raise argparse.ArgumentTypeError(f"expected N or HxW (pixels, sides 1 to "
+                                         f"{MAX_IMAGE_SIDE}), got {text!r}")
+    return size
+
+
 def short_repr(value) -> str:
     """``value`` as shown inside a one-line error: bounded in depth and length, no newlines
     (a file's content may be any plain structure, a tensor included)."""

@@ -6,9 +6,8 @@ import os
 import sys
 from typing import List, Optional
 
-from .arguments import USER_ERRORS, ArgumentParser
+from .arguments import USER_ERRORS, ArgumentParser, image_size
 from .checkpoint import TRUSTED_FOR_CONVERSION
-from .io import MAX_IMAGE_SIDE
 
 
 def _cmd_devices(args: argparse.Namespace) -> int:
@@ -137,20 +136,6 @@ def _checkpoint_option(p: argparse.ArgumentParser) -> None:
                    help="a checkpoint of `volsplat-cl train` (default: the shipped one)")
 
 
-def _size(text: str):
-    parts = text.lower().replace("x", " ").split()
-    try:
-        size = tuple(int(v) for v in parts)
-    except ValueError:
-        size = ()
-    if len(size) == 1:
-        size = (size[0], size[0])
-    if len(size) != 2 or min(size) < 1 or max(size) > MAX_IMAGE_SIDE:
-        raise argparse.ArgumentTypeError(f"expected N or HxW (pixels, sides 1 to "
-                                         f"{MAX_IMAGE_SIDE}), got {text!r}")
-    return size
-
-
 def _video_frames(text: str) -> int:
     try:
         frames = int(text)
@@ -198,7 +183,7 @@ def _add_inference_commands(sub) -> None:
     p.add_argument("--voxel-size", type=float, default=None,
                    help="voxel edge in scene units (default: the checkpoint's, in the scene's "
                    "units after normalising its median depth)")
-    p.add_argument("--size", type=_size, default=None,
+    p.add_argument("--size", type=image_size, default=None,
                    help="resize the images to N or HxW first, K with them (default: the "
                    "checkpoint's training size)")
     p.add_argument("--native-size", action="store_true",
@@ -212,7 +197,7 @@ def _add_inference_commands(sub) -> None:
                    help="cameras.json, a COLMAP model directory (text or binary) or a "
                    "transforms.json (nerfstudio / instant-ngp)")
     p.add_argument("--out", required=True, help="output directory for the PNGs")
-    p.add_argument("--size", type=_size, default=None,
+    p.add_argument("--size", type=image_size, default=None,
                    help="image size N or HxW (default: each camera's width/height)")
     p.add_argument("--video", default=None,
                    help="also write a fly-through MP4 along the cameras to this path")
@@ -228,7 +213,7 @@ def _add_inference_commands(sub) -> None:
     p.add_argument("--index", default=None,
                    help="evaluation index JSON (default: DATA/evaluation_index_ctx2.json)")
     p.add_argument("--out", default=None, help="directory for metrics.json and metrics.md")
-    p.add_argument("--size", type=_size, default=None,
+    p.add_argument("--size", type=image_size, default=None,
                    help="image size N or HxW (default: the checkpoint's training size)")
     p.add_argument("--near", type=float, default=None)
     p.add_argument("--far", type=float, default=None)

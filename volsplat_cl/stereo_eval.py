@@ -22,6 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .arguments import image_size
 from .io import atomic_output, write_json
 from .model.geometry import nearest_views, relative_pose
 from .model.matching import ncc_cost_volume
@@ -244,7 +245,7 @@ def build_parser(p: Optional[argparse.ArgumentParser] = None) -> argparse.Argume
     src.add_argument("--middlebury", default=None,
                      help="a Middlebury 2014 scene directory (im0.png, im1.png, calib.txt, disp0.pfm)")
     p.add_argument("--checkpoint", default=None, help="default: the shipped checkpoint")
-    p.add_argument("--size", default="128x192",
+    p.add_argument("--size", type=image_size, default=(128, 192),
                    help="evaluate at HxW, multiples of 4 (default 128x192)")
     p.add_argument("--near", type=float, default=None,
                    help="nearest depth candidate, metres (default: the checkpoint's)")
@@ -255,22 +256,12 @@ def build_parser(p: Optional[argparse.ArgumentParser] = None) -> argparse.Argume
     return p
 
 
-def _parse_size(text: str) -> Tuple[int, int]:
-    parts = text.lower().replace("x", " ").split()
-    try:
-        size = tuple(int(v) for v in parts)
-    except ValueError:
-        size = ()
-    if len(size) == 1:
-        size = (size[0], size[0])
-    if len(size) != 2 or min(size) < 16 or size[0] % 4 or size[1] % 4:
-        raise ValueError(f"--size: expected HxW, multiples of 4 and at least 16, got {text!r}")
-    return size
-
-
 def run(args: argparse.Namespace, backend: Optional[str] = None) -> Dict[str, object]:
     from .inference import load_model
-    size = _parse_size(args.size)
+    size = tuple(args.size)
+    if min(size) < 16 or size[0] % 4 or size[1] % 4:
+        raise ValueError(f"--size: expected HxW, multiples of 4 and at least 16, got "
+                         f"{size[0]}x{size[1]}")
     loaded = load_model(args.checkpoint)
     near = loaded.near if args.near is None else float(args.near)
     far = loaded.far if args.far is None else float(args.far)
