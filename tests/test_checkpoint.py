@@ -15,10 +15,9 @@ from volsplat_cl.checkpoint import CheckpointError, convert_checkpoint, read_che
 from volsplat_cl.cli import main
 from volsplat_cl.config import ConfigError, restore
 from volsplat_cl.inference import shipped_checkpoint
-from volsplat_cl.model.volsplat import VolSplatConfig
+from volsplat_cl.model.volsplat import VolSplatConfig, load_model_config
 from volsplat_cl.train import (TrainConfig, _resume, _rng_state, _set_rng_state, build_model,
-                               export_checkpoint, load_model_config, make_optimizer,
-                               save_checkpoint)
+                               export_checkpoint, make_optimizer, save_checkpoint)
 
 
 class _RunsACommand:

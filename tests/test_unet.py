@@ -9,7 +9,7 @@ from torch import nn
 
 from volsplat_cl.model.unet import (SparseConv, SparseConvTranspose, SparseGroupNorm, SparseUNet,
                                     SparseUNetConfig)
-from volsplat_cl.runtime import opencl_available
+from volsplat_cl.runtime import opencl_available, use_backend
 
 requires_opencl = pytest.mark.skipif(
     os.environ.get("VOLSPLAT_BACKEND", "").lower() == "torch" or not opencl_available(),
@@ -30,15 +30,9 @@ def _scene(n=700, extent=12, batches=2, channels=8, seed=0):
     return feats, coords
 
 
-def _set_backend(net, backend):
-    for m in net.modules():
-        if isinstance(m, SparseConv):
-            m.backend = backend
-
-
 def test_unet_residual_shape_and_refine():
     feats, coords = _scene()
-    net = SparseUNet(in_channels=8, channels=[8, 16, 16, 16], backend="torch")
+    net = SparseUNet(in_channels=8, channels=[8, 16, 16, 16])
     assert net.config.levels == 4
     r = net(feats, coords)
     assert r.shape == feats.shape and torch.isfinite(r).all()
@@ -51,7 +45,7 @@ def test_config_checks_and_paper_widths():
     cfg = SparseUNetConfig.paper(in_channels=32)
     assert cfg.channels == (64, 128, 256, 512) and cfg.kernel_size == 3
     with pytest.raises(ValueError, match="feats"):
-        SparseUNet(in_channels=8, channels=[8, 8], backend="torch")(*_scene(channels=4))
+        SparseUNet(in_channels=8, channels=[8, 8])(*_scene(channels=4))
 
 
 def test_init_like_torch_conv3d():
@@ -91,12 +85,12 @@ def test_unet_opencl_matches_torch_backend(norm):
     net = SparseUNet(in_channels=8, channels=[8, 16, 16, 16], norm=norm, groups=4)
     results = []
     for backend in ("opencl", "torch"):
-        _set_backend(net, backend)
         net.zero_grad()
         v = feats.clone().requires_grad_()
-        r = net(v, coords)
-        probe = torch.randn(r.shape, generator=torch.Generator().manual_seed(1))
-        (r * probe).sum().backward()
+        with use_backend(backend):
+            r = net(v, coords)
+            probe = torch.randn(r.shape, generator=torch.Generator().manual_seed(1))
+            (r * probe).sum().backward()
         results.append((r.detach(), v.grad.clone(),
                         {n: p.grad.clone() for n, p in net.named_parameters()}))
     (r_cl, g_cl, p_cl), (r_t, g_t, p_t) = results

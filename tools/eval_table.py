@@ -18,6 +18,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 from volsplat_cl.data import packaged_test_split  # noqa: E402
 from volsplat_cl.inference import evaluate, load_model, save_eval  # noqa: E402
 from volsplat_cl.io import write_json, write_text  # noqa: E402
+from volsplat_cl.runtime import BACKENDS  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -26,7 +27,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", default=None, help="default: the packaged test split")
     p.add_argument("--contexts", type=int, nargs="+", default=[2, 6])
     p.add_argument("--out", required=True)
-    p.add_argument("--backend", default=None, choices=["auto", "opencl", "torch"])
+    p.add_argument("--backend", default=None, choices=BACKENDS)
     p.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="image size (default: each checkpoint's training size)")
     args = p.parse_args(argv)

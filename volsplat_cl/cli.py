@@ -6,6 +6,7 @@ import os
 import sys
 from typing import List, Optional
 
+from . import runtime
 from .arguments import USER_ERRORS, ArgumentParser, image_size
 from .checkpoint import TRUSTED_FOR_CONVERSION
 
@@ -87,7 +88,7 @@ def _print_checks(verdict) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = ArgumentParser(prog="volsplat-cl", description=__doc__)
-    parser.add_argument("--backend", choices=["auto", "opencl", "torch"], default=None,
+    parser.add_argument("--backend", choices=runtime.BACKENDS, default=None,
                         help="kernel backend (default: $VOLSPLAT_BACKEND or auto)")
     parser.add_argument("--device", default=None,
                         help="OpenCL device index or name substring (default: $VOLSPLAT_CL_DEVICE)")
@@ -125,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _backend_options(p: argparse.ArgumentParser) -> None:
     """--backend/--device after the sub-command too (SUPPRESS: an absent option leaves the
     value given before the sub-command in place)."""
-    p.add_argument("--backend", choices=["auto", "opencl", "torch"], default=argparse.SUPPRESS,
+    p.add_argument("--backend", choices=runtime.BACKENDS, default=argparse.SUPPRESS,
                    help="kernel backend (default: $VOLSPLAT_BACKEND or auto)")
     p.add_argument("--device", default=argparse.SUPPRESS,
                    help="OpenCL device index or name substring (default: $VOLSPLAT_CL_DEVICE)")

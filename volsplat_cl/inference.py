@@ -22,7 +22,7 @@ from .io import (image_size_of, interpolate_cameras, read_cameras_json, read_col
                  read_image, save_image, save_video, write_json)
 from .model.gaussians import Gaussians
 from .model.volsplat import VolSplat, VolSplatConfig, render
-from .runtime import use_backend
+from .runtime import backend_scope
 
 SHIPPED_CHECKPOINT = "volsplat-cpu-small.pt"
 _ASSETS = pathlib.Path(__file__).resolve().parent / "assets"
@@ -229,17 +229,13 @@ def load_posed_images(images: Sequence[str], cameras: str):
 
 # ------------------------------------------------------------------------------ the model
 
-def _scope(backend: Optional[str]):
-    return use_backend(backend) if backend and backend != "auto" else contextlib.nullcontext()
-
-
 def reconstruct(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor,
                 near: float, far: float, timer: Optional[StageTimer] = None,
                 backend: Optional[str] = None) -> Gaussians:
     """One scene: images [V,3,H,W] in [0, 1] -> its Gaussians (no gradients); ``timer``
     receives the time of each model stage."""
     model.eval()
-    with torch.no_grad(), _scope(backend):
+    with torch.no_grad(), backend_scope(backend):
         return model(images[None].float(), Ks[None].float(), viewmats[None].float(),
                      torch.tensor([float(near)]), torch.tensor([float(far)]),
                      stage_timer=timer)
@@ -292,7 +288,7 @@ def render_views(gaussians: Gaussians, viewmats: torch.Tensor, Ks: torch.Tensor,
 
     out = []
     starts = range(0, viewmats.shape[0], batch)
-    with torch.no_grad(), _scope(backend):
+    with torch.no_grad(), backend_scope(backend):
         for s in tqdm(starts, desc=progress, disable=progress is None, leave=False):
             vm, K = viewmats[s:s + batch].float(), Ks[s:s + batch].float()
             img, _ = render(gaussians, vm[None], K[None], height, width)
@@ -390,7 +386,7 @@ def context_depth_abs_rel(model: VolSplat, ctx: Dict[str, torch.Tensor],
     (pixels with depth > 0), or None where the data has none."""
     if "depths" not in ctx:
         return None
-    with torch.no_grad(), _scope(backend):
+    with torch.no_grad(), backend_scope(backend):
         d = model.predict_depth(ctx["images"][None].float(), ctx["Ks"][None].float(),
                                 ctx["viewmats"][None].float(), ctx["near"][:1].float(),
                                 ctx["far"][:1].float())["depth"][0]

@@ -110,6 +110,13 @@ def use_backend(backend: str) -> Iterator[None]:
         _backend_override.value = previous
 
 
+def backend_scope(backend: Optional[str]):
+    """The scope a process that starts work runs in: ``use_backend(backend)`` for a backend
+    chosen there (the CLI's ``--backend``, ``train(backend=)``), else the process default
+    (``VOLSPLAT_BACKEND`` or ``auto``)."""
+    return use_backend(backend) if backend else contextlib.nullcontext()
+
+
 def resolve_backend(backend: Optional[str] = None, dtype: Optional[torch.dtype] = None,
                     tensors: Sequence[torch.Tensor] = ()) -> str:
     """Return "opencl" or "torch" for an op call.

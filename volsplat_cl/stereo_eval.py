@@ -190,12 +190,10 @@ def patch_matcher_depth(pair: StereoPair, near: float, far: float, num_depths: i
 def model_depth(model, pair: StereoPair, near: float, far: float,
                 backend: Optional[str] = None) -> torch.Tensor:
     """The model's depth of the left view, both photographs as context -> [H, W]."""
-    from .runtime import use_backend
-    import contextlib
+    from .runtime import backend_scope
     images, Ks, viewmats = _batch(pair)
-    scope = use_backend(backend) if backend and backend != "auto" else contextlib.nullcontext()
     model.eval()
-    with torch.no_grad(), scope:
+    with torch.no_grad(), backend_scope(backend):
         _, aux = model(images, Ks, viewmats, torch.tensor([float(near)]),
                        torch.tensor([float(far)]), return_aux=True)
     return aux["depth"][0, 0].float()

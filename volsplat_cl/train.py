@@ -9,7 +9,6 @@ global batch).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import os
@@ -27,12 +26,11 @@ from torch.utils.data import DataLoader, Dataset
 from .arguments import ArgumentParser
 from .checkpoint import (CheckpointError, first_line, numpy_rng_state, read_checkpoint,
                          set_numpy_rng_state)
-from .config import restore
 from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig, read_index
 from .data.dataset import ChunkCache, make_example
 from .io import atomic_output, write_json
 from .model.volsplat import VolSplat, VolSplatConfig
-from .runtime import use_backend
+from .runtime import BACKENDS, backend_scope
 
 
 @dataclasses.dataclass
@@ -71,7 +69,6 @@ class TrainConfig:
     log_every: int = 10
     seed: int = 0
     workers: int = 0
-    backend: Optional[str] = None
     progress: bool = True
 
 
@@ -210,7 +207,6 @@ def build_model(cfg: TrainConfig) -> VolSplat:
     if cfg.voxel_size is not None:
         mcfg.lift.voxel_size = float(cfg.voxel_size)
     apply_overrides(mcfg, cfg.model_overrides)
-    mcfg.backend = cfg.backend
     return VolSplat(mcfg)
 
 
@@ -333,12 +329,6 @@ def save_checkpoint(path: str, model, opt, sched, step: int, cfg: TrainConfig) -
         torch.save(state, tmp)
 
 
-def load_model_config(d: dict, where: str = "model_config") -> VolSplatConfig:
-    """A stored ``model_config`` (plain data) as a VolSplatConfig: see :mod:`volsplat_cl.config`
-    (missing keys take their defaults, legacy keys are dropped, others refused)."""
-    return restore(VolSplatConfig, d, where)
-
-
 def export_checkpoint(src: str, dst: str, command: Optional[str] = None) -> Dict[str, object]:
     """The inference part of a training checkpoint: weights, model and train configs, step (no
     optimizer, scheduler or RNG state), at ``dst``; beside it ``<dst stem>.json`` records the
@@ -442,11 +432,14 @@ def evaluate(model, cfg: TrainConfig, examples: int) -> Dict[str, float]:
     return {"val_psnr": float(np.mean(psnrs))}
 
 
-def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None) -> List[dict]:
+def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None,
+          backend: Optional[str] = None) -> List[dict]:
     """Run (or continue) training; returns the logged history of this process.
 
     ``stop_at`` ends this run after that global step (as an interruption would; the schedule
-    still spans ``cfg.steps``)."""
+    still spans ``cfg.steps``). ``backend`` is the kernel backend of this process (default: the
+    process default); it is a choice of where the run goes, not of the run, so no checkpoint
+    holds it."""
     check_config(cfg)
     rank, world = _init_distributed()
     if cfg.stage == "depth" and world > 1:
@@ -479,8 +472,7 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None)
     model.train()
     t_last, images_since = time.perf_counter(), 0
     step = start
-    scope = use_backend(cfg.backend) if cfg.backend else contextlib.nullcontext()
-    with scope:
+    with backend_scope(backend):
         for batch in loader:
             t_step = time.perf_counter()
             if cfg.stage == "depth":
@@ -574,20 +566,18 @@ OPTION_HELP = {
     "log_every": "steps per progress-bar throughput window (default %(default)s)",
     "seed": "seed of the weights and of the data order (default %(default)s)",
     "workers": "DataLoader worker processes (default %(default)s)",
-    "backend": "kernel backend (default: $VOLSPLAT_BACKEND or auto)",
     "progress": "progress bar (default: on)",
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .model.heads import HEAD_KINDS
+    from .model.heads import HEADS
     from .model.volsplat import PRESETS
 
     p = ArgumentParser(prog="volsplat-cl train", description="Train VolSplat.")
     defaults = TrainConfig()
-    choices = {"preset": PRESETS, "head": HEAD_KINDS, "lpips_net": ("alex", "vgg"),
-               "stage": TRAIN_STAGES,
-               "backend": ("auto", "opencl", "torch")}
+    choices = {"preset": PRESETS, "head": tuple(HEADS), "lpips_net": ("alex", "vgg"),
+               "stage": TRAIN_STAGES}
     for field in dataclasses.fields(TrainConfig):
         name = "--" + field.name.replace("_", "-")
         default = getattr(defaults, field.name)
@@ -605,6 +595,8 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.add_argument(name, type=type(default), default=default, help=helptext)
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--backend", choices=BACKENDS, default=None,
+                   help="kernel backend (default: $VOLSPLAT_BACKEND or auto)")
     return p
 
 
@@ -654,7 +646,7 @@ def train_main(argv=None) -> int:
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
     values["image_size"] = tuple(values["image_size"])
     cfg = TrainConfig(**values)
-    history = train(cfg, resume=resume)
+    history = train(cfg, resume=resume, backend=args.backend)
     if history and (not _distributed() or dist.get_rank() == 0):
         last = history[-1]
         print(json.dumps({k: last[k] for k in ("step", "loss", "psnr", "gaussians") if k in last}))

@@ -5,7 +5,7 @@ full resolution with a learned residual."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, Optional
+from typing import Dict
 
 import torch
 import torch.nn.functional as F
@@ -34,7 +34,6 @@ class DepthConfig:
     ncc_prior: bool = False
     ncc_patch: int = 7               # patch side in pixels of the stride-``ncc_stride`` image
     ncc_stride: int = 2              # computed at this stride, then averaged to the features'
-    backend: Optional[str] = None    # cost-volume backend (None: the global default)
 
 
 class _ResBlock(nn.Module):
@@ -93,7 +92,7 @@ class DepthPredictor(nn.Module):
         ref_to_src = relative_pose(viewmats, neighbours).reshape(b * v, s, 4, 4)
         return plane_sweep_cost_volume(feats.reshape(b * v, c, h, w), src,
                                        Ks.reshape(b * v, 3, 3), k_src.view(b * v, s, 3, 3),
-                                       ref_to_src, depths, backend=self.cfg.backend)
+                                       ref_to_src, depths)
 
     def forward(self, images, half, mono, fused, Ks, viewmats, near, far) -> Dict[str, torch.Tensor]:
         """images [B,V,3,H,W]; half [B,V,C2,H/2,W/2]; mono/fused [B,V,C,h,w]; Ks full-res pixels.

@@ -1,8 +1,14 @@
 """Gaussian heads: one Gaussian per occupied voxel (``seed18``, ``sh38``) or per pixel
-(``pixel_aligned``, the MVSplat-style baseline)."""
+(``pixel_aligned``, the MVSplat-style baseline).
+
+A head is one class and one ``HEADS`` entry (``@register_head``): it says whether it is
+voxel-aligned (fed the U-Net's voxel features) or pixel-aligned (fed per-pixel features), maps its
+features to the fields of :class:`~volsplat_cl.model.gaussians.Gaussians`, and owns its empty case
+(the fields of zero Gaussians, for a scene whose voxel grid is empty)."""
 from __future__ import annotations
 
 import dataclasses
+from typing import Callable, Dict, Type
 
 import torch
 import torch.nn.functional as F
@@ -10,8 +16,17 @@ from torch import nn
 
 from ..gaussian_math import rgb_to_sh0
 
-HEAD_KINDS = ("seed18", "sh38", "pixel_aligned")
-_OUT_DIMS = {"seed18": 18, "sh38": 38, "pixel_aligned": 38}
+HEADS: Dict[str, Type["GaussianHead"]] = {}
+
+
+def register_head(name: str) -> Callable[[Type["GaussianHead"]], Type["GaussianHead"]]:
+    def add(cls):
+        if name in HEADS:
+            raise ValueError(f"a Gaussian head named {name!r} is registered already")
+        cls.kind = name
+        HEADS[name] = cls
+        return cls
+    return add
 
 
 @dataclasses.dataclass
@@ -23,74 +38,109 @@ class HeadConfig:
     sh_degree: int = 2
 
     def __post_init__(self):
-        if self.kind not in HEAD_KINDS:
-            raise ValueError(f"head kind must be one of {HEAD_KINDS}, got {self.kind!r}")
+        if self.kind not in HEADS:
+            raise ValueError(f"head kind must be one of {tuple(HEADS)}, got {self.kind!r}")
 
 
-class VoxelGaussianHead(nn.Module):
-    """Per-voxel MLP -> one Gaussian per voxel.
+class GaussianHead(nn.Module):
+    kind: str = ""
+    voxel_aligned: bool = True
 
-    ``seed18``: offset 3, opacity 1, covariance 6 (Cholesky factor L, positive diagonal,
-    Σ = L Lᵀ), colour 8 (degree-1 and degree-2 SH of a view-dependent term shared by R, G, B;
-    the DC colour is the voxel's mean input RGB). ``sh38``: opacity 1, offset 3, scale 3,
-    quaternion 4, degree-2 SH RGB 27 (the DC as a residual on the mean input RGB).
-    """
+    def __init__(self, cfg: HeadConfig):
+        super().__init__()
+        self.cfg = cfg
+
+    def empty(self, dtype: torch.dtype) -> Dict[str, torch.Tensor]:
+        """The fields of zero Gaussians of this head (scales + quaternions)."""
+        k = (self.cfg.sh_degree + 1) ** 2
+        z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
+        return dict(means=z(0, 3), opacities=z(0), sh=z(0, k, 3), scales=z(0, 3), quats=z(0, 4))
+
+
+def _unit_quats(raw: torch.Tensor) -> torch.Tensor:
+    q = raw + torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=raw.dtype)
+    return q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+
+
+class _VoxelHead(GaussianHead):
+    """Per-voxel MLP -> ``out_dims`` numbers per voxel."""
+
+    out_dims = 0
 
     def __init__(self, in_channels: int, cfg: HeadConfig):
-        super().__init__()
-        if cfg.kind not in ("seed18", "sh38"):
-            raise ValueError(f"VoxelGaussianHead takes seed18 or sh38, got {cfg.kind!r}")
-        self.cfg = cfg
+        super().__init__(cfg)
         self.mlp = nn.Sequential(nn.Linear(in_channels, cfg.hidden), nn.GELU(),
                                  nn.Linear(cfg.hidden, cfg.hidden), nn.GELU(),
-                                 nn.Linear(cfg.hidden, _OUT_DIMS[cfg.kind]))
+                                 nn.Linear(cfg.hidden, self.out_dims))
         # Start from centred, half-voxel-sized, semi-transparent Gaussians with no
         # view-dependent colour: training then moves away from a sensible splat.
         last = self.mlp[-1]
         nn.init.normal_(last.weight, std=1e-3)
         nn.init.zeros_(last.bias)
 
+    def _means(self, offset, centers, voxel_size):
+        return centers + self.cfg.offset_range * voxel_size * (torch.sigmoid(offset) - 0.5)
+
+
+@register_head("seed18")
+class Seed18Head(_VoxelHead):
+    """offset 3, opacity 1, covariance 6 (Cholesky factor L, positive diagonal, Σ = L Lᵀ),
+    colour 8 (degree-1 and degree-2 SH of a view-dependent term shared by R, G, B; the DC colour
+    is the voxel's mean input RGB)."""
+
+    out_dims = 18
+
     def forward(self, feats: torch.Tensor, centers: torch.Tensor, voxel_rgb: torch.Tensor,
                 voxel_size: float):
         """feats [M,C], centers [M,3] voxel centres, voxel_rgb [M,3] mean input colour."""
-        cfg = self.cfg
-        out = self.mlp(feats)
-        r = cfg.offset_range * voxel_size
-        if cfg.kind == "seed18":
-            offset, opacity, chol, colour = out.split([3, 1, 6, 8], dim=-1)
-        else:
-            opacity, offset, scale, quat, sh = out.split([1, 3, 3, 4, 27], dim=-1)
-        means = centers + r * (torch.sigmoid(offset) - 0.5)
-        opacities = torch.sigmoid(opacity.squeeze(-1))
-        sh0 = rgb_to_sh0(voxel_rgb.clamp(0, 1))
+        offset, opacity, chol, colour = self.mlp(feats).split([3, 1, 6, 8], dim=-1)
         m = feats.shape[0]
-        if cfg.kind == "seed18":
-            # L = v_s * (diag(softplus(d) + min) + strictly-lower part): SPD by construction.
-            diag = (F.softplus(chol[:, :3] + 0.5413) + cfg.min_scale) * voxel_size  # softplus(.5413)=1
-            lower = chol[:, 3:] * voxel_size
-            L = torch.diag_embed(diag * 0.5)
-            rows, cols = torch.tensor([1, 2, 2]), torch.tensor([0, 0, 1])
-            L = L.index_put((torch.arange(m)[:, None], rows[None], cols[None]), lower * 0.5)
-            covars = L @ L.transpose(-1, -2)
-            view_dep = colour[:, :, None].expand(m, 8, 3)
-            sh = torch.cat([sh0[:, None, :], view_dep], 1)
-            return dict(means=means, opacities=opacities, covars=covars, sh=sh)
-        scales = (F.softplus(scale + 0.5413) + cfg.min_scale) * voxel_size * 0.5
-        quats = quat + torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=quat.dtype)
-        quats = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-        sh = sh.view(m, 9, 3)
-        sh = torch.cat([sh[:, :1] + sh0[:, None], sh[:, 1:]], 1)
-        return dict(means=means, opacities=opacities, scales=scales, quats=quats, sh=sh)
+        # L = v_s * (diag(softplus(d) + min) + strictly-lower part): SPD by construction.
+        diag = (F.softplus(chol[:, :3] + 0.5413) + self.cfg.min_scale) * voxel_size  # softplus(.5413)=1
+        lower = chol[:, 3:] * voxel_size
+        L = torch.diag_embed(diag * 0.5)
+        rows, cols = torch.tensor([1, 2, 2]), torch.tensor([0, 0, 1])
+        L = L.index_put((torch.arange(m)[:, None], rows[None], cols[None]), lower * 0.5)
+        sh0 = rgb_to_sh0(voxel_rgb.clamp(0, 1))
+        sh = torch.cat([sh0[:, None, :], colour[:, :, None].expand(m, 8, 3)], 1)
+        return dict(means=self._means(offset, centers, voxel_size),
+                    opacities=torch.sigmoid(opacity.squeeze(-1)),
+                    covars=L @ L.transpose(-1, -2), sh=sh)
+
+    def empty(self, dtype: torch.dtype) -> Dict[str, torch.Tensor]:
+        k = (self.cfg.sh_degree + 1) ** 2
+        z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
+        return dict(means=z(0, 3), opacities=z(0), sh=z(0, k, 3), covars=z(0, 3, 3))
 
 
-class PixelGaussianHead(nn.Module):
+@register_head("sh38")
+class SH38Head(_VoxelHead):
+    """The public VolSplat code's head: opacity 1, offset 3, scale 3, quaternion 4, degree-2 SH
+    RGB 27 (the DC as a residual on the voxel's mean input RGB)."""
+
+    out_dims = 38
+
+    def forward(self, feats: torch.Tensor, centers: torch.Tensor, voxel_rgb: torch.Tensor,
+                voxel_size: float):
+        opacity, offset, scale, quat, sh = self.mlp(feats).split([1, 3, 3, 4, 27], dim=-1)
+        scales = (F.softplus(scale + 0.5413) + self.cfg.min_scale) * voxel_size * 0.5
+        sh = sh.view(feats.shape[0], 9, 3)
+        sh = torch.cat([sh[:, :1] + rgb_to_sh0(voxel_rgb.clamp(0, 1))[:, None], sh[:, 1:]], 1)
+        return dict(means=self._means(offset, centers, voxel_size),
+                    opacities=torch.sigmoid(opacity.squeeze(-1)), scales=scales,
+                    quats=_unit_quats(quat), sh=sh)
+
+
+@register_head("pixel_aligned")
+class PixelAlignedHead(GaussianHead):
     """One Gaussian per pixel from per-pixel features (MVSplat-style baseline): the mean is the
     pixel unprojected at its predicted depth plus a small learned shift along the ray, scales in
     units of the pixel's footprint (depth / focal)."""
 
+    voxel_aligned = False
+
     def __init__(self, in_channels: int, cfg: HeadConfig):
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         self.net = nn.Sequential(nn.Conv2d(in_channels, cfg.hidden, 3, 1, 1), nn.GELU(),
                                  nn.Conv2d(cfg.hidden, cfg.hidden, 3, 1, 1), nn.GELU(),
                                  nn.Conv2d(cfg.hidden, 1 + 1 + 3 + 4 + 27, 1))
@@ -100,16 +150,13 @@ class PixelGaussianHead(nn.Module):
     def forward(self, feats, rgb, depth, points, rays_dir, footprint):
         """feats [N,C,H,W], rgb [N,3,H,W], depth [N,H,W], points [N,H,W,3] world points at the
         depth, rays_dir [N,H,W,3] unit world ray directions, footprint [N,H,W] depth/focal."""
-        cfg = self.cfg
         out = self.net(feats).permute(0, 2, 3, 1).reshape(-1, 36)
         opacity, shift, scale, quat, sh = out.split([1, 1, 3, 4, 27], dim=-1)
         fp = footprint.reshape(-1, 1)
         means = points.reshape(-1, 3) + torch.tanh(shift) * 2.0 * fp * rays_dir.reshape(-1, 3)
-        scales = (F.softplus(scale + 0.5413) + cfg.min_scale) * fp
-        quats = quat + torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=quat.dtype)
-        quats = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        scales = (F.softplus(scale + 0.5413) + self.cfg.min_scale) * fp
         sh0 = rgb_to_sh0(rgb.permute(0, 2, 3, 1).reshape(-1, 3).clamp(0, 1))
         sh = sh.view(-1, 9, 3)
         sh = torch.cat([sh[:, :1] + sh0[:, None], sh[:, 1:]], 1)
         return dict(means=means, opacities=torch.sigmoid(opacity.squeeze(-1)), scales=scales,
-                    quats=quats, sh=sh)
+                    quats=_unit_quats(quat), sh=sh)

@@ -3,7 +3,6 @@ into the sparse grid (the OpenCL op)."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
 
 import torch
 import torch.nn.functional as F
@@ -18,7 +17,6 @@ class LiftConfig:
     channels: int = 32         # learned per-pixel feature width (RGB and confidence are appended)
     hidden: int = 32
     voxel_size: float = 0.1    # world units
-    backend: Optional[str] = None
 
 
 class PixelFeatureRegressor(nn.Module):
@@ -64,5 +62,4 @@ class Lifter(nn.Module):
         points = unproject_depth(depth, Ks, viewmats).reshape(-1, 3)
         feats = pix.view(b, v, c, H, W).permute(0, 1, 3, 4, 2).reshape(-1, c)
         batch = torch.arange(b).repeat_interleave(v * H * W)
-        return voxel_scatter_mean(points, feats, self.cfg.voxel_size, batch_index=batch,
-                                  backend=self.cfg.backend)
+        return voxel_scatter_mean(points, feats, self.cfg.voxel_size, batch_index=batch)

@@ -34,7 +34,6 @@ class SparseUNetConfig:
     norm: str = "batch"            # "batch" | "group" | "none"
     groups: int = 8                # for norm="group"
     activation: str = "relu"       # "relu" | "leaky_relu" | "gelu" | "silu"
-    backend: Optional[str] = None  # passed to every sparse_conv3d
 
     def __post_init__(self):
         self.channels = tuple(int(c) for c in self.channels)
@@ -67,10 +66,10 @@ class SparseConv(nn.Module):
     transposed = False
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3,
-                 stride: int = 1, bias: bool = True, backend: Optional[str] = None):
+                 stride: int = 1, bias: bool = True):
         super().__init__()
         self.in_channels, self.out_channels = in_channels, out_channels
-        self.kernel_size, self.stride, self.backend = kernel_size, stride, backend
+        self.kernel_size, self.stride = kernel_size, stride
         self.weight = nn.Parameter(torch.empty(kernel_size ** 3, in_channels, out_channels))
         self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
         self.reset_parameters()
@@ -98,7 +97,7 @@ class SparseConv(nn.Module):
     def forward(self, feats: torch.Tensor, coords: torch.Tensor,
                 out_coords: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
         return sparse_conv3d(feats, coords, self.weight, self.bias, self.kernel_size, self.stride,
-                             self.transposed, out_coords, backend=self.backend)
+                             self.transposed, out_coords)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
@@ -192,25 +191,24 @@ class SparseUNet(nn.Module):
         elif overrides:
             config = dataclasses.replace(config, **overrides)
         self.config = cfg = config
-        ch, k, kd, be = cfg.channels, cfg.kernel_size, cfg.down_kernel_size, cfg.backend
+        ch, k, kd = cfg.channels, cfg.kernel_size, cfg.down_kernel_size
 
         def block(cin, cout):
-            return ConvNormAct(SparseConv(cin, cout, k, backend=be), cfg)
+            return ConvNormAct(SparseConv(cin, cout, k), cfg)
 
         self.stem = block(cfg.in_channels, ch[0])
         self.down = nn.ModuleList()
         self.encoders = nn.ModuleList()
         for lvl in range(1, cfg.levels):
-            self.down.append(ConvNormAct(SparseConv(ch[lvl - 1], ch[lvl], kd, 2, backend=be), cfg))
+            self.down.append(ConvNormAct(SparseConv(ch[lvl - 1], ch[lvl], kd, 2), cfg))
             self.encoders.append(nn.ModuleList(block(ch[lvl], ch[lvl])
                                                for _ in range(cfg.blocks_per_level)))
         self.up = nn.ModuleList()
         self.decoders = nn.ModuleList()
         for lvl in range(1, cfg.levels):
-            self.up.append(ConvNormAct(SparseConvTranspose(ch[lvl], ch[lvl - 1], kd, 2,
-                                                           backend=be), cfg))
+            self.up.append(ConvNormAct(SparseConvTranspose(ch[lvl], ch[lvl - 1], kd, 2), cfg))
             self.decoders.append(block(2 * ch[lvl - 1], ch[lvl - 1]))
-        self.head = SparseConv(ch[0], cfg.in_channels, 1, backend=be)
+        self.head = SparseConv(ch[0], cfg.in_channels, 1)
 
     def forward(self, feats: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
         """feats [M, in_channels], coords [M, 4] int32 (b, i, j, k) -> residual R, same shape."""

@@ -10,14 +10,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..config import restore
 from ..ops.checks import check_tensor
 from ..ops.rasterize import rasterization
-from ..runtime import use_backend
 from .backbone import Backbone, BackboneConfig
 from .depth import DepthConfig, DepthPredictor
 from .gaussians import Gaussians
 from .geometry import unproject_depth
-from .heads import HEAD_KINDS, HeadConfig, PixelGaussianHead, VoxelGaussianHead
+from .heads import HEADS, HeadConfig
 from .lifting import LiftConfig, Lifter
 from .unet import SparseUNet, SparseUNetConfig
 
@@ -32,14 +32,13 @@ class VolSplatConfig:
     unet_channels: Tuple[int, ...] = (32, 48, 64, 96)
     unet_norm: str = "group"
     head: HeadConfig = dataclasses.field(default_factory=HeadConfig)
-    backend: Optional[str] = None   # None: the process default (VOLSPLAT_BACKEND / use_backend)
 
     @classmethod
     def preset(cls, name: str = "cpu-small", head: str = "seed18") -> "VolSplatConfig":
         if name not in PRESETS:
             raise ValueError(f"preset must be one of {PRESETS}, got {name!r}")
-        if head not in HEAD_KINDS:
-            raise ValueError(f"head must be one of {HEAD_KINDS}, got {head!r}")
+        if head not in HEADS:
+            raise ValueError(f"head must be one of {tuple(HEADS)}, got {head!r}")
         if name == "cpu-small":
             # 64 candidates and the NCC prior: depth that holds on photographs (README,
             # "what moved the numbers"); 0.05 voxels: ~2 pixels of a 128² view at 2.5 m.
@@ -55,6 +54,12 @@ class VolSplatConfig:
                    lift=LiftConfig(channels=64, hidden=64, voxel_size=0.1),
                    unet_channels=(64, 128, 256, 512), unet_norm="batch",
                    head=HeadConfig(kind=head, hidden=128))
+
+
+def load_model_config(d: dict, where: str = "model_config") -> VolSplatConfig:
+    """A stored ``model_config`` (plain data) as a VolSplatConfig: see :mod:`volsplat_cl.config`
+    (missing keys take their defaults, legacy keys are dropped, others refused)."""
+    return restore(VolSplatConfig, d, where)
 
 
 def _check_inputs(images, Ks, viewmats, near, far):
@@ -92,21 +97,16 @@ class VolSplat(nn.Module):
         self.depth = DepthPredictor(cfg.backbone.feature_channels, half_ch, cfg.depth)
         self.lifter = Lifter(cfg.backbone.feature_channels, cfg.lift)
         c = self.lifter.out_channels
-        if cfg.head.kind == "pixel_aligned":
-            self.unet = None
-            self.head = PixelGaussianHead(c, cfg.head)
-        else:
+        self.head = HEADS[cfg.head.kind](c, cfg.head)
+        self.unet = None
+        if self.head.voxel_aligned:
             self.unet = SparseUNet(SparseUNetConfig(in_channels=c, channels=cfg.unet_channels,
                                                     levels=len(cfg.unet_channels),
                                                     norm=cfg.unet_norm))
-            self.head = VoxelGaussianHead(c, cfg.head)
 
     @classmethod
     def from_preset(cls, name: str = "cpu-small", head: str = "seed18") -> "VolSplat":
         return cls(VolSplatConfig.preset(name, head))
-
-    def _backend_scope(self):
-        return use_backend(self.config.backend) if self.config.backend else contextlib.nullcontext()
 
     def forward(self, images, Ks, viewmats, near, far, return_aux: bool = False,
                 stage_timer: Optional[Callable[[str], ContextManager]] = None):
@@ -116,17 +116,14 @@ class VolSplat(nn.Module):
         ``stage_timer(name)``, if given, is entered around each stage (backbone, depth, lifting,
         U-Net, head): the inference commands report time per stage with it."""
         _check_inputs(images, Ks, viewmats, near, far)
-        with self._backend_scope():
-            return self._forward(images, Ks, viewmats, near, far, return_aux,
-                                 stage_timer or _no_timer)
+        return self._forward(images, Ks, viewmats, near, far, return_aux, stage_timer or _no_timer)
 
     def predict_depth(self, images, Ks, viewmats, near, far) -> Dict[str, torch.Tensor]:
         """Backbone and depth stages only: depth [B,V,H,W], confidence, coarse depth (the
         depth-first training stage and depth evaluation need no Gaussians)."""
         _check_inputs(images, Ks, viewmats, near, far)
-        with self._backend_scope():
-            half, mono, fused = self.backbone(images, viewmats)
-            return self.depth(images, half, mono, fused, Ks, viewmats, near, far)
+        half, mono, fused = self.backbone(images, viewmats)
+        return self.depth(images, half, mono, fused, Ks, viewmats, near, far)
 
     def _forward(self, images, Ks, viewmats, near, far, return_aux, stage):
         b, v, _, H, W = images.shape
@@ -135,7 +132,7 @@ class VolSplat(nn.Module):
         with stage("depth"):
             d = self.depth(images, half, mono, fused, Ks, viewmats, near, far)
         aux: Dict[str, object] = dict(d)
-        if self.config.head.kind == "pixel_aligned":
+        if not self.head.voxel_aligned:
             with stage("lifting"):
                 pix = self.lifter.pixel_features(images, d["depth"], d["confidence"], fused,
                                                  near, far)
@@ -155,7 +152,8 @@ class VolSplat(nn.Module):
             aux["voxels"] = grid
             if grid.num_voxels == 0:
                 warnings.warn("VolSplat: the voxel grid is empty; no Gaussians", RuntimeWarning)
-                g = _empty_gaussians(b, self.config.head, images.dtype)
+                g = Gaussians(batch_index=torch.zeros(0, dtype=torch.int64), batch_size=b,
+                              **self.head.empty(images.dtype))
             else:
                 with stage("U-Net"):
                     refined = self.unet.refine(grid.feats, grid.coords)
@@ -171,22 +169,11 @@ class VolSplat(nn.Module):
                backgrounds=None):
         """Render each scene's Gaussians into its cameras: viewmats [B,C,4,4], Ks [B,C,3,3]
         -> (images [B,C,H,W,3], alphas [B,C,H,W,1])."""
-        with self._backend_scope():
-            return render(gaussians, viewmats, Ks, height, width, backgrounds)
+        return render(gaussians, viewmats, Ks, height, width, backgrounds)
 
 
 def _no_timer(name: str) -> ContextManager:
     return contextlib.nullcontext()
-
-
-def _empty_gaussians(b: int, head: HeadConfig, dtype) -> Gaussians:
-    k = (head.sh_degree + 1) ** 2
-    z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
-    if head.kind == "seed18":
-        return Gaussians(means=z(0, 3), opacities=z(0), sh=z(0, k, 3), covars=z(0, 3, 3),
-                         batch_index=torch.zeros(0, dtype=torch.int64), batch_size=b)
-    return Gaussians(means=z(0, 3), opacities=z(0), sh=z(0, k, 3), scales=z(0, 3),
-                     quats=z(0, 4), batch_index=torch.zeros(0, dtype=torch.int64), batch_size=b)
 
 
 def render(gaussians: Gaussians, viewmats, Ks, height: int, width: int, backgrounds=None):
