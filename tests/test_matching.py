@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
+from volsplat_cl.metrics import depth_metrics
 from volsplat_cl.model.matching import ncc_cost_volume, normalized_patches
-from volsplat_cl.model.geometry import nearest_views, relative_pose
+from volsplat_cl.model.geometry import nearest_views
 from volsplat_cl.ops.cost_volume import inverse_depth_candidates
 from volsplat_cl.runtime import opencl_available, use_backend
-from volsplat_cl.stereo_eval import (depth_metrics, load_middlebury, patch_matcher_depth,
-                                     read_pfm, resize_pair)
+from volsplat_cl.stereo_eval import load_middlebury, patch_matcher_depth, read_pfm, resize_pair
 
 BACKENDS = ["torch"] + (["opencl"] if opencl_available() else [])
 
@@ -63,10 +63,9 @@ def test_ncc_cost_volume_peaks_at_the_true_depth(backend):
     viewmats = torch.eye(4).repeat(1, 2, 1, 1)
     viewmats[0, 1, 0, 3] = -baseline
     src = nearest_views(viewmats, 1)
-    ref_to_src = relative_pose(viewmats, src).reshape(2, 1, 4, 4)
     depths = inverse_depth_candidates(torch.tensor([0.5]), torch.tensor([10.0]), 128).repeat(2, 1)
     with use_backend(backend):
-        cost = ncc_cost_volume(images, src, Ks, ref_to_src, depths, 7, 2)
+        cost = ncc_cost_volume(images, src, Ks, viewmats, depths, 7, 2)
     assert cost.shape == (2, 128, 32, 48)
     assert float(cost.max()) <= 1.0 + 1e-4 and float(cost.min()) >= -1.0 - 1e-4
     # Interior of the left view (its source sees it): the best candidate is the nearest one

@@ -20,6 +20,7 @@ from .checkpoint import CheckpointError, first_line, read_checkpoint
 from .config import restore
 from .io import (image_size_of, interpolate_cameras, read_cameras_json, read_colmap_text,
                  read_image, save_image, save_video, write_json)
+from .metrics import depth_metrics
 from .model.gaussians import Gaussians
 from .model.volsplat import VolSplat, VolSplatConfig, render
 from .runtime import backend_scope
@@ -231,14 +232,15 @@ def load_posed_images(images: Sequence[str], cameras: str):
 
 def reconstruct(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor,
                 near: float, far: float, timer: Optional[StageTimer] = None,
-                backend: Optional[str] = None) -> Gaussians:
-    """One scene: images [V,3,H,W] in [0, 1] -> its Gaussians (no gradients); ``timer``
-    receives the time of each model stage."""
+                backend: Optional[str] = None, return_aux: bool = False):
+    """One scene: images [V,3,H,W] in [0, 1] -> its Gaussians (no gradients), and with
+    ``return_aux`` the model's intermediate results (depth [1,V,H,W], ...); ``timer`` receives
+    the time of each model stage."""
     model.eval()
     with torch.no_grad(), backend_scope(backend):
         return model(images[None].float(), Ks[None].float(), viewmats[None].float(),
                      torch.tensor([float(near)]), torch.tensor([float(far)]),
-                     stage_timer=timer)
+                     return_aux=return_aux, stage_timer=timer)
 
 
 def choose_scene_units(loaded: LoadedModel, images: torch.Tensor, Ks: torch.Tensor,
@@ -358,14 +360,18 @@ def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Se
         ctx, tgt = ex["context"], ex["target"]
         timer = StageTimer()
         with timer("encode"):
-            g = reconstruct(loaded.model, ctx["images"], ctx["Ks"], ctx["viewmats"],
-                            float(ctx["near"][0]), float(ctx["far"][0]), backend=backend)
+            g, aux = reconstruct(loaded.model, ctx["images"], ctx["Ks"], ctx["viewmats"],
+                                 float(ctx["near"][0]), float(ctx["far"][0]), backend=backend,
+                                 return_aux=True)
+        depth_abs_rel = None  # of the context views, where the data has depth maps
+        if "depths" in ctx and bool((ctx["depths"] > 0).any()):
+            depth_abs_rel = depth_metrics(aux["depth"][0], ctx["depths"])["abs_rel"]
         h, w = tgt["images"].shape[-2:]
         with timer("render"):
             pred = render_views(g, tgt["viewmats"], tgt["Ks"], h, w, backend=backend)
         gt = tgt["images"].permute(0, 2, 3, 1)
         rows.append({"scene": ex["scene"], **image_metrics(pred, gt, lpips_net),
-                     "depth_abs_rel": context_depth_abs_rel(loaded.model, ctx, backend),
+                     "depth_abs_rel": depth_abs_rel,
                      "gaussians": g.num, "context_views": int(ctx["images"].shape[0]),
                      "encode_s": timer.times["encode"],
                      "render_s_per_view": timer.times["render"] / pred.shape[0]})
@@ -378,23 +384,6 @@ def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Se
     return {"checkpoint": loaded.path, "data": str(data), "index": str(index),
             "image_size": list(size), "near": cfg.near, "far": cfg.far, "lpips_net": lpips_net,
             "scenes": rows, "mean": mean, "skipped": [list(s) for s in ds.skipped]}
-
-
-def context_depth_abs_rel(model: VolSplat, ctx: Dict[str, torch.Tensor],
-                          backend: Optional[str] = None) -> Optional[float]:
-    """Mean AbsRel of the predicted depth of the context views against the data's depth maps
-    (pixels with depth > 0), or None where the data has none."""
-    if "depths" not in ctx:
-        return None
-    with torch.no_grad(), backend_scope(backend):
-        d = model.predict_depth(ctx["images"][None].float(), ctx["Ks"][None].float(),
-                                ctx["viewmats"][None].float(), ctx["near"][:1].float(),
-                                ctx["far"][:1].float())["depth"][0]
-    gt = ctx["depths"].to(d.dtype)
-    valid = gt > 0
-    if not bool(valid.any()):
-        return None
-    return float(((d - gt).abs()[valid] / gt[valid]).mean())
 
 
 def metrics_markdown(result: Dict[str, object]) -> str:

@@ -24,7 +24,8 @@ import torch.nn.functional as F
 
 from .arguments import image_size
 from .io import atomic_output, write_json
-from .model.geometry import nearest_views, relative_pose
+from .metrics import depth_metrics
+from .model.geometry import nearest_views
 from .model.matching import ncc_cost_volume
 from .ops.cost_volume import inverse_depth_candidates
 
@@ -155,18 +156,6 @@ def resize_pair(pair: StereoPair, size: Sequence[int]) -> StereoPair:
                       pair.baseline, depth, pair.name)
 
 
-def depth_metrics(pred: torch.Tensor, gt: torch.Tensor) -> Dict[str, float]:
-    """AbsRel (mean |pred - gt| / gt), δ<1.25 (share of pixels within 25%), RMSE (metres) over
-    pixels with known ground truth."""
-    valid = (gt > 0) & torch.isfinite(pred) & (pred > 0)
-    p, g = pred[valid].double(), gt[valid].double()
-    ratio = torch.maximum(p / g, g / p)
-    return {"abs_rel": float(((p - g).abs() / g).mean()),
-            "delta_1.25": float((ratio < 1.25).double().mean()),
-            "rmse": float(((p - g) ** 2).mean().sqrt()),
-            "valid_pixels": int(valid.sum())}
-
-
 def _batch(pair: StereoPair):
     images = torch.stack([pair.left, pair.right])[None].float()
     Ks = torch.stack([pair.K_left, pair.K_right])[None].float()
@@ -178,11 +167,10 @@ def patch_matcher_depth(pair: StereoPair, near: float, far: float, num_depths: i
     """The no-learning baseline: NCC of ``patch``² grey patches at 1/``stride`` resolution over
     ``num_depths`` inverse-depth candidates, winner-take-all, nearest-upsampled -> [H, W]."""
     images, Ks, viewmats = _batch(pair)
-    src = nearest_views(viewmats, 1)
-    ref_to_src = relative_pose(viewmats, src).reshape(2, 1, 4, 4)
     depths = inverse_depth_candidates(torch.tensor([near]), torch.tensor([far]),
                                       num_depths).repeat(2, 1)
-    cost = ncc_cost_volume(images, src, Ks, ref_to_src, depths, patch, stride)[0]
+    cost = ncc_cost_volume(images, nearest_views(viewmats, 1), Ks, viewmats, depths, patch,
+                           stride)[0]
     best = depths[0][cost.argmax(0)]
     return F.interpolate(best[None, None], size=pair.size, mode="nearest")[0, 0]
 
@@ -194,9 +182,9 @@ def model_depth(model, pair: StereoPair, near: float, far: float,
     images, Ks, viewmats = _batch(pair)
     model.eval()
     with torch.no_grad(), backend_scope(backend):
-        _, aux = model(images, Ks, viewmats, torch.tensor([float(near)]),
-                       torch.tensor([float(far)]), return_aux=True)
-    return aux["depth"][0, 0].float()
+        d = model.predict_depth(images, Ks, viewmats, torch.tensor([float(near)]),
+                                torch.tensor([float(far)]))
+    return d["depth"][0, 0].float()
 
 
 def depth_picture(pair: StereoPair, maps: Dict[str, torch.Tensor], near: float, far: float

@@ -11,11 +11,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..ops.cost_volume import (inverse_depth_candidates, plane_sweep_cost_volume,
-                               soft_argmax_depth)
+from ..ops.cost_volume import inverse_depth_candidates, soft_argmax_depth
 from .backbone import group_norm
-from .geometry import nearest_views, relative_pose
-from .matching import ncc_cost_volume
+from .geometry import nearest_views
+from .matching import ncc_cost_volume, sweep_neighbours
 
 
 @dataclasses.dataclass
@@ -82,18 +81,6 @@ class DepthPredictor(nn.Module):
         nn.init.zeros_(self.refine[-1].weight)
         nn.init.zeros_(self.refine[-1].bias)
 
-    def _cost(self, feats, Ks, viewmats, depths, neighbours):
-        """feats [B,V,C,h,w]; Ks at this resolution; depths [B*V,D] or [B*V,D,h,w]."""
-        b, v, c, h, w = feats.shape
-        s = neighbours.shape[-1]
-        idx = neighbours.reshape(b, v * s, 1, 1, 1).expand(b, v * s, c, h, w)
-        src = torch.gather(feats, 1, idx).view(b * v, s, c, h, w)
-        k_src = torch.gather(Ks, 1, neighbours.reshape(b, v * s, 1, 1).expand(b, v * s, 3, 3))
-        ref_to_src = relative_pose(viewmats, neighbours).reshape(b * v, s, 4, 4)
-        return plane_sweep_cost_volume(feats.reshape(b * v, c, h, w), src,
-                                       Ks.reshape(b * v, 3, 3), k_src.view(b * v, s, 3, 3),
-                                       ref_to_src, depths)
-
     def forward(self, images, half, mono, fused, Ks, viewmats, near, far) -> Dict[str, torch.Tensor]:
         """images [B,V,3,H,W]; half [B,V,C2,H/2,W/2]; mono/fused [B,V,C,h,w]; Ks full-res pixels.
 
@@ -109,11 +96,10 @@ class DepthPredictor(nn.Module):
         Ks_low[..., 1, :] *= h / H
         depths = inverse_depth_candidates(near, far, cfg.num_depths).to(fused.dtype)
         depths = depths.repeat_interleave(v, 0)  # [B*V, D]
-        cost = self._cost(fused, Ks_low, viewmats, depths, neighbours)
+        cost = sweep_neighbours(fused, Ks_low, viewmats, depths, neighbours)
         prior = None
         if cfg.ncc_prior:
-            ref_to_src = relative_pose(viewmats, neighbours).reshape(b * v, k, 4, 4)
-            prior = ncc_cost_volume(images, neighbours, Ks, ref_to_src, depths, cfg.ncc_patch,
+            prior = ncc_cost_volume(images, neighbours, Ks, viewmats, depths, cfg.ncc_patch,
                                     cfg.ncc_stride)
             if prior.shape[-2:] != (h, w):
                 prior = F.adaptive_avg_pool2d(prior, (h, w))
@@ -141,7 +127,7 @@ class DepthPredictor(nn.Module):
             Ks_half = Ks.clone()
             Ks_half[..., 0, :] *= w2 / W
             Ks_half[..., 1, :] *= h2 / H
-            cost2 = self._cost(f2.view(b, v, *f2.shape[1:]), Ks_half, viewmats, depths2,
+            cost2 = sweep_neighbours(f2.view(b, v, *f2.shape[1:]), Ks_half, viewmats, depths2,
                                neighbours)
             logits2 = self.regressor2(cost2, f2)
             depth = soft_argmax_depth(logits2, depths2)

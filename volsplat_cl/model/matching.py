@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from ..ops.cost_volume import plane_sweep_cost_volume
-from .geometry import scale_intrinsics
+from .geometry import relative_pose, scale_intrinsics
 
 _LUMA = (0.299, 0.587, 0.114)
 
@@ -43,26 +43,36 @@ def normalized_patches(images: torch.Tensor, patch: int, stride: int) -> torch.T
     return cols.view(n, patch * patch, h, w)
 
 
-def ncc_cost_volume(images: torch.Tensor, src_index: torch.Tensor, Ks: torch.Tensor,
-                    ref_to_src: torch.Tensor, depths: torch.Tensor, patch: int,
-                    stride: int) -> torch.Tensor:
-    """NCC cost volume [B*V, D, H/stride, W/stride] of each view against its sources.
+def sweep_neighbours(feats: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor,
+                     depths: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    """The plane-sweep cost volume [B*V, D, h, w] of each view's features against its
+    neighbours': feats [B, V, C, h, w], Ks [B, V, 3, 3] in pixels of the feature maps, viewmats
+    [B, V, 4, 4], depths [B*V, D] (or per pixel), neighbours [B, V, S] view indices."""
+    b, v, c, h, w = feats.shape
+    s = neighbours.shape[-1]
+    idx = neighbours.reshape(b, v * s, 1, 1, 1).expand(b, v * s, c, h, w)
+    src = torch.gather(feats, 1, idx).view(b * v, s, c, h, w)
+    k_src = torch.gather(Ks, 1, neighbours.reshape(b, v * s, 1, 1).expand(b, v * s, 3, 3))
+    ref_to_src = relative_pose(viewmats, neighbours).reshape(b * v, s, 4, 4)
+    return plane_sweep_cost_volume(feats.reshape(b * v, c, h, w), src, Ks.reshape(b * v, 3, 3),
+                                   k_src.view(b * v, s, 3, 3), ref_to_src, depths)
 
-    images [B, V, 3, H, W]; src_index [B, V, S] source views; Ks [B, V, 3, 3] full-resolution
-    pixels; ref_to_src [B*V, S, 4, 4]; depths [B*V, D] (or per pixel at this resolution).
+
+def ncc_cost_volume(images: torch.Tensor, neighbours: torch.Tensor, Ks: torch.Tensor,
+                    viewmats: torch.Tensor, depths: torch.Tensor, patch: int,
+                    stride: int) -> torch.Tensor:
+    """NCC cost volume [B*V, D, H/stride, W/stride] of each view against its neighbours.
+
+    images [B, V, 3, H, W]; neighbours [B, V, S] source views; Ks [B, V, 3, 3] full-resolution
+    pixels; viewmats [B, V, 4, 4]; depths [B*V, D] (or per pixel at this resolution).
     The mean NCC over sources of each candidate (0 where a source does not see it). No gradient:
     it is a function of the input images alone."""
-    b, v, _, H, W = images.shape
-    s = src_index.shape[-1]
+    b, v = images.shape[:2]
     with torch.no_grad():
         desc = normalized_patches(images.flatten(0, 1), patch, stride)
-        c, h, w = desc.shape[1:]
-        desc = desc.view(b, v, c, h, w)
-        idx = src_index.reshape(b, v * s, 1, 1, 1).expand(b, v * s, c, h, w)
-        src = torch.gather(desc, 1, idx).view(b * v, s, c, h, w)
+        c = desc.shape[1]
         k = scale_intrinsics(Ks, 1.0 / stride) if stride > 1 else Ks
-        k_src = torch.gather(k, 1, src_index.reshape(b, v * s, 1, 1).expand(b, v * s, 3, 3))
-        cost = plane_sweep_cost_volume(desc.reshape(b * v, c, h, w), src, k.reshape(b * v, 3, 3),
-                                       k_src.view(b * v, s, 3, 3), ref_to_src, depths)
+        cost = sweep_neighbours(desc.view(b, v, *desc.shape[1:]), k, viewmats, depths,
+                                neighbours)
     # the op scales the dot product by 1/sqrt(C); undo it so the values are NCC
     return cost * math.sqrt(c)
