@@ -57,6 +57,18 @@ def test_bench_case_rows_and_fp32_vs_fp64():
         assert p["fp64_rel_err"] < p["fp32_rel_err"] or p["fp32_rel_err"] == 0
 
 
+def test_bench_case_without_fp64_has_no_fp64_rows():
+    """A device without cl_khr_fp64 (rusticl, most phone GPUs) gets fp32 and torch rows only."""
+    rows = bench.bench_case(_tiny_voxel_case(), repeats=1, opencl=opencl_available(), fp64=False)
+    assert len(rows) == 2 * (2 if opencl_available() else 1)
+    assert all(not (r["backend"] == "opencl" and r["dtype"] == "float64") for r in rows)
+    assert bench.fp32_vs_fp64(rows) == []
+
+
+def test_matmul_peak_is_a_rate():
+    assert 0 < bench.matmul_peak_gflops(n=128, repeats=1) < 1e5
+
+
 def test_cost_volume_depth_sweep_on_packaged_split():
     backend = "opencl" if opencl_available() else "torch"
     rows = bench.sweep_cost_volume_depths(quick=True, backend=backend)

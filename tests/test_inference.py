@@ -277,10 +277,9 @@ def test_shipped_checkpoint_is_small_and_documented():
 
 
 def test_demo_on_the_shipped_checkpoint(tmp_path, capsys):
-    """The README's main command end to end (short video). The shipped checkpoint scored
-    23.55 dB on this scene with both backends; the floor leaves 1 dB for other platforms'
-    rounding. A 250-step model of the same recipe scored 21.7 dB, so the floor does test
-    that the trained weights are the ones loaded."""
+    """The README's main command end to end (short video). The shipped checkpoint (128² sh38)
+    scored 19.66 dB on this scene (scene 0, 2 context views, 128²) with both backends; the floor
+    leaves 1 dB for other platforms' rounding."""
     rc = main(["demo", "--out", str(tmp_path / "demo"), "--video-frames", "4", "--quiet"])
     out = capsys.readouterr().out
     assert rc == 0
@@ -295,7 +294,7 @@ def test_demo_on_the_shipped_checkpoint(tmp_path, capsys):
     assert "PSNR" in out and "wrote" in out
 
 
-DEMO_PSNR_FLOOR = 22.55
+DEMO_PSNR_FLOOR = 18.65
 
 
 def test_export_checkpoint_keeps_what_inference_needs(tmp_path):

@@ -135,6 +135,42 @@ def test_forward_shapes_and_render(head):
     assert bool(torch.isfinite(imgs).all())
 
 
+@pytest.mark.parametrize("overrides", [
+    dict(ncc_resolution="ncc"),
+    dict(ncc_resolution="ncc", learned_cost=False),
+    dict(ncc_resolution="ncc", learned_cost=False, regressor_features=False)])
+def test_depth_variants_shapes_and_gradients(overrides):
+    """Regressing at the NCC's stride 2, without the learned cost, without image features in
+    the regressor: the coarse outputs at stride 2, and every depth parameter gets a gradient."""
+    torch.manual_seed(0)
+    model = _small_model("sh38")
+    for k, val in overrides.items():
+        setattr(model.config.depth, k, val)
+    model.config.depth.__post_init__()
+    model = VolSplat(model.config)
+    images, Ks, viewmats, near, far = _scene()
+    with use_backend("torch"):
+        d = model.predict_depth(images, Ks, viewmats, near, far)
+    assert d["coarse_depth"].shape == (1, 2, 16, 16)
+    assert d["coarse_logits"].shape == (1, 2, 8, 16, 16) and d["candidates"].shape == (1, 2, 8)
+    (d["depth"].mean() + d["coarse_logits"].square().mean()).backward()
+    # (the refinement's inner layers get none at first: its last layer starts at zero)
+    for name, p in model.depth.named_parameters():
+        if not name.startswith(("refine.0", "refine.2")):
+            assert p.grad is not None and bool(p.grad.abs().sum() > 0), name
+
+
+def test_depth_config_refuses_inconsistent_options():
+    from volsplat_cl.model.depth import DepthConfig
+    for kw, match in ((dict(ncc_resolution="half"), "ncc_resolution must be"),
+                      (dict(learned_cost=False), "needs a matching cost"),
+                      (dict(ncc_resolution="ncc"), "needs ncc_prior"),
+                      (dict(ncc_prior=True, ncc_resolution="ncc", second_scale=True),
+                       "second_scale must be False")):
+        with pytest.raises(ValueError, match=match):
+            DepthConfig(**kw)
+
+
 def _param_groups(model):
     return {"backbone": model.backbone.encoder, "attention": model.backbone.transformer,
             "depth": model.depth, "lifting": model.lifter, "unet": model.unet, "head": model.head}

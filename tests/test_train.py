@@ -12,8 +12,8 @@ from volsplat_cl.data import packaged_test_split, read_raw_chunk, write_index, w
 from volsplat_cl.model.geometry import unproject_depth
 from volsplat_cl.model.volsplat import VolSplatConfig
 from volsplat_cl.train import (StepExamples, TrainConfig, _collate, _RankSlots, apply_overrides,
-                               build_model, compute_loss, flip_views, photometric_jitter,
-                               render_targets, train)
+                               build_model, candidate_cross_entropy, compute_loss, flip_views,
+                               photometric_jitter, render_targets, train)
 
 
 def _tiny(**overrides) -> TrainConfig:
@@ -184,3 +184,32 @@ def test_model_overrides_set_typed_nested_fields():
                        ("depth.ncc_prior=maybe", "true or false"), ("depth", "field=value")):
         with pytest.raises(ValueError, match=match):
             apply_overrides(cfg, bad)
+    # a combination the depth config refuses is refused as an override too
+    with pytest.raises(ValueError, match="needs ncc_prior"):
+        apply_overrides(VolSplatConfig.preset("cpu-small", "sh38"),
+                        "depth.ncc_prior=false,depth.ncc_resolution=ncc")
+
+
+def test_candidate_cross_entropy_targets_the_two_nearest_candidates():
+    """Against a hand-computed case: one cell whose ground truth sits 30% of the way from
+    candidate 1 to 2 (in inverse depth); a cell with no ground truth is left out."""
+    depths = torch.tensor([8.0, 4.0, 2.0, 1.0])  # inverse 0.125, 0.25, 0.5, 1.0
+    inv_gt = 0.25 + 0.3 * (0.5 - 0.25)
+    gt = torch.zeros(1, 1, 2, 4)
+    gt[..., :2] = 1.0 / inv_gt  # cell 0 (2x2 pixels) known, cell 1 unknown
+    logits = torch.randn(1, 1, 4, 1, 2, dtype=torch.float64, requires_grad=True)
+    ce = candidate_cross_entropy(logits, depths.view(1, 1, 4).double(), gt.double())
+    logp = torch.log_softmax(logits[0, 0, :, 0, 0], 0)
+    expected = -(0.7 * logp[1] + 0.3 * logp[2])
+    assert torch.allclose(ce, expected, atol=1e-12)
+    # the order of the candidates does not matter
+    flipped = candidate_cross_entropy(logits.flip(2), depths.flip(0).view(1, 1, 4).double(),
+                                      gt.double())
+    assert torch.allclose(flipped, expected, atol=1e-12)
+    # unlike the soft-argmax, its gradient does not vanish on a softmax saturated on a wrong
+    # candidate: that is what it is there for
+    saturated = torch.tensor([0.0, 0.0, 0.0, 60.0], dtype=torch.float64).view(1, 1, 4, 1, 1)
+    saturated = saturated.expand(1, 1, 4, 1, 2).clone().requires_grad_(True)
+    candidate_cross_entropy(saturated, depths.view(1, 1, 4).double(), gt.double()).backward()
+    assert saturated.grad[0, 0, :, 0, 0].abs().max() > 0.5
+    assert saturated.grad[0, 0, :, 0, 1].abs().max() == 0  # the unknown cell

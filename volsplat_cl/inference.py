@@ -25,7 +25,7 @@ from .model.gaussians import Gaussians
 from .model.volsplat import VolSplat, VolSplatConfig, render
 from .runtime import backend_scope
 
-SHIPPED_CHECKPOINT = "volsplat-cpu-small.pt"
+SHIPPED_CHECKPOINT = "volsplat-cpu-small-128-sh38.pt"
 _ASSETS = pathlib.Path(__file__).resolve().parent / "assets"
 
 
@@ -257,8 +257,10 @@ def choose_scene_units(loaded: LoadedModel, images: torch.Tensor, Ks: torch.Tens
         points = triangulate_posed_views(images, Ks, viewmats)
     h, w = images.shape[-2:]
     depths = scene_depths(points, Ks.double().numpy(), viewmats.double().numpy(), w, h)
+    centres = torch.linalg.inv(viewmats.double())[:, :3, 3]
+    baseline = float(torch.cdist(centres, centres).max()) if len(centres) > 1 else None
     return choose_units(depths, loaded.near, loaded.far, loaded.model.lifter.cfg.voxel_size,
-                        near=near, far=far, voxel_size=voxel_size)
+                        near=near, far=far, voxel_size=voxel_size, baseline=baseline)
 
 
 def reconstruct_in_units(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor,

@@ -58,6 +58,10 @@ class TrainConfig:
     lpips_weight: float = 0.05
     lpips_net: str = "alex"
     depth_weight: float = 0.0            # L1 on inverse depth against ground truth, if present
+    # cross-entropy of the coarse candidates against the ground truth's two nearest, beside
+    # each L1 depth term: the soft-argmax alone lets the softmax saturate on one candidate, its
+    # gradient vanish, and the refinement learn depth from appearance instead (it did, at lr 1e-3)
+    depth_ce_weight: float = 0.1
     flip: bool = True
     photometric_aug: bool = False        # per context view: exposure, white balance, gamma, noise, blur
     stage: str = "full"                  # "full": Gaussians and renders; "depth": depth stages alone
@@ -213,6 +217,7 @@ def build_model(cfg: TrainConfig) -> VolSplat:
 def apply_overrides(config, text: str) -> None:
     """Set dotted fields of a (nested) dataclass config from "a.b=value,c=value" (the ablation
     switch); each value is parsed as the type of the field's current value."""
+    touched = []
     for item in filter(None, (t.strip() for t in text.split(","))):
         path, sep, value = item.partition("=")
         if not sep:
@@ -240,6 +245,14 @@ def apply_overrides(config, text: str) -> None:
         else:
             raise ValueError(f"--model-overrides: {path} is not a number, bool or string field")
         setattr(node, name, parsed)
+        touched.append(node)
+    for node in touched:  # the combination must still be a valid config
+        check = getattr(node, "__post_init__", None)
+        if check is not None:
+            try:
+                check()
+            except ValueError as e:
+                raise ValueError(f"--model-overrides: {e}") from None
 
 
 def render_targets(model: VolSplat, batch: dict):
@@ -264,9 +277,10 @@ def compute_loss(cfg: TrainConfig, pred: torch.Tensor, batch: dict, aux: dict):
         loss = loss + cfg.lpips_weight * lp
         parts["lpips"] = lp.detach()
     if cfg.depth_weight > 0 and "depths" in batch["context"]:
-        dl, _ = inverse_depth_l1(aux["depth"], batch["context"]["depths"])
+        dl, _, ce = depth_loss(cfg, aux, batch["context"]["depths"])
         loss = loss + cfg.depth_weight * dl
         parts["depth"] = dl.detach()
+        parts["depth_ce"] = ce.detach()
     with torch.no_grad():
         parts["psnr"] = -10 * torch.log10(F.mse_loss(pred.clamp(0, 1), gt).clamp_min(1e-10))
     return loss, parts
@@ -283,7 +297,42 @@ def inverse_depth_l1(pred: torch.Tensor, gt: torch.Tensor):
     return l1, ((p - g).abs() / g).mean().detach()
 
 
-def depth_stage_loss(model, batch: dict):
+def candidate_cross_entropy(logits: torch.Tensor, candidates: torch.Tensor,
+                            gt: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy of logits [B,V,D,h,w] over depth candidates [B,V,D] (ordered by
+    inverse depth) against the ground truth gt [B,V,H,W] (0 = unknown): the target puts the
+    ground truth's inverse depth, averaged over each low-resolution cell, on its two nearest
+    candidates, linearly; cells with under half their pixels known are left out."""
+    b, v, d, h, w = logits.shape
+    known = (gt > 0).to(logits.dtype).flatten(0, 1)[:, None]
+    inv = torch.where(gt > 0, 1.0 / gt.clamp_min(1e-12), torch.zeros_like(gt)).flatten(0, 1)[:, None]
+    share = F.adaptive_avg_pool2d(known, (h, w))[:, 0]
+    inv = (F.adaptive_avg_pool2d(inv.to(logits.dtype), (h, w))[:, 0] / share.clamp_min(1e-6))
+    cand = (1.0 / candidates).flatten(0, 1).to(logits.dtype)  # [N, D], increasing
+    if bool((cand[:, 1:] < cand[:, :-1]).any()):
+        cand, order = cand.sort(1)
+        logits = torch.gather(logits.flatten(0, 1), 1, order[:, :, None, None].expand(-1, -1, h, w))
+        logits = logits.view(b, v, d, h, w)
+    hi = torch.searchsorted(cand.contiguous(), inv.flatten(1).contiguous()).clamp(1, d - 1)  # [N, h*w]
+    lo = hi - 1
+    c_lo, c_hi = torch.gather(cand, 1, lo), torch.gather(cand, 1, hi)
+    frac = ((inv.flatten(1) - c_lo) / (c_hi - c_lo)).clamp(0, 1)
+    logp = torch.log_softmax(logits.flatten(0, 1).flatten(2), 1)  # [N, D, h*w]
+    nll = -((1 - frac) * torch.gather(logp, 1, lo[:, None])[:, 0]
+            + frac * torch.gather(logp, 1, hi[:, None])[:, 0])
+    use = (share.flatten(1) >= 0.5).to(nll.dtype)
+    return (nll * use).sum() / use.sum().clamp_min(1.0)
+
+
+def depth_loss(cfg: "TrainConfig", d: dict, gt: torch.Tensor):
+    """(L1 inverse depth of the full-resolution depth + depth_ce_weight x the coarse
+    candidates' cross-entropy, AbsRel, the cross-entropy)."""
+    l1, abs_rel = inverse_depth_l1(d["depth"], gt)
+    ce = candidate_cross_entropy(d["coarse_logits"], d["candidates"], gt)
+    return l1 + cfg.depth_ce_weight * ce, abs_rel, ce
+
+
+def depth_stage_loss(cfg: "TrainConfig", model, batch: dict):
     """The depth-first stage: L1 on inverse depth of every context view against ground truth."""
     ctx = batch["context"]
     if "depths" not in ctx:
@@ -291,8 +340,8 @@ def depth_stage_loss(model, batch: dict):
     net = model.module if hasattr(model, "module") else model
     d = net.predict_depth(ctx["images"], ctx["Ks"], ctx["viewmats"], ctx["near"][:, 0],
                           ctx["far"][:, 0])
-    loss, abs_rel = inverse_depth_l1(d["depth"], ctx["depths"])
-    return loss, {"depth": loss.detach(), "abs_rel": abs_rel}
+    loss, abs_rel, ce = depth_loss(cfg, d, ctx["depths"])
+    return loss, {"depth": loss.detach(), "depth_ce": ce.detach(), "abs_rel": abs_rel}
 
 
 def make_optimizer(cfg: TrainConfig, model):
@@ -421,7 +470,7 @@ def evaluate(model, cfg: TrainConfig, examples: int) -> Dict[str, float]:
         for e in range(examples):
             batch = _collate([ds[e]])
             if cfg.stage == "depth":
-                abs_rels.append(float(depth_stage_loss(net, batch)[1]["abs_rel"]))
+                abs_rels.append(float(depth_stage_loss(cfg, net, batch)[1]["abs_rel"]))
                 continue
             pred, _, _ = render_targets(net, batch)
             gt = batch["target"]["images"].permute(0, 1, 3, 4, 2)
@@ -476,7 +525,7 @@ def train(cfg: TrainConfig, resume: bool = False, stop_at: Optional[int] = None,
         for batch in loader:
             t_step = time.perf_counter()
             if cfg.stage == "depth":
-                loss, parts = depth_stage_loss(model, batch)
+                loss, parts = depth_stage_loss(cfg, model, batch)
                 num_gaussians, views = 0.0, batch["context"]["images"].shape[:2]
             else:
                 pred, gaussians, aux = render_targets(model, batch)
@@ -552,6 +601,8 @@ OPTION_HELP = {
     "lpips_net": "LPIPS network of the loss (default %(default)s)",
     "depth_weight": "weight of the L1 inverse-depth loss against the chunks' depth maps, 0 to "
                     "skip it (default %(default)s)",
+    "depth_ce_weight": "weight, inside each depth loss, of the coarse depth candidates' "
+                       "cross-entropy against the ground truth (default %(default)s)",
     "flip": "mirror half the examples left-right (default: on)",
     "photometric_aug": "per context view: exposure, white balance, gamma, sensor noise, blur "
                        "(default: off)",
@@ -635,7 +686,7 @@ def check_config(cfg: TrainConfig) -> None:
     for name in ("lr", "grad_clip"):
         if not getattr(cfg, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')}: expected > 0, got {getattr(cfg, name)}")
-    for name in ("weight_decay", "lpips_weight", "depth_weight"):
+    for name in ("weight_decay", "lpips_weight", "depth_weight", "depth_ce_weight"):
         if not getattr(cfg, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')}: expected >= 0, got {getattr(cfg, name)}")
 

@@ -19,8 +19,13 @@ triangulation is linear in the camera positions, so scaling the cameras by s sca
 s and leaves the model's input unchanged up to rounding.
 
 Without depth samples (too few features) ``--near``/``--far`` fix the scale by the same
-reference; without those the scene is taken to be in the checkpoint's units (metres) and the
-caller says so."""
+reference; without those, the cameras' baseline does, coarsely: the largest distance between two
+of the cameras times ``MEDIAN_DEPTH_PER_BASELINE`` stands in for the median depth. Measured
+2026-12-15 on the 128 training rooms (seeds 7 and 9; 512 context pairs drawn 8-28 frames apart as
+in training, median true depth over both views / distance between them): median 3.64, 10th-90th
+percentile 1.7-23.8, so a scale from the baseline alone is good to a factor of about 2-6 (a pan
+has almost no baseline). Only a scene whose cameras all coincide is taken to be in the
+checkpoint's units (metres), and the caller says so."""
 from __future__ import annotations
 
 import dataclasses
@@ -33,6 +38,7 @@ import torch
 MIN_DEPTH_SAMPLES = 20
 MEDIAN_DEPTH_PER_RANGE_CENTRE = 1.44  # training rooms' median feature depth / sqrt(near * far)
 DEPTH_MARGIN = 1.25  # the data's depth range is widened by this factor on either side
+MEDIAN_DEPTH_PER_BASELINE = 3.64  # training rooms' median depth / outer context baseline
 
 
 @dataclasses.dataclass
@@ -51,9 +57,12 @@ class SceneUnits:
 
 def choose_units(depths: np.ndarray, trained_near: float, trained_far: float,
                  trained_voxel_size: float, near: Optional[float] = None,
-                 far: Optional[float] = None, voxel_size: Optional[float] = None) -> SceneUnits:
-    """The units of a scene from its depth samples (world units, any count); ``near``, ``far``
-    and ``voxel_size`` (world units) override what the data gives."""
+                 far: Optional[float] = None, voxel_size: Optional[float] = None,
+                 baseline: Optional[float] = None) -> SceneUnits:
+    """The units of a scene from its depth samples (world units, any count), else from
+    ``near``/``far``, else from ``baseline`` (the largest distance between two of its cameras,
+    world units); ``near``, ``far`` and ``voxel_size`` (world units) override what the data
+    gives."""
     for name, value in (("--near", near), ("--far", far), ("--voxel-size", voxel_size)):
         if value is not None and not (math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive number, got {value}")
@@ -72,6 +81,11 @@ def choose_units(depths: np.ndarray, trained_near: float, trained_far: float,
         scale = math.sqrt(near * far) / reference
         data_near, data_far = near, far
         source = "from --near/--far"
+    elif baseline is not None and math.isfinite(baseline) and baseline > 1e-9:
+        scale = MEDIAN_DEPTH_PER_BASELINE * baseline / reference
+        data_near, data_far = trained_near * scale, trained_far * scale
+        source = (f"only {depths.size} triangulated features: from the cameras' baseline "
+                  f"{baseline:.4g} (coarse; --near/--far set it exactly)")
     else:
         scale = 1.0
         data_near, data_far = trained_near, trained_far

@@ -253,12 +253,14 @@ def _throughput(case: Case, mode: str, ms: float) -> float:
 
 
 def bench_case(case: Case, repeats: int, opencl: bool,
-               torch_repeats: Optional[int] = None) -> List[Dict[str, object]]:
-    """Rows for (opencl fp32, opencl fp64, torch fp32) x (fwd, fwd+bwd) of one case; the torch
-    backend gets ``torch_repeats`` (default ``repeats``: --quick gives it 1, min = max)."""
+               torch_repeats: Optional[int] = None, fp64: bool = True) -> List[Dict[str, object]]:
+    """Rows for (opencl fp32, opencl fp64, torch fp32) x (fwd, fwd+bwd) of one case (no OpenCL
+    fp64 rows where ``fp64`` is False: a device without cl_khr_fp64); the torch backend gets
+    ``torch_repeats`` (default ``repeats``: --quick gives it 1, min = max)."""
     configs = [("torch", torch.float32)]
     if opencl:
-        configs = [("opencl", torch.float32), ("opencl", torch.float64)] + configs
+        configs = ([("opencl", torch.float32)] + ([("opencl", torch.float64)] if fp64 else [])
+                   + configs)
     rows = []
     state64 = case.prepare(torch.float64)
     for mode in ("fwd", "fwd+bwd"):
@@ -679,14 +681,33 @@ def plot(results: Dict[str, object], path: str) -> Optional[str]:
     return None
 
 
+def matmul_peak_gflops(n: int = 1024, repeats: int = 5) -> float:
+    """torch fp32 matmul GFLOP/s at n² (median of ``repeats``): this run's practical CPU peak,
+    against which the kernels' rates are quoted (machines differ between sessions)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    ms = time_stats(lambda: a @ b, repeats, warmup=1)["median_ms"]
+    return 2 * n ** 3 / (ms * 1e6)
+
+
 def run_bench(ops: Sequence[str], quick: bool, detail: bool = False,
               log: Callable[[str], None] = print) -> Dict[str, object]:
     from ..runtime import opencl_available, get_runtime
     have_cl = opencl_available()
-    device = get_runtime().device_name if have_cl else "none (torch backend only)"
+    fp64 = True
+    if have_cl:
+        rt = get_runtime()
+        device = f"{rt.device_name} ({rt.info.version}; driver {rt.info.driver})"
+        fp64 = rt.supports_dtype(torch.float64)
+    else:
+        device = "none (torch backend only)"
     results: Dict[str, object] = {"device": device, "quick": quick, "load_before": machine_load(),
+                                  "fp64": fp64, "matmul_gflops": matmul_peak_gflops(),
+                                  "threads": torch.get_num_threads(),
                                   "ops": [], "sweeps": {}, "pipeline": [], "detail": {}}
-    log(f"device: {device}; load {results['load_before']}")
+    log(f"device: {device}; torch fp32 matmul 1024²: {results['matmul_gflops']:.0f} GFLOP/s; "
+        f"load {results['load_before']}")
+    if have_cl and not fp64:
+        log("the device has no fp64 (cl_khr_fp64): its fp64 rows are skipped")
     repeats = 3 if quick else 5
     t_start = time.perf_counter()
     backend = "opencl" if have_cl else "torch"
@@ -698,7 +719,7 @@ def run_bench(ops: Sequence[str], quick: bool, detail: bool = False,
             continue
         for case in CASE_BUILDERS[op](quick):
             log(f"{op} {case.size} ...")
-            results["ops"] += bench_case(case, repeats, have_cl, 1 if quick else repeats)
+            results["ops"] += bench_case(case, repeats, have_cl, 1 if quick else repeats, fp64)
         log(f"sweep for {op} ...")
         if op == "cost_volume":
             results["sweeps"]["cost_volume_D"] = sweep_cost_volume_depths(quick, backend)
@@ -719,6 +740,9 @@ def report(results: Dict[str, object]) -> str:
     out = [f"# volsplat-cl bench ({'quick' if results['quick'] else 'full'})",
            f"device: {results['device']}; load before {results['load_before']}, after "
            f"{results['load_after']}; wall {results['wall_s']:.1f} s",
+           f"torch fp32 matmul 1024² on this machine, same run: {results['matmul_gflops']:.0f} "
+           f"GFLOP/s ({results['threads']} threads)"
+           + ("" if results["fp64"] else "; the device has no fp64: no OpenCL fp64 rows"),
            "errors: against the fp64 torch reference (fwd: outputs, fwd+bwd: gradients); "
            "peak_mib: growth of the process peak RSS over one call (host memory; includes "
            "OpenCL buffers only on host-unified devices)"]

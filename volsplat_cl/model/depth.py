@@ -32,7 +32,27 @@ class DepthConfig:
     # one: a matching signal that holds on photographs, where the learned features do not.
     ncc_prior: bool = False
     ncc_patch: int = 7               # patch side in pixels of the stride-``ncc_stride`` image
-    ncc_stride: int = 2              # computed at this stride, then averaged to the features'
+    ncc_stride: int = 2              # computed at this stride
+    # Where the first scale regresses depth when the NCC prior is on: "features" averages the
+    # NCC volume down to the features' stride 4; "ncc" regresses at the NCC's own stride, with
+    # the learned cost and features upsampled to it (finer depth, 4x the regressor's work).
+    ncc_resolution: str = "features"
+    learned_cost: bool = True        # False: the NCC prior is the only matching cost
+    # False: the cost regressor sees the cost volumes alone, not the image features, so it can
+    # filter matching costs but not learn the training rooms' appearance as a depth cue.
+    regressor_features: bool = True
+
+    def __post_init__(self):
+        if self.ncc_resolution not in ("features", "ncc"):
+            raise ValueError("ncc_resolution must be 'features' or 'ncc', got "
+                             f"{self.ncc_resolution!r}")
+        if not (self.learned_cost or self.ncc_prior):
+            raise ValueError("depth needs a matching cost: learned_cost or ncc_prior")
+        if self.ncc_resolution == "ncc" and not self.ncc_prior:
+            raise ValueError("ncc_resolution='ncc' needs ncc_prior=True")
+        if self.ncc_resolution == "ncc" and self.second_scale:
+            raise ValueError("ncc_resolution='ncc' already regresses at stride ncc_stride; "
+                             "second_scale must be False")
 
 
 class _ResBlock(nn.Module):
@@ -46,13 +66,16 @@ class _ResBlock(nn.Module):
 
 
 class CostRegressor(nn.Module):
-    """[cost volume, image features] -> per-candidate logits."""
+    """[learned cost volume, NCC prior, image features] -> per-candidate logits: the costs
+    themselves plus a learned residual."""
 
     def __init__(self, num_depths: int, feat_channels: int, cfg: DepthConfig,
-                 prior: bool = False):
+                 prior: bool = False, learned: bool = True):
         super().__init__()
         c = cfg.cnn_channels
-        self.inp = nn.Conv2d(num_depths * (2 if prior else 1) + feat_channels, c, 3, 1, 1)
+        self.learned = learned
+        self.with_features = feat_channels > 0
+        self.inp = nn.Conv2d(num_depths * (int(prior) + int(learned)) + feat_channels, c, 3, 1, 1)
         self.blocks = nn.Sequential(*[_ResBlock(c, cfg.norm_groups) for _ in range(cfg.cnn_blocks)])
         self.out = nn.Conv2d(c, num_depths, 3, 1, 1)
         # NCC is in [-1, 1]; a temperature of 10 makes its softmax about as peaked as a
@@ -60,18 +83,25 @@ class CostRegressor(nn.Module):
         self.prior_scale = nn.Parameter(torch.tensor(10.0)) if prior else None
 
     def forward(self, cost, feats, prior=None):
-        if self.prior_scale is None:
-            x = F.gelu(self.inp(torch.cat([cost, feats], 1)))
-            return cost + self.out(self.blocks(x))  # a residual on the matching cost itself
-        x = F.gelu(self.inp(torch.cat([cost, prior, feats], 1)))
-        return cost + self.prior_scale * prior + self.out(self.blocks(x))
+        costs = ([cost] if self.learned else []) + ([prior] if self.prior_scale is not None else [])
+        x = F.gelu(self.inp(torch.cat(costs + ([feats] if self.with_features else []), 1)))
+        logits = self.out(self.blocks(x))  # a residual on the matching costs themselves
+        if self.learned:
+            logits = logits + cost
+        if self.prior_scale is not None:
+            logits = logits + self.prior_scale * prior
+        return logits
 
 
 class DepthPredictor(nn.Module):
     def __init__(self, feat_channels: int, half_channels: int, cfg: DepthConfig):
         super().__init__()
         self.cfg = cfg
-        self.regressor = CostRegressor(cfg.num_depths, feat_channels, cfg, prior=cfg.ncc_prior)
+        fine = cfg.ncc_resolution == "ncc"
+        # at the NCC's resolution the regressor also sees the stride-2 features
+        seen = feat_channels + (half_channels if fine else 0) if cfg.regressor_features else 0
+        self.regressor = CostRegressor(cfg.num_depths, seen, cfg, prior=cfg.ncc_prior,
+                                       learned=cfg.learned_cost)
         if cfg.second_scale:
             self.half_proj = nn.Conv2d(half_channels + feat_channels, feat_channels, 1)
             self.regressor2 = CostRegressor(cfg.second_num_depths, feat_channels, cfg)
@@ -84,8 +114,9 @@ class DepthPredictor(nn.Module):
     def forward(self, images, half, mono, fused, Ks, viewmats, near, far) -> Dict[str, torch.Tensor]:
         """images [B,V,3,H,W]; half [B,V,C2,H/2,W/2]; mono/fused [B,V,C,h,w]; Ks full-res pixels.
 
-        Returns depth [B,V,H,W], confidence [B,V,H,W] (max candidate probability) and the
-        coarse depth [B,V,h,w]."""
+        Returns depth [B,V,H,W], confidence [B,V,H,W] (max candidate probability), the
+        coarse depth [B,V,h,w], its logits [B,V,D,h,w] over the candidates [B,V,D] (for the
+        candidate-classification loss)."""
         cfg = self.cfg
         b, v, _, H, W = images.shape
         h, w = fused.shape[-2:]
@@ -96,20 +127,27 @@ class DepthPredictor(nn.Module):
         Ks_low[..., 1, :] *= h / H
         depths = inverse_depth_candidates(near, far, cfg.num_depths).to(fused.dtype)
         depths = depths.repeat_interleave(v, 0)  # [B*V, D]
-        cost = sweep_neighbours(fused, Ks_low, viewmats, depths, neighbours)
+        cost = (sweep_neighbours(fused, Ks_low, viewmats, depths, neighbours)
+                if cfg.learned_cost else None)
+        feats = fused.flatten(0, 1)
         prior = None
         if cfg.ncc_prior:
             prior = ncc_cost_volume(images, neighbours, Ks, viewmats, depths, cfg.ncc_patch,
                                     cfg.ncc_stride)
-            if prior.shape[-2:] != (h, w):
+            if cfg.ncc_resolution == "ncc":
+                h, w = prior.shape[-2:]
+                up = lambda x: F.interpolate(x, size=(h, w), mode="bilinear", align_corners=False)
+                cost = up(cost) if cost is not None else None
+                feats = torch.cat([up(half.flatten(0, 1)), up(feats)], 1)
+            elif prior.shape[-2:] != (h, w):
                 prior = F.adaptive_avg_pool2d(prior, (h, w))
-        logits = self.regressor(cost, fused.flatten(0, 1), prior)
+        logits = self.regressor(cost, feats, prior)
         depth = soft_argmax_depth(logits, depths)
         prob = torch.softmax(logits, 1)
         conf = prob.max(1).values
         inv_near = (1.0 / near).repeat_interleave(v)[:, None, None].to(depth.dtype)
         inv_far = (1.0 / far).repeat_interleave(v)[:, None, None].to(depth.dtype)
-        coarse = depth
+        coarse, coarse_logits, candidates = depth, logits, depths
 
         if cfg.second_scale:
             h2, w2 = half.shape[-2:]
@@ -145,4 +183,6 @@ class DepthPredictor(nn.Module):
         depth_full = 1.0 / (inv_far + inv_full * (inv_near - inv_far))
         return {"depth": depth_full.view(b, v, H, W),
                 "confidence": conf_up[:, 0].view(b, v, H, W),
-                "coarse_depth": coarse.view(b, v, h, w)}
+                "coarse_depth": coarse.view(b, v, h, w),
+                "coarse_logits": coarse_logits.view(b, v, *coarse_logits.shape[1:]),
+                "candidates": candidates.view(b, v, -1)}
