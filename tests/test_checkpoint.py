@@ -2,6 +2,7 @@
 training checkpoints hold plain data only, checkpoints of earlier versions convert, and the
 config tree is restored by its field types."""
 import dataclasses
+import json
 import os
 import random
 from typing import Optional, Tuple
@@ -90,11 +91,16 @@ def test_training_checkpoints_are_plain_data(tmp_path, trained):
     assert restore(TrainConfig, state["train_config"]) == cfg
 
 
-def test_the_shipped_checkpoint_is_plain_data():
-    path = str(shipped_checkpoint())
-    assert torch.serialization.get_unsafe_globals_in_checkpoint(path) == []
-    state = read_checkpoint(path)
-    assert load_model_config(state["model_config"]).head.kind == "seed18"
+def test_the_shipped_checkpoints_are_plain_data():
+    """Every checkpoint in the package, and each one's head is the one its JSON card names."""
+    paths = sorted(shipped_checkpoint().parent.glob("*.pt"))
+    assert shipped_checkpoint() in paths and len(paths) >= 3
+    for path in paths:
+        assert torch.serialization.get_unsafe_globals_in_checkpoint(str(path)) == [], path
+        state = read_checkpoint(str(path))
+        card = json.loads(path.with_suffix(".json").read_text())
+        assert (load_model_config(state["model_config"]).head.kind
+                == card["train_config"]["head"]), path
 
 
 def test_a_checkpoint_of_an_earlier_version_converts(tmp_path, capsys, trained):
