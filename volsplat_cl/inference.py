@@ -22,6 +22,7 @@ from .io import (image_size_of, interpolate_cameras, read_cameras_json, read_col
                  read_image, save_image, save_video, write_json)
 from .metrics import depth_metrics
 from .model.gaussians import Gaussians
+from .model.geometry import camera_centers
 from .model.volsplat import VolSplat, VolSplatConfig, render
 from .runtime import backend_scope
 
@@ -257,7 +258,7 @@ def choose_scene_units(loaded: LoadedModel, images: torch.Tensor, Ks: torch.Tens
         points = triangulate_posed_views(images, Ks, viewmats)
     h, w = images.shape[-2:]
     depths = scene_depths(points, Ks.double().numpy(), viewmats.double().numpy(), w, h)
-    centres = torch.linalg.inv(viewmats.double())[:, :3, 3]
+    centres = camera_centers(viewmats.double())
     baseline = float(torch.cdist(centres, centres).max()) if len(centres) > 1 else None
     return choose_units(depths, loaded.near, loaded.far, loaded.model.lifter.cfg.voxel_size,
                         near=near, far=far, voxel_size=voxel_size, baseline=baseline)

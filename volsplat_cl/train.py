@@ -57,7 +57,7 @@ class TrainConfig:
     grad_clip: float = 0.5
     lpips_weight: float = 0.05
     lpips_net: str = "alex"
-    depth_weight: float = 0.0            # L1 on inverse depth against ground truth, if present
+    depth_weight: float = 0.0            # depth_loss against ground truth, if present
     # cross-entropy of the coarse candidates against the ground truth's two nearest, beside
     # each L1 depth term: the soft-argmax alone lets the softmax saturate on one candidate, its
     # gradient vanish, and the refinement learn depth from appearance instead (it did, at lr 1e-3)
@@ -333,7 +333,7 @@ def depth_loss(cfg: "TrainConfig", d: dict, gt: torch.Tensor):
 
 
 def depth_stage_loss(cfg: "TrainConfig", model, batch: dict):
-    """The depth-first stage: L1 on inverse depth of every context view against ground truth."""
+    """The depth-first stage: :func:`depth_loss` of every context view against ground truth."""
     ctx = batch["context"]
     if "depths" not in ctx:
         raise ValueError("--stage depth needs ground-truth depth in the data (make-data writes it)")
@@ -599,8 +599,9 @@ OPTION_HELP = {
     "grad_clip": "gradient norm clip (default %(default)s)",
     "lpips_weight": "weight of the LPIPS loss, 0 to skip it (default %(default)s)",
     "lpips_net": "LPIPS network of the loss (default %(default)s)",
-    "depth_weight": "weight of the L1 inverse-depth loss against the chunks' depth maps, 0 to "
-                    "skip it (default %(default)s)",
+    "depth_weight": "weight of the depth loss (L1 on inverse depth, plus the candidates' "
+                    "cross-entropy) against the chunks' depth maps, 0 to skip it "
+                    "(default %(default)s)",
     "depth_ce_weight": "weight, inside each depth loss, of the coarse depth candidates' "
                        "cross-entropy against the ground truth (default %(default)s)",
     "flip": "mirror half the examples left-right (default: on)",
