@@ -46,7 +46,7 @@
 #define PSTORE(val, ptr) (*(ptr) = (val))
 #else
 #define REALV CAT(REAL_NAME, VEC)
-#define PSTORE(val, ptr) CAT(vstore, VEC)(val, 0, ptr)
+#define PSTORE(val, ptr) VEC_STORE(REALV, VEC, val, 0, ptr)
 #endif
 #define VLOAD(ptr) (*(__global const REALV *)(ptr))
 #define VSTORE(val, ptr) (*(__global REALV *)(ptr) = (val))
@@ -104,7 +104,7 @@ __kernel void cost_volume_pack(__global const real_t *feats, const uint images, 
 #if VEC == 1
         VSTORE(tile[pi][0], dst);
 #else
-        VSTORE(CAT(vload, VEC)(0, tile[pi]), dst);
+        VSTORE(VEC_LOAD(REALV, VEC, 0, tile[pi]), dst);
 #endif
     }
 }
@@ -177,16 +177,16 @@ typedef CAT(int, CHUNK) chunk_mask_t;
 inline void project_chunk(__global const real_t *cam, const real_t *ray, const real_t *dep,
                           const int w, const int h, real_t *xs, real_t *ys, int *ok) {
 #pragma OPENCL FP_CONTRACT OFF
-    const chunk_t depth = CAT(vload, CHUNK)(0, dep);
+    const chunk_t depth = VEC_LOAD(chunk_t, CHUNK, 0, dep);
     const chunk_t z = depth * ray[3] + cam[15];
     const chunk_t pz = depth * ray[2] + cam[11];
     const chunk_t x = (depth * ray[0] + cam[9]) / pz - REAL_C(0.5);
     const chunk_t y = (depth * ray[1] + cam[10]) / pz - REAL_C(0.5);
     const chunk_mask_t valid = CHUNK_MASK((z > Z_MIN) & (x > REAL_C(-1.0)) & (x < (real_t)w)
                                           & (y > REAL_C(-1.0)) & (y < (real_t)h));
-    CAT(vstore, CHUNK)(x, 0, xs);
-    CAT(vstore, CHUNK)(y, 0, ys);
-    CAT(vstore, CHUNK)(valid, 0, ok);
+    VEC_STORE(chunk_t, CHUNK, x, 0, xs);
+    VEC_STORE(chunk_t, CHUNK, y, 0, ys);
+    VEC_STORE(chunk_mask_t, CHUNK, valid, 0, ok);
 }
 
 /* Taps of a valid sample: rows (x0,y0) (x0+1,y0) (x0,y0+1) (x0+1,y0+1) of the packed image

@@ -43,7 +43,8 @@ HOT inline real_t exp_neg(const real_t x) {
 #ifdef REAL_IS_DOUBLE
     return exp(-x);
 #else
-    const float t = fmax(-x * 1.4426950408889634f, -126.0f);
+    const float e = -x * 1.4426950408889634f;
+    const float t = e > -126.0f ? e : -126.0f; /* fmax, inline */
     const float n = -(float)(int)(0.5f - t); /* round(t) for t <= 0.5 */
     const float f = (t - n) * 0.6931471805599453f;
     const float p = 1.0f + f * (1.0f + f * (0.5f + f * (1.6666667e-1f + f * (4.1666668e-2f
@@ -87,17 +88,21 @@ typedef double8 realv_t;
 typedef long8 rmask_t;
 #define TO_IMASK(m) convert_int8(m)
 #define TO_RMASK(m) convert_long8(m)
-#define VLOAD(p) vload8(0, (p))
-#define VSTORE(v, p) vstore8((v), 0, (p))
+#define VLOAD(p) VEC_LOAD(realv_t, 8, 0, p)
+#define VSTORE(v, p) VEC_STORE(realv_t, 8, v, 0, p)
 #else
 typedef float8 realv_t;
 typedef int8 rmask_t;
 #define TO_IMASK(m) (m)
 #define TO_RMASK(m) (m)
-#define VLOAD(p) vload8(0, (p))
-#define VSTORE(v, p) vstore8((v), 0, (p))
+#define VLOAD(p) VEC_LOAD(realv_t, 8, 0, p)
+#define VSTORE(v, p) VEC_STORE(realv_t, 8, v, 0, p)
 #endif
 #define LANE_I ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
+#define ILOAD(p) VEC_LOAD(int8, 8, 0, p)
+#define ISTORE(v, p) VEC_STORE(int8, 8, v, 0, p)
+/* fmin(ALPHA_MAX, a), inline (a NaN gives ALPHA_MAX, as fmin does) */
+#define VMIN_ALPHA(a) SELECT((realv_t)(ALPHA_MAX), a, (a) < (realv_t)(ALPHA_MAX))
 #ifdef REAL_IS_DOUBLE
 #define convert_realv convert_double8
 #else
@@ -108,7 +113,8 @@ HOT inline realv_t exp_negv(const realv_t x) {
 #ifdef REAL_IS_DOUBLE
     return exp(-x);
 #else
-    const float8 t = fmax(-x * 1.4426950408889634f, -126.0f);
+    const float8 e = -x * 1.4426950408889634f;
+    const float8 t = SELECT((float8)(-126.0f), e, e > (float8)(-126.0f)); /* fmax, inline */
     const float8 n = -convert_float8(convert_int8(0.5f - t));
     const float8 f = (t - n) * 0.6931471805599453f;
     const float8 p = 1.0f + f * (1.0f + f * (0.5f + f * (1.6666667e-1f + f * (4.1666668e-2f
@@ -217,8 +223,9 @@ __kernel void rasterize_forward(
                     const realv_t px = convert_realv(colv + (int8)(tile.x0)) + REAL_C(0.5);
                     const realv_t dx = (realv_t)(gm[0]) - px;
                     const realv_t sigma = REAL_C(0.5) * (gm[2] * dx * dx + gm[4] * dy * dy) + gm[3] * dx * dy;
-                    const realv_t alpha = fmin((realv_t)(ALPHA_MAX), op * exp_negv(sigma));
-                    const int8 donev = vload8(0, done + q0);
+                    const realv_t a0 = op * exp_negv(sigma);
+                    const realv_t alpha = VMIN_ALPHA(a0);
+                    const int8 donev = ILOAD(done + q0);
                     const int8 live = inspan & ~donev;
                     const int8 ok = live & TO_IMASK(sigma >= 0) & TO_IMASK(alpha >= ALPHA_MIN);
                     const realv_t Tv = VLOAD(T + q0);
@@ -226,14 +233,14 @@ __kernel void rasterize_forward(
                     const int8 halt = ok & TO_IMASK(next_T <= T_MIN); /* not composited */
                     const int8 use = ok & ~halt;
                     const rmask_t use_r = TO_RMASK(use);
-                    const realv_t w = select((realv_t)(0), alpha * Tv, use_r);
+                    const realv_t w = SELECT((realv_t)(0), alpha * Tv, use_r);
                     for (int k = 0; k < CHANNELS; ++k)
                         VSTORE(VLOAD(acc + k * PIX_PER_ITEM + q0) + w * gf[k], acc + k * PIX_PER_ITEM + q0);
-                    VSTORE(select(Tv, next_T, use_r), T + q0);
-                    vstore8(select(vload8(0, last + q0), (int8)(s), use), 0, last + q0);
-                    vstore8(donev | halt, 0, done + q0);
-                    vstore8(vload8(0, stop + q0) | halt, 0, stop + q0);
-                    vstore8(vload8(0, evals + q0) - live, 0, evals + q0); /* live lanes are -1 */
+                    VSTORE(SELECT(Tv, next_T, use_r), T + q0);
+                    ISTORE(SELECT(ILOAD(last + q0), (int8)(s), use), last + q0);
+                    ISTORE(donev | halt, done + q0);
+                    ISTORE(ILOAD(stop + q0) | halt, stop + q0);
+                    ISTORE(ILOAD(evals + q0) - live, evals + q0); /* live lanes are -1 */
                     active += hsum_int(halt);
                 }
             }
@@ -264,7 +271,8 @@ __kernel void rasterize_forward(
                                                         (real_t)(tile.y0 + r) + REAL_C(0.5), &dx, &dy);
                     evals[q] += 1;
                     if (sigma < 0) continue;
-                    const real_t alpha = fmin(ALPHA_MAX, op * exp_neg(sigma));
+                    const real_t a0 = op * exp_neg(sigma);
+                    const real_t alpha = a0 < ALPHA_MAX ? a0 : ALPHA_MAX;
                     if (alpha < ALPHA_MIN) continue;
                     const real_t next_T = T[q] * (1 - alpha);
                     if (next_T <= T_MIN) { /* this Gaussian is not composited */
@@ -401,31 +409,32 @@ __kernel void rasterize_backward(
                     const realv_t dx = (realv_t)(gm[0]) - px;
                     const realv_t sigma = REAL_C(0.5) * (gm[2] * dx * dx + gm[4] * dy * dy) + gm[3] * dx * dy;
                     const realv_t vis = exp_negv(sigma);
-                    const realv_t alpha = fmin((realv_t)(ALPHA_MAX), op * vis);
-                    const int8 ok = inspan & ((int8)(s) <= vload8(0, last + q0))
+                    const realv_t a0 = op * vis;
+                    const realv_t alpha = VMIN_ALPHA(a0);
+                    const int8 ok = inspan & ((int8)(s) <= ILOAD(last + q0))
                                     & TO_IMASK(sigma >= 0) & TO_IMASK(alpha >= ALPHA_MIN);
                     const rmask_t ok_r = TO_RMASK(ok);
                     const realv_t ra = 1 / (1 - alpha);
-                    const realv_t Tq = select(VLOAD(T + q0), VLOAD(T + q0) * ra, ok_r);
+                    const realv_t Tq = SELECT(VLOAD(T + q0), VLOAD(T + q0) * ra, ok_r);
                     VSTORE(Tq, T + q0);
                     const realv_t fac = alpha * Tq;
                     realv_t v_alpha = (realv_t)(0);
                     for (int k = 0; k < CHANNELS; ++k) {
                         const realv_t vo = VLOAD(v_out + k * PIX_PER_ITEM + q0);
                         const realv_t bq = VLOAD(buf + k * PIX_PER_ITEM + q0);
-                        gv[6 + k] += select((realv_t)(0), fac * vo, ok_r);
+                        gv[6 + k] += SELECT((realv_t)(0), fac * vo, ok_r);
                         v_alpha += (gf[k] * Tq - bq * ra) * vo;
-                        VSTORE(select(bq, bq + gf[k] * fac, ok_r), buf + k * PIX_PER_ITEM + q0);
+                        VSTORE(SELECT(bq, bq + gf[k] * fac, ok_r), buf + k * PIX_PER_ITEM + q0);
                     }
                     v_alpha += VLOAD(T_final + q0) * ra * (VLOAD(v_a_out + q0) - VLOAD(bg_dot + q0));
                     const rmask_t un_r = TO_RMASK(ok & TO_IMASK(op * vis <= ALPHA_MAX));
-                    const realv_t v_sigma = select((realv_t)(0), -op * vis * v_alpha, un_r);
+                    const realv_t v_sigma = SELECT((realv_t)(0), -op * vis * v_alpha, un_r);
                     gv[0] += v_sigma * (gm[2] * dx + gm[3] * dy);
                     gv[1] += v_sigma * (gm[3] * dx + gm[4] * dy);
                     gv[2] += REAL_C(0.5) * v_sigma * dx * dx;
                     gv[3] += v_sigma * dx * dy;
                     gv[4] += REAL_C(0.5) * v_sigma * dy * dy;
-                    gv[5] += select((realv_t)(0), vis * v_alpha, un_r);
+                    gv[5] += SELECT((realv_t)(0), vis * v_alpha, un_r);
                 }
             }
             for (int k = 0; k < GRAD_STRIDE; ++k) g[k] = hsum(gv[k]);
@@ -455,7 +464,8 @@ __kernel void rasterize_backward(
                                                         (real_t)(tile.y0 + r) + REAL_C(0.5), &dx, &dy);
                     if (sigma < 0) continue;
                     const real_t vis = exp_neg(sigma);
-                    const real_t alpha = fmin(ALPHA_MAX, op * vis);
+                    const real_t a0 = op * vis;
+                    const real_t alpha = a0 < ALPHA_MAX ? a0 : ALPHA_MAX;
                     if (alpha < ALPHA_MIN) continue;
                     const real_t ra = 1 / (1 - alpha);
                     T[q] *= ra;

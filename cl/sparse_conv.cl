@@ -42,9 +42,6 @@
 #else
 #define REAL_TOKEN float
 #endif
-/* fma, not mad: PoCL lowers mad to a multiply and an add; fma is one instruction on CPUs with
- * FMA units and on GPUs */
-#define FMA(a, b, c) fma(a, b, c)
 
 /* Register blocks are arrays indexed by fully unrolled loops; without the unrolling PoCL keeps
  * them in memory (a load and a store per multiply-add). */
@@ -55,13 +52,11 @@
 #endif
 #if VW == 1
 typedef real_t vec_t;
-#define VLOAD(i, p) ((p)[i])
-#define VSTORE(v, i, p) ((p)[i] = (v))
 #else
 typedef CAT(REAL_TOKEN, VW) vec_t;
-#define VLOAD(i, p) CAT(vload, VW)(i, p)
-#define VSTORE(v, i, p) CAT(vstore, VW)(v, i, p)
 #endif
+#define VLOAD(i, p) VEC_LOAD(vec_t, VW, i, p)
+#define VSTORE(v, i, p) VEC_STORE(vec_t, VW, v, i, p)
 
 /* ------------------------------------------------------------------------------------------ */
 /* Kernel map                                                                                 */
@@ -392,7 +387,7 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
             UNROLL for (int v = 0; v < CTV; ++v) {
                 const vec_t bw = VLOAD(v, wl + c * CT);
                 UNROLL for (int r = 0; r < R; ++r)
-                    acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
+                    acc[r][v] = MUL_ADD((vec_t)(a[r]), bw, acc[r][v]);
             }
         }
 #if TK < CIN
@@ -462,7 +457,7 @@ __kernel void sconv_gemm_parts(__global const real_t *x, __global const real_t *
                 UNROLL for (int v = 0; v < CTV; ++v) {
                     const vec_t bw = VLOAD(v, wl + c * CT);
                     UNROLL for (int r = 0; r < R; ++r)
-                        acc[r][v] = FMA((vec_t)(a[r]), bw, acc[r][v]);
+                        acc[r][v] = MUL_ADD((vec_t)(a[r]), bw, acc[r][v]);
                 }
             }
             UNROLL for (int r = 0; r < R; ++r) {
@@ -538,7 +533,7 @@ __kernel void sconv_weight_grad(__global const real_t *x, __global const real_t 
                 UNROLL for (int v = 0; v < CTV; ++v) {
                     const vec_t gv = VLOAD(v, gl + pp * CT);
                     UNROLL for (int i = 0; i < RI; ++i)
-                        acc[i][v] = FMA((vec_t)(a[i]), gv, acc[i][v]);
+                        acc[i][v] = MUL_ADD((vec_t)(a[i]), gv, acc[i][v]);
                 }
             }
         }

@@ -30,7 +30,7 @@ __kernel void voxel_quantize(__global const point_t *points, __global const int 
                              __global int *chunk_minmax, __global int *err) {
     const uint gid = get_global_id(0);
     if (gid >= items) return;
-    const uint begin = min(n, gid * chunk), end = min(n, begin + chunk);
+    const uint begin = MIN_OF(n, gid * chunk), end = MIN_OF(n, begin + chunk);
     int lo[4] = {INT_MAX, INT_MAX, INT_MAX, INT_MAX};
     int hi[4] = {INT_MIN, INT_MIN, INT_MIN, INT_MIN};
     int flags = 0;
@@ -41,13 +41,13 @@ __kernel void voxel_quantize(__global const point_t *points, __global const int 
         for (int a = 0; a < 3; ++a) {
             const point_t x = points[3 * p + a];
             const point_t s = x / voxel_size;
-            if (!isfinite(x)) { flags |= ERR_POINT_NONFINITE; q[a + 1] = 0; continue; }
-            if (!(fabs(s) < (point_t)INDEX_LIMIT)) { flags |= ERR_POINT_RANGE; q[a + 1] = 0; continue; }
+            if (!IS_FINITE(x)) { flags |= ERR_POINT_NONFINITE; q[a + 1] = 0; continue; }
+            if (!((s < 0 ? -s : s) < (point_t)INDEX_LIMIT)) { flags |= ERR_POINT_RANGE; q[a + 1] = 0; continue; }
             q[a + 1] = (int)rint(s); /* round half to even, as torch.round */
         }
         for (int a = 0; a < 4; ++a) {
-            lo[a] = min(lo[a], q[a]);
-            hi[a] = max(hi[a], q[a]);
+            lo[a] = MIN_OF(lo[a], q[a]);
+            hi[a] = MAX_OF(hi[a], q[a]);
         }
         ijk[3 * p + 0] = q[1];
         ijk[3 * p + 1] = q[2];
@@ -107,7 +107,7 @@ __kernel void voxel_reduce_feats(__global const real_t *feats, __global const ui
     const uint c0 = get_global_id(0) * CHANNEL_VEC;
     const uint v = get_global_id(1);
     if (c0 >= c_total || v >= m) return;
-    const uint nc = min((uint)CHANNEL_VEC, c_total - c0);
+    const uint nc = MIN_OF((uint)CHANNEL_VEC, c_total - c0);
     const uint begin = starts[v], end = starts[v + 1];
     kahan_t acc[CHANNEL_VEC];
     for (int q = 0; q < CHANNEL_VEC; ++q) acc[q].sum = acc[q].comp = REAL_C(0.0);
@@ -116,12 +116,12 @@ __kernel void voxel_reduce_feats(__global const real_t *feats, __global const ui
         __global const real_t *row = feats + (size_t)perm[t] * c_total + c0;
         if (nc == CHANNEL_VEC) { /* full block: a fixed trip count the compiler vectorises */
             for (int q = 0; q < CHANNEL_VEC; ++q) {
-                finite &= isfinite(row[q]);
+                finite &= IS_FINITE(row[q]);
                 kahan_add(&acc[q], row[q]);
             }
         } else {
             for (uint q = 0; q < nc; ++q) {
-                finite &= isfinite(row[q]);
+                finite &= IS_FINITE(row[q]);
                 kahan_add(&acc[q], row[q]);
             }
         }
@@ -172,7 +172,7 @@ __kernel void voxel_scatter_mean_backward(__global const real_t *grad_out,
     const uint c0 = get_global_id(0) * CHANNEL_VEC;
     const uint p = get_global_id(1);
     if (c0 >= c_total || p >= n) return;
-    const uint nc = min((uint)CHANNEL_VEC, c_total - c0);
+    const uint nc = MIN_OF((uint)CHANNEL_VEC, c_total - c0);
     const int v = point_to_voxel[p];
     const real_t inv = REAL_C(1.0) / (real_t)counts[v];
     __global const real_t *src = grad_out + (size_t)v * c_total + c0;

@@ -95,8 +95,8 @@ def test_plot_writes_a_figure_or_says_why(tmp_path):
         assert msg is None and path.stat().st_size > 0
 
 
-@pytest.mark.slow
 def test_pipeline_profile_training_size():
+    # in the default run: it patches model internals by name, and a rename broke it unseen once
     p = bench.pipeline_profile(2, 64, None)
     stages = {r["stage"] for r in p["stages"]}
     assert {"backbone", "attention", "cost volume", "depth", "lifting", "U-Net", "head",

@@ -225,3 +225,33 @@ def test_includes_resolve_any_header_in_cl(tmp_path, monkeypatch):
     (tmp_path / "broken.cl").write_text('#include "missing.h"\n')
     with pytest.raises(FileNotFoundError, match="missing.h"):
         rt.program("broken")
+
+
+def test_venv_icd_libraries_repairs_placeholder_paths(tmp_path):
+    # As intel-opencl-rt installs itself: an .icd naming a conda placeholder, the library in lib/.
+    vendors = tmp_path / "etc" / "OpenCL" / "vendors"
+    vendors.mkdir(parents=True)
+    (tmp_path / "lib").mkdir()
+    (tmp_path / "lib" / "libintelocl.so").write_bytes(b"\x7fELF")
+    (vendors / "intel-cpu.icd").write_text("/opt/anaconda1anaconda2anaconda3/lib/libintelocl.so\n")
+    # a driver whose library was not installed, an unreadable file, an empty one
+    (vendors / "intel-fpga_emu.icd").write_text("/opt/anaconda1anaconda2anaconda3/lib/libemu.so")
+    (vendors / "broken.icd").write_bytes(b"\xff\xfe\xfa")
+    (vendors / "empty.icd").write_text("")
+    assert runtime.venv_icd_libraries(str(tmp_path)) == [str(tmp_path / "lib" / "libintelocl.so")]
+    assert runtime.venv_icd_libraries(str(tmp_path / "nowhere")) == []
+
+
+def test_venv_drivers_leave_a_set_icd_list_alone(tmp_path, monkeypatch):
+    vendors = tmp_path / "etc" / "OpenCL" / "vendors"
+    vendors.mkdir(parents=True)
+    (tmp_path / "lib").mkdir()
+    (tmp_path / "lib" / "libx.so").write_bytes(b"\x7fELF")
+    (vendors / "x.icd").write_text("/placeholder/libx.so")
+    monkeypatch.setattr(runtime.sys, "prefix", str(tmp_path))
+    monkeypatch.setenv("OCL_ICD_FILENAMES", "/usr/lib/oclgrind/liboclgrind-rt-icd.so")
+    runtime._register_venv_drivers()
+    assert os.environ["OCL_ICD_FILENAMES"] == "/usr/lib/oclgrind/liboclgrind-rt-icd.so"
+    monkeypatch.delenv("OCL_ICD_FILENAMES")
+    runtime._register_venv_drivers()
+    assert os.environ["OCL_ICD_FILENAMES"] == str(tmp_path / "lib" / "libx.so")

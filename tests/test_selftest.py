@@ -3,6 +3,7 @@
 The choice tests give every device a verdict in a private cache (VOLSPLAT_CACHE), so they test
 the policy (which device, which reason, refusal, fallback) without running a self-test; the
 self-test itself runs for real on the chosen device."""
+import collections
 import json
 import os
 import subprocess
@@ -26,15 +27,15 @@ def _cli(args, env_extra):
 
 
 def _write_verdicts(cache, verdicts):
-    """verdicts: {device index: (trusted, calibration_ms)} for every non-simulator device."""
+    """verdicts: {device index: (trusted, calibration speedup)} for every non-simulator device."""
     cl_dir = runtime.find_cl_dir()
     devices = {d.index: d for d in runtime.list_devices()}
-    for index, (trusted, ms) in verdicts.items():
+    for index, (trusted, speedup) in verdicts.items():
         d = devices[index]
         key = device_choice.fingerprint(d, cl_dir)
         path = cache / "devices" / device_choice._verdict_path(key).name
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({"fingerprint": key, "trusted": trusted, "calibration_ms": ms,
+        path.write_text(json.dumps({"fingerprint": key, "trusted": trusted, "speedup": speedup,
                                     "reason": "all checks passed" if trusted else "planted failure",
                                     "cases": []}))
 
@@ -65,6 +66,22 @@ def test_self_test_flags_wrong_gradients(monkeypatch):
     assert not report["trusted"] and "voxel" in report["reason"]
 
 
+def test_ranking_is_by_speedup_not_by_time(monkeypatch):
+    # Device 0 was calibrated on a busy machine (both of its times are long), device 1 on an
+    # idle one: device 0 is the faster of the two relative to the same reference, and is chosen.
+    # A device without a calibration ranks last; an untrusted one is never chosen.
+    Candidate = collections.namedtuple("Candidate", "index label")
+    verdicts = {0: {"trusted": True, "calibration_ms": 40.0, "reference_ms": 200.0, "speedup": 5.0},
+                1: {"trusted": True, "calibration_ms": 20.0, "reference_ms": 60.0, "speedup": 3.0},
+                2: {"trusted": True, "reason": "passed"},
+                3: {"trusted": False, "reason": "planted failure", "speedup": 50.0}}
+    monkeypatch.setattr(device_choice, "verdict", lambda c, cl_dir: verdicts[c.index])
+    candidates = [Candidate(i, f"device {i}") for i in (2, 1, 0, 3)]
+    best, why = device_choice.choose_default(candidates, runtime.find_cl_dir())
+    assert best.index == 0
+    assert "[0] 5.00x (40.0 ms)" in why and "[1] 3.00x" in why and "planted failure" in why
+
+
 @pytest.fixture
 def planted_cache(tmp_path, monkeypatch):
     """A private verdict cache for this process; the process's runtime is chosen afresh after."""
@@ -80,7 +97,7 @@ def planted_cache(tmp_path, monkeypatch):
 @requires_opencl
 def test_default_is_the_fastest_trusted_device(planted_cache):
     real = _real_devices()
-    _write_verdicts(planted_cache, {d.index: (True, 100.0 - d.index) for d in real})
+    _write_verdicts(planted_cache, {d.index: (True, 1.0 + d.index) for d in real})
     info, _, why = runtime._choose_trusted(runtime._enumerate(), None)
     assert info.index == real[-1].index
     assert ("fastest" if len(real) > 1 else "only device") in why
@@ -91,7 +108,7 @@ def test_untrusted_devices_are_never_chosen(planted_cache, monkeypatch):
     real = _real_devices()
     # every device but the slowest fails: the slowest is the default
     first = real[0].index
-    _write_verdicts(planted_cache, {d.index: (d.index == first, 50.0 if d.index == first else 1.0)
+    _write_verdicts(planted_cache, {d.index: (d.index == first, 0.5 if d.index == first else 9.0)
                                     for d in real})
     info, _, why = runtime._choose_trusted(runtime._enumerate(), None)
     assert info.index == first and ("planted failure" in why) == (len(real) > 1)
@@ -124,6 +141,8 @@ def test_devices_check_reports_errors(tmp_path, monkeypatch):
     d = runtime.list_devices()[index]
     verdict = device_choice.cached_verdict(d, runtime.find_cl_dir())
     assert verdict["trusted"] is True and verdict["calibration_ms"] > 0
+    assert verdict["reference_ms"] > 0
+    assert verdict["speedup"] == pytest.approx(verdict["reference_ms"] / verdict["calibration_ms"])
     rows = [r for r in verdict["cases"] if "fwd_rel_err" in r]
     assert {r["family"] for r in rows} == {"cost_volume", "voxel", "sparse_conv", "rasterize"}
     for r in rows:

@@ -69,7 +69,8 @@ def _verdict_line(verdict, device, runtime) -> str:
         return "not run yet for this driver and these kernels (volsplat-cl devices --check)"
     if verdict.get("trusted"):
         return (f"trustworthy ({verdict.get('reason')}; calibration "
-                f"{float(verdict.get('calibration_ms') or 0):.1f} ms)")
+                f"{float(verdict.get('calibration_ms') or 0):.1f} ms, "
+                f"{float(verdict.get('speedup') or 0):.2f}x the torch reference)")
     return f"NOT trustworthy: {verdict.get('reason')}"
 
 

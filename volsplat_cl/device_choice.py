@@ -8,9 +8,9 @@ sources: a process start reads one small file per device, and the self-test runs
 when one of those changes. The self-test process sees the device as it is (no
 VOLSPLAT_CL_LIMITS), so one verdict serves every process on that device.
 
-Among trusted devices the default is the one with the shortest calibration time (a small
-sparse-convolution forward+backward, the hottest kernel in training), whatever its type or
-place in the platform list.
+Among trusted devices the default is the one with the largest calibration speedup (a
+sparse-convolution forward+backward, the hottest kernel in training, against the torch reference
+timed in the same rounds), whatever its type or place in the platform list.
 
 This module takes the runtime's DeviceInfo records and imports nothing from the runtime.
 """
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import pathlib
 import signal
@@ -114,6 +115,12 @@ def verdict(info, cl_dir: pathlib.Path) -> Dict[str, object]:
     return cached_verdict(info, cl_dir) or run_selftest(info, cl_dir)
 
 
+def _speedup(verdict: Dict[str, object]) -> float:
+    """The calibration's speedup over the torch reference (0 for a verdict without one)."""
+    value = verdict.get("speedup")
+    return float(value) if isinstance(value, (int, float)) and value > 0 else 0.0
+
+
 def choose_default(candidates: Sequence, cl_dir: pathlib.Path) -> Tuple[Optional[object], str]:
     """(the fastest trusted device or None, why): every candidate gets a verdict first."""
     verdicts: List[Tuple[object, Dict[str, object]]] = [(c, verdict(c, cl_dir))
@@ -123,13 +130,13 @@ def choose_default(candidates: Sequence, cl_dir: pathlib.Path) -> Tuple[Optional
                         for c, v in verdicts if not v.get("trusted"))
     if not trusted:
         return None, f"no OpenCL device passed the self-test ({refused})"
-    trusted.sort(key=lambda cv: float(cv[1].get("calibration_ms") or float("inf")))
+    trusted.sort(key=lambda cv: -_speedup(cv[1]))
     best = trusted[0][0]
-    timings = ", ".join(f"[{c.index}] {float(v.get('calibration_ms') or float('nan')):.1f} ms"
-                        for c, v in trusted)
+    timings = ", ".join(f"[{c.index}] {_speedup(v):.2f}x ({float(v.get('calibration_ms', math.nan)):.1f} "
+                        f"ms)" for c, v in trusted)
     if len(trusted) > 1:
         why = (f"passed the self-test and is the fastest of {len(trusted)} that did "
-               f"(sparse-conv calibration: {timings})")
+               f"(sparse-conv calibration, speedup over the torch reference: {timings})")
     else:
         why = f"the only device that passed the self-test (calibration: {timings})"
     if refused:

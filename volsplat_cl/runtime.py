@@ -33,6 +33,7 @@ import numbers
 import os
 import pathlib
 import re
+import sys
 import threading
 import warnings
 from typing import Dict, Iterator, List, Optional, Sequence, Tuple
@@ -188,7 +189,51 @@ class DeviceInfo:
         return f"{self.platform}: {self.name}"
 
 
+def venv_icd_libraries(prefix: Optional[str] = None) -> List[str]:
+    """OpenCL drivers pip installed into this environment that the ICD loader would not find.
+
+    The loader reads /etc/OpenCL/vendors only, and Intel's CPU runtime (``intel-opencl-rt``)
+    ships ``<prefix>/etc/OpenCL/vendors/intel-cpu.icd`` naming a placeholder path
+    (/opt/anaconda1anaconda2anaconda3/lib/libintelocl.so) that a conda post-link script would
+    have fixed. Each .icd there whose library is in ``<prefix>/lib`` (or exists as named) gives
+    that library's path; .icd files naming a library that is not installed are skipped."""
+    root = pathlib.Path(sys.prefix if prefix is None else prefix)
+    found: List[str] = []
+    system = set(_icd_names(pathlib.Path("/etc/OpenCL/vendors")))
+    for named in _icd_names(root / "etc" / "OpenCL" / "vendors"):
+        if not named:
+            continue
+        for candidate in (pathlib.Path(named), root / "lib" / pathlib.Path(named).name):
+            if candidate.is_absolute() and candidate.is_file():
+                if str(candidate) not in system and str(candidate) not in found:
+                    found.append(str(candidate))
+                break
+    return found
+
+
+def _icd_names(vendors: pathlib.Path) -> List[str]:
+    names = []
+    for icd in sorted(vendors.glob("*.icd")) if vendors.is_dir() else []:
+        try:
+            names.append(icd.read_text().strip())
+        except (OSError, UnicodeDecodeError):
+            continue
+    return names
+
+
+def _register_venv_drivers() -> None:
+    """Point the ICD loader at the drivers pip installed here (see venv_icd_libraries), unless
+    OCL_ICD_FILENAMES is already set: the loader loads those in addition to /etc's drivers, and
+    the self-test processes inherit the variable."""
+    if os.environ.get("OCL_ICD_FILENAMES"):
+        return
+    libraries = venv_icd_libraries()
+    if libraries:
+        os.environ["OCL_ICD_FILENAMES"] = os.pathsep.join(libraries)
+
+
 def _import_cl():
+    _register_venv_drivers()
     try:
         import pyopencl as cl  # noqa: WPS433 (import on demand: torch-only installs work)
     except ImportError as exc:  # pragma: no cover - depends on the install

@@ -9,8 +9,9 @@
 * each kernel family's small case, values and gradients in float32 against the float64 torch
   reference, with the cases' machinery and tolerances of :mod:`volsplat_cl.stress` (a relative
   max error per case);
-* on a device that passes, a calibration: the shortest time of a small sparse-convolution
-  forward+backward (the hottest kernel in training), which ranks the trusted devices.
+* on a device that passes, a calibration: a sparse-convolution forward+backward (the hottest
+  kernel in training) against the torch reference in the same rounds; the speedup ranks the
+  trusted devices.
 
 ``python -m volsplat_cl.selftest`` prints the report of the device VOLSPLAT_CL_DEVICE names as
 one JSON line; :mod:`volsplat_cl.device_choice` runs it in a process of its own per device (a
@@ -90,28 +91,39 @@ def cases() -> List[StressCase]:
     ]
 
 
-def calibration_ms(repeats: int = 7) -> float:
-    """The fastest of ``repeats`` sparse-conv forward+backward passes (8000 sites in 40^3,
-    32 -> 32 channels, ~10 ms on a 2-core CPU driver): large enough that the GEMMs, not the
-    launches, take the time; the minimum, because a busy machine only ever adds time."""
-    from .ops import sparse_conv3d
-    g = stress._gen(12)
-    ijk = torch.unique(torch.randint(0, 40, (8000, 3), generator=g), dim=0)
-    coords = torch.cat([torch.zeros(ijk.shape[0], 1, dtype=torch.long), ijk], 1).int()
-    feats = torch.randn(coords.shape[0], 32, generator=g).requires_grad_(True)
-    weight = (torch.randn(27, 32, 32, generator=g) / math.sqrt(27 * 32)).requires_grad_(True)
+# The calibration workload: the first U-Net level of a 6-view 128² scene (sites on surfaces),
+# 64 -> 64 channels, 3^3 submanifold: GEMM-bound, not launch-bound, on every device.
+CALIBRATION_SITES, CALIBRATION_GRID, CALIBRATION_CHANNELS = 12000, 64, 64
 
-    def step():
-        out, _ = sparse_conv3d(feats, coords, weight, None, 3, 1, backend="opencl")
+
+def calibration(repeats: int = 5) -> Dict[str, float]:
+    """Sparse-conv forward+backward (the hottest kernel in training) on the device and, in the
+    same rounds, in the torch reference: the fastest of ``repeats`` of each (a busy machine only
+    adds time) and their ratio. Devices are ranked by the ratio, which a machine busy while one
+    device was calibrated, and idle while another was, changes far less than the times."""
+    from .ops import sparse_conv3d
+    from .testing import surface_coords
+    g = stress._gen(12)
+    coords = surface_coords(CALIBRATION_SITES, CALIBRATION_GRID)
+    c = CALIBRATION_CHANNELS
+    feats = torch.randn(coords.shape[0], c, generator=g).requires_grad_(True)
+    weight = (torch.randn(27, c, c, generator=g) / math.sqrt(27 * c)).requires_grad_(True)
+
+    def step(backend):
+        out, _ = sparse_conv3d(feats, coords, weight, None, 3, 1, backend=backend)
         out.sum().backward()
 
-    step()  # builds and the kernel map's cache entry
-    times = []
+    times = {"opencl": [], "torch": []}
+    for backend in times:  # builds, and the kernel map's cache entry
+        step(backend)
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        step()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return min(times)
+        for backend, got in times.items():
+            t0 = time.perf_counter()
+            step(backend)
+            got.append((time.perf_counter() - t0) * 1e3)
+    device_ms, reference_ms = min(times["opencl"]), min(times["torch"])
+    return {"calibration_ms": device_ms, "reference_ms": reference_ms,
+            "speedup": reference_ms / device_ms}
 
 
 def check_current_device() -> Dict[str, object]:
@@ -139,7 +151,7 @@ def check_current_device() -> Dict[str, object]:
                             f"{first['family']}/{first['case']}: {why}")
     else:
         report["reason"] = f"all {len(rows)} checks passed"
-        report["calibration_ms"] = calibration_ms()
+        report.update(calibration())
     report["seconds"] = time.perf_counter() - t0
     return report
 

@@ -38,7 +38,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import torch
 
-from ..testing import max_errors
+from ..testing import max_errors, surface_coords
 
 OPS = ("cost_volume", "voxel", "sparse_conv", "rasterize", "pipeline")
 
@@ -178,11 +178,10 @@ def voxel_cases(quick: bool) -> List[Case]:
 
 def sparse_conv_cases(quick: bool) -> List[Case]:
     from ..ops import build_kernel_map_reference, sparse_conv3d
-    from . import sparse_conv as bsc
     shapes = [(4000, 32, 32, 32)] if quick else [(50000, 128, 64, 64)]
     cases = []
     for sites, grid, cin, cout in shapes:
-        coords = bsc.surface_coords(sites, grid)
+        coords = surface_coords(sites, grid)
         gen = torch.Generator().manual_seed(4)
         feats = torch.randn(coords.shape[0], cin, generator=gen, dtype=torch.float64)
         weight = torch.randn(27, cin, cout, generator=gen, dtype=torch.float64) / math.sqrt(27 * cin)
@@ -492,7 +491,7 @@ def _pipeline_inputs(views: int, size: int):
 def pipeline_profile(views: int, size: int, backend: Optional[str]) -> Dict[str, object]:
     """One forward+backward of VolSplat cpu-small (untrained, seeded) plus render of one target
     view; per stage time and share, and what skipping saved; then a no-grad forward (inference)."""
-    from ..model import depth as depth_mod, volsplat as volsplat_mod
+    from ..model import matching as matching_mod, volsplat as volsplat_mod
     from ..runtime import use_backend
     torch.manual_seed(0)
     model = volsplat_mod.VolSplat.from_preset("cpu-small")
@@ -500,7 +499,7 @@ def pipeline_profile(views: int, size: int, backend: Optional[str]) -> Dict[str,
     clock = _StageClock()
     first = lambda o: [o] if isinstance(o, torch.Tensor) else list(o)  # noqa: E731
     cv_stats, raster_meta = [], []
-    orig_cv = depth_mod.plane_sweep_cost_volume
+    orig_cv = matching_mod.plane_sweep_cost_volume
     orig_raster = volsplat_mod.rasterization
 
     def cost_volume(*a, **k):
@@ -518,7 +517,7 @@ def pipeline_profile(views: int, size: int, backend: Optional[str]) -> Dict[str,
                (tr, "forward", clock.wrap("attention", tr.forward, first)),
                (model.depth, "forward",
                 clock.wrap("depth", model.depth.forward, lambda o: [o["depth"], o["confidence"]])),
-               (depth_mod, "plane_sweep_cost_volume",
+               (matching_mod, "plane_sweep_cost_volume",
                 clock.wrap("cost volume", cost_volume, first)),
                (model.lifter, "forward", clock.wrap("lifting", model.lifter.forward,
                                                     lambda g: [g.feats])),

@@ -26,32 +26,8 @@ from ..ops.sparse_conv import (build_kernel_map, build_kernel_map_opencl,
                                build_kernel_map_reference, conv_opencl, sparse_conv3d,
                                sparse_conv3d_reference)
 from ..runtime import get_runtime, opencl_available
-from ..testing import max_errors
+from ..testing import max_errors, surface_coords
 from . import time_stats
-
-
-def surface_coords(n_sites: int, grid: int = 128, seed: int = 0) -> torch.Tensor:
-    """[n_sites, 4] int32 unique sites on surfaces (sphere, floor patch, box) in a grid^3."""
-    g = torch.Generator().manual_seed(seed)
-    pts = []
-    m = 6 * n_sites
-    d = torch.randn(m, 3, generator=g)
-    pts.append(grid * (0.5 + 0.36 * d / d.norm(dim=1, keepdim=True)))      # sphere
-    u = torch.rand(m, 2, generator=g)
-    pts.append(torch.stack([grid * (0.05 + 0.9 * u[:, 0]), grid * (0.05 + 0.9 * u[:, 1]),
-                            torch.full((m,), 0.08 * grid)], 1))            # floor
-    f = torch.randint(0, 6, (m,), generator=g)
-    u = torch.rand(m, 2, generator=g)
-    box = torch.empty(m, 3)
-    axis, side = f // 2, (f % 2).float()
-    for a in range(3):
-        box[:, a] = torch.where(axis == a, side, u[:, (a + 1) % 2 if a != 2 else 0])
-    pts.append(grid * (0.12 + 0.3 * box))                                  # box surface
-    ijk = torch.cat(pts).round().long().clamp_(0, grid - 1)
-    ijk = torch.unique(ijk, dim=0)
-    ijk = ijk[torch.randperm(ijk.shape[0], generator=g)[:n_sites]]
-    ijk = torch.unique(ijk, dim=0)  # sorted (b, i, j, k) like voxel_scatter_mean's output
-    return torch.cat([torch.zeros(ijk.shape[0], 1, dtype=torch.long), ijk], 1).to(torch.int32)
 
 
 def _interleaved_medians(fns: Dict[str, Callable[[], object]], repeats: int
