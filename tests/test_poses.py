@@ -146,7 +146,8 @@ def test_reconstruction_from_estimated_poses_scores_as_from_true_ones(
     # The goal is 1 dB. Measured 2026-12-15: with the 64² checkpoint true 20.69 dB, estimated
     # 20.76; with the 128² sh38 default, which is sharper and so more sensitive to the
     # estimated focal length's 5% error, true 21.22, estimated 19.99 (1.23 dB: the goal is
-    # missed). The bound guards that gap from growing.
+    # missed); with the 0.03-voxel sh38 default, true 21.88, estimated 20.63 (1.25 dB). The
+    # bound guards that gap from growing.
     assert abs(scores["estimated"] - scores["true"]) < 1.5, scores
     assert scores["true"] > 12.0, scores
 
@@ -154,7 +155,10 @@ def test_reconstruction_from_estimated_poses_scores_as_from_true_ones(
 def test_a_scene_scaled_by_7_3_gives_the_same_images(synthetic_views, shipped,
                                                       true_pose_targets):
     """Cameras in metres and the same cameras in units 7.3 times smaller (positions x 7.3):
-    the same renders of the held-out views, within 1e-3 per pixel (float32 rounding)."""
+    the same renders of the held-out views. Float32 rounding of point / voxel_size differs
+    between the two units, so a point within an ulp of a voxel boundary can land in the
+    neighbouring voxel in one of them: the renders then differ at a few pixels, by less than one
+    8-bit level (1/255), and agree to 1e-5 on average."""
     v, ctx, tgt = synthetic_views, list(CONTEXT), list(TARGETS)
     vms = scale_viewmats(v["viewmats"], 7.3)
     g, units = _reconstruct(shipped, v["images"][ctx], v["Ks"][ctx], vms[ctx])
@@ -162,8 +166,9 @@ def test_a_scene_scaled_by_7_3_gives_the_same_images(synthetic_views, shipped,
     assert units.scale == pytest.approx(7.3 * metric_units.scale, rel=1e-9)
     assert units.voxel_size == pytest.approx(7.3 * metric_units.voxel_size, rel=1e-9)
     assert metric_units.median_depth is not None and metric_units.median_depth > 1.0  # metres
-    diff = (renders - true_pose_targets[0]).abs().max().item()
-    assert diff < 1e-3, diff
+    diff = (renders - true_pose_targets[0]).abs()
+    assert diff.max().item() < 1 / 255, diff.max().item()
+    assert diff.mean().item() < 1e-5, diff.mean().item()
 
 
 def _motorcycle(tmp_path, scale=0.5):

@@ -158,18 +158,23 @@ def voxel_cases(quick: bool) -> List[Case]:
         feats = torch.randn(p, c, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
 
         def prepare(dtype, pts=pts, feats=feats):
-            return pts.to(dtype), feats.to(dtype)
+            # the upstream gradient is made here, not in the timed call (an fp64 randn of the
+            # output's size took 4x the op's own forward+backward); its row count is this
+            # precision's voxel count, which both engines share
+            m = voxel_scatter_mean(pts.to(dtype), feats[:, :1].to(dtype), 0.04,
+                                   backend="torch").num_voxels
+            up = torch.randn(m, feats.shape[1], generator=torch.Generator().manual_seed(3),
+                             dtype=torch.float64)
+            return pts.to(dtype), feats.to(dtype), up.to(dtype)
 
         def call(state, backend, backward):
-            pts_, feats_ = state
+            pts_, feats_, up = state
             f = feats_.clone().requires_grad_(backward)
             with torch.set_grad_enabled(backward):
                 grid = voxel_scatter_mean(pts_, f, 0.04, backend=backend)
                 if not backward:
                     return [grid.feats, grid.mean_points]
-                gen = torch.Generator().manual_seed(3)
-                up = torch.randn(grid.feats.shape, generator=gen, dtype=torch.float64)
-                (grid.feats * up.to(grid.feats.dtype)).sum().backward()
+                grid.feats.backward(up)
             return [f.grad]
         cases.append(Case("voxel", f"P={p} C={c} surfaces v=0.04", prepare, call, float(p),
                           "Mpoints/s", "points per second"))
@@ -252,10 +257,10 @@ def _throughput(case: Case, mode: str, ms: float) -> float:
 
 
 def bench_case(case: Case, repeats: int, opencl: bool,
-               torch_repeats: Optional[int] = None, fp64: bool = True) -> List[Dict[str, object]]:
+               fp64: bool = True) -> List[Dict[str, object]]:
     """Rows for (opencl fp32, opencl fp64, torch fp32) x (fwd, fwd+bwd) of one case (no OpenCL
-    fp64 rows where ``fp64`` is False: a device without cl_khr_fp64); the torch backend gets
-    ``torch_repeats`` (default ``repeats``: --quick gives it 1, min = max)."""
+    fp64 rows where ``fp64`` is False: a device without cl_khr_fp64); every engine gets the
+    same ``repeats`` (one sample of the reference made --quick's speed-ups noise)."""
     configs = [("torch", torch.float32)]
     if opencl:
         configs = ([("opencl", torch.float32)] + ([("opencl", torch.float64)] if fp64 else [])
@@ -275,8 +280,7 @@ def bench_case(case: Case, repeats: int, opencl: bool,
             mem = peak_rss_growth_mib(lambda: got.extend(t.detach() for t in fn()))
             abs_err, rel_err = max_errors(got, want)
             del got
-            t = time_stats(fn, repeats if backend == "opencl" else (torch_repeats or repeats),
-                           warmup=0)
+            t = time_stats(fn, repeats, warmup=0)
             row = {"op": case.op, "size": case.size, "mode": mode, "backend": backend,
                    "dtype": str(dtype).replace("torch.", ""), **t,
                    "max_abs_err": abs_err, "max_rel_err": rel_err,
@@ -707,7 +711,7 @@ def run_bench(ops: Sequence[str], quick: bool, detail: bool = False,
         f"load {results['load_before']}")
     if have_cl and not fp64:
         log("the device has no fp64 (cl_khr_fp64): its fp64 rows are skipped")
-    repeats = 3 if quick else 5
+    repeats = 7 if quick else 5  # quick sizes take milliseconds: more samples, same minute
     t_start = time.perf_counter()
     backend = "opencl" if have_cl else "torch"
     for op in ops:
@@ -718,7 +722,7 @@ def run_bench(ops: Sequence[str], quick: bool, detail: bool = False,
             continue
         for case in CASE_BUILDERS[op](quick):
             log(f"{op} {case.size} ...")
-            results["ops"] += bench_case(case, repeats, have_cl, 1 if quick else repeats, fp64)
+            results["ops"] += bench_case(case, repeats, have_cl, fp64)
         log(f"sweep for {op} ...")
         if op == "cost_volume":
             results["sweeps"]["cost_volume_D"] = sweep_cost_volume_depths(quick, backend)
