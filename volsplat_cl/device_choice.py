@@ -132,8 +132,8 @@ def choose_default(candidates: Sequence, cl_dir: pathlib.Path) -> Tuple[Optional
         return None, f"no OpenCL device passed the self-test ({refused})"
     trusted.sort(key=lambda cv: -_speedup(cv[1]))
     best = trusted[0][0]
-    timings = ", ".join(f"[{c.index}] {_speedup(v):.2f}x ({float(v.get('calibration_ms', math.nan)):.1f} "
-                        f"ms)" for c, v in trusted)
+    timings = ", ".join(f"[{c.index}] {_speedup(v):.2f}x "
+                        f"({float(v.get('calibration_ms', math.nan)):.1f} ms)" for c, v in trusted)
     if len(trusted) > 1:
         why = (f"passed the self-test and is the fastest of {len(trusted)} that did "
                f"(sparse-conv calibration, speedup over the torch reference: {timings})")

@@ -91,8 +91,9 @@ def cases() -> List[StressCase]:
     ]
 
 
-# The calibration workload: the first U-Net level of a 6-view 128² scene (sites on surfaces),
-# 64 -> 64 channels, 3^3 submanifold: GEMM-bound, not launch-bound, on every device.
+# The calibration workload: 12k sites on surfaces in 64^3 (the bench's 50k-site case at a
+# quarter of the size, the same density), 64 -> 64 channels, 3^3 submanifold: GEMM-bound, not
+# launch-bound, on CPU drivers (about 25 ms forward+backward on PoCL 3.1, 2 cores).
 CALIBRATION_SITES, CALIBRATION_GRID, CALIBRATION_CHANNELS = 12000, 64, 64
 
 
