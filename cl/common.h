@@ -23,6 +23,10 @@ typedef float4 real4_t;
 #define REAL_MAX FLT_MAX
 #endif
 
+/* Token pasting after macro expansion (CAT(float, VW) -> float8). */
+#define CAT_(a, b) a##b
+#define CAT(a, b) CAT_(a, b)
+
 /* Ceil-divide for launch arithmetic done inside kernels. */
 #define CEIL_DIV(a, b) (((a) + (b) - 1) / (b))
 
@@ -44,8 +48,6 @@ inline void kahan_add(kahan_t *acc, real_t x) {
  * compilers fuse the element accesses into the same vector moves. N is 1, 2, 4, 8 or 16; the
  * element offset is N * i, as vloadN's; the stored value is evaluated once. */
 #pragma OPENCL FP_CONTRACT ON
-#define VEC_CAT_(a, b) a##b
-#define VEC_CAT(a, b) VEC_CAT_(a, b)
 #define VEC_E1(p, o) (p)[o]
 #define VEC_E2(p, o) (p)[o], (p)[(o) + 1]
 #define VEC_E4(p, o) VEC_E2(p, o), VEC_E2(p, (o) + 2)
@@ -56,9 +58,9 @@ inline void kahan_add(kahan_t *acc, real_t x) {
 #define VEC_S4(v, p, o) VEC_S2((v).lo, p, o) VEC_S2((v).hi, p, (o) + 2)
 #define VEC_S8(v, p, o) VEC_S4((v).lo, p, o) VEC_S4((v).hi, p, (o) + 4)
 #define VEC_S16(v, p, o) VEC_S8((v).lo, p, o) VEC_S8((v).hi, p, (o) + 8)
-#define VEC_LOAD(T, N, i, p) ((T)(VEC_CAT(VEC_E, N)(p, (size_t)(N) * (i))))
+#define VEC_LOAD(T, N, i, p) ((T)(CAT(VEC_E, N)(p, (size_t)(N) * (i))))
 #define VEC_STORE(T, N, v, i, p) \
-    do { const T vec_value_ = (v); VEC_CAT(VEC_S, N)(vec_value_, p, (size_t)(N) * (i)) } while (0)
+    do { const T vec_value_ = (v); CAT(VEC_S, N)(vec_value_, p, (size_t)(N) * (i)) } while (0)
 #define MUL_ADD(a, b, c) ((a) * (b) + (c))
 /* select(a, b, c) as the ternary operator (OpenCL C 6.3: the same per-lane choice, inline). */
 #define SELECT(a, b, c) ((c) ? (b) : (a))

@@ -35,8 +35,6 @@
 #else
 #define REAL_NAME float
 #endif
-#define CAT_(a, b) a##b
-#define CAT(a, b) CAT_(a, b)
 
 /* VLOAD/VSTORE touch packed rows of device buffers: CP is a multiple of VEC and OpenCL aligns
  * buffers to CL_DEVICE_MEM_BASE_ADDR_ALIGN (at least the largest vector type), so every row is

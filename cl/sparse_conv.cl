@@ -34,9 +34,6 @@
 /* Quotient and remainder are computed as q = a / b, r = a - q * b, never as a `/` and `%`
  * pair: LLVM fuses such a pair with a `freeze` instruction that Oclgrind cannot simulate. */
 
-#define CAT_(a, b) a##b
-#define CAT(a, b) CAT_(a, b)
-
 #ifdef REAL_IS_DOUBLE
 #define REAL_TOKEN double
 #else
