@@ -125,9 +125,12 @@ def test_forward_shapes_and_render(head):
     else:
         grid = aux["voxels"]
         assert g.num == grid.num_voxels and g.num < 2 * 2 * 32 * 32
-        # every Gaussian stays within its voxel's offset range r = 3 v_s of the centre
+        # every Gaussian stays within its voxel's offset range r = 3 v_s of its anchor (the
+        # preset's: the centroid of the voxel's points, itself within half a voxel of the centre)
+        assert model.config.head.mean_anchor == "centroid"
         r = model.config.head.offset_range * grid.voxel_size
-        assert bool(((g.means - grid.centers()).abs() <= r / 2 + 1e-5).all())
+        assert bool(((g.means - grid.mean_points).abs() <= r / 2 + 1e-5).all())
+        assert bool(((grid.mean_points - grid.centers()).abs() <= grid.voxel_size / 2 + 1e-5).all())
     if head == "seed18":
         assert bool((torch.linalg.eigvalsh(g.covars) > 0).all())  # SPD by construction
     imgs, alphas = model.render(g, viewmats, Ks, 32, 32)
@@ -135,13 +138,46 @@ def test_forward_shapes_and_render(head):
     assert bool(torch.isfinite(imgs).all())
 
 
+def test_centroid_anchor_places_gaussians_at_the_points_mean_and_reaches_the_depth():
+    """``head.mean_anchor="centroid"`` (the preset's): with a zero offset the Gaussian sits at the mean of its
+    voxel's unprojected points (recomputed here from the depth), not at the voxel centre, and the
+    means' gradient reaches the depth network; an unknown anchor is refused."""
+    torch.manual_seed(0)
+    model = _small_model("sh38")
+    images, Ks, viewmats, near, far = _scene()
+    with use_backend("torch"):
+        g, aux = model(images, Ks, viewmats, near, far, return_aux=True)
+    grid = aux["voxels"]
+    points = unproject_depth(aux["depth"].detach(), Ks, viewmats).reshape(-1, 3)
+    sums = torch.zeros(grid.num_voxels, 3).index_add_(0, grid.point_to_voxel, points)
+    centroids = sums / grid.counts[:, None].float()
+    torch.testing.assert_close(grid.mean_points.detach(), centroids, rtol=0, atol=1e-5)
+    # the head's last layer starts at ~0 (std 1e-3), so the offsets are ~0: means ~ centroids,
+    # while the centroids are up to half a voxel from the centres
+    assert float((g.means - centroids).abs().max()) < 0.01 * grid.voxel_size
+    assert float((centroids - grid.centers()).abs().max()) > 0.1 * grid.voxel_size
+    g.means.square().sum().backward()
+    grads = [p.grad for p in model.depth.refine[-1].parameters()]
+    assert all(gr is not None and float(gr.abs().sum()) > 0 for gr in grads)
+    model.config.head.mean_anchor = "center"  # the paper's (and stored configs' default)
+    with use_backend("torch"):
+        g_c = model(images, Ks, viewmats, near, far)
+    assert float((g_c.means - grid.centers()).abs().max()) < 0.01 * grid.voxel_size
+    from volsplat_cl.model.heads import HeadConfig
+    assert HeadConfig(kind="sh38").mean_anchor == "center"
+    with pytest.raises(ValueError, match="mean_anchor must be one of"):
+        HeadConfig(kind="sh38", mean_anchor="corner")
+
+
 @pytest.mark.parametrize("overrides", [
     dict(ncc_resolution="ncc"),
     dict(ncc_resolution="ncc", learned_cost=False),
-    dict(ncc_resolution="ncc", learned_cost=False, regressor_features=False)])
+    dict(ncc_resolution="ncc", learned_cost=False, regressor_features=False),
+    dict(second_scale=True)])
 def test_depth_variants_shapes_and_gradients(overrides):
     """Regressing at the NCC's stride 2, without the learned cost, without image features in
-    the regressor: the coarse outputs at stride 2, and every depth parameter gets a gradient."""
+    the regressor, a second scale with per-pixel candidates (and the NCC prior there too): the
+    coarse outputs at the regressor's stride, and every depth parameter gets a gradient."""
     torch.manual_seed(0)
     model = _small_model("sh38")
     for k, val in overrides.items():
@@ -151,8 +187,12 @@ def test_depth_variants_shapes_and_gradients(overrides):
     images, Ks, viewmats, near, far = _scene()
     with use_backend("torch"):
         d = model.predict_depth(images, Ks, viewmats, near, far)
-    assert d["coarse_depth"].shape == (1, 2, 16, 16)
-    assert d["coarse_logits"].shape == (1, 2, 8, 16, 16) and d["candidates"].shape == (1, 2, 8)
+    side = 8 if overrides.get("second_scale") else 16  # stride 4 or the NCC's 2
+    assert d["coarse_depth"].shape == (1, 2, side, side)
+    assert d["coarse_logits"].shape == (1, 2, 8, side, side)
+    assert d["candidates"].shape == (1, 2, 8)
+    if overrides.get("second_scale"):
+        assert model.depth.regressor2.prior_scale is not None  # the NCC prior at stride 2
     (d["depth"].mean() + d["coarse_logits"].square().mean()).backward()
     # (the refinement's inner layers get none at first: its last layer starts at zero)
     for name, p in model.depth.named_parameters():

@@ -34,11 +34,9 @@ def _angle(cos):
     return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
 
 
-def _relative_errors(true_vms, est_vms, min_baseline=0.0):
+def _relative_errors(true_vms, est_vms):
     """Worst rotation error and translation-direction error (degrees) over all view pairs:
-    the relative poses are what a similarity leaves unchanged (scale aside). Directions count
-    for pairs whose true baseline is at least ``min_baseline`` (a direction between views a
-    few centimetres apart is not what the bar is about)."""
+    the relative poses are what a similarity leaves unchanged (scale aside)."""
     worst_rot = worst_dir = 0.0
     for i in range(len(true_vms)):
         for j in range(i + 1, len(true_vms)):
@@ -48,9 +46,7 @@ def _relative_errors(true_vms, est_vms, min_baseline=0.0):
                 rel.append((R, vm[j, :3, 3] - R @ vm[i, :3, 3]))
             (Rt, tt), (Re, te) = rel
             worst_rot = max(worst_rot, _angle((np.trace(Rt.T @ Re) - 1) / 2))
-            if np.linalg.norm(tt) >= min_baseline:
-                worst_dir = max(worst_dir, _angle(tt @ te / np.linalg.norm(tt)
-                                                  / np.linalg.norm(te)))
+            worst_dir = max(worst_dir, _angle(tt @ te / np.linalg.norm(tt) / np.linalg.norm(te)))
     return worst_rot, worst_dir
 
 
@@ -82,22 +78,22 @@ def sfm_estimate(synthetic_views):
 
 @requires_pycolmap
 def test_sfm_poses_match_the_synthetic_truth(synthetic_views, sfm_estimate):
-    """With the true focal length given (--focal) the poses meet the bar (measured 2026-12-15:
-    worst pair 0.15 deg rotation, 1.5 deg translation direction; 2.3 deg for the pair only
-    0.11 m apart); with the focal length estimated too (5 % off here) they are looser
-    (measured 1.8 deg, 4.8 deg), so that case has a bound of its own."""
+    """The poses match the truth up to a similarity: rotation error < 1 deg, translation
+    direction < 2 deg, with the focal length estimated (measured 2026-12-15: focal length 1.5 %
+    short, worst pair 0.59 deg / 1.61 deg; COLMAP's own refinement from its one prior gave 5 %,
+    1.8 deg, 4.8 deg) and with the true one given (--focal: 0.14 deg / 1.60 deg)."""
     true_vms = synthetic_views["viewmats"].numpy()
     true_f = float(synthetic_views["Ks"][0, 0, 0])
+    est = sfm_estimate
+    assert abs(float(est.Ks[0, 0, 0]) / true_f - 1) < 0.03
+    rot, direction = _relative_errors(true_vms, est.viewmats.numpy())
+    assert rot < 1.0 and direction < 2.0, (rot, direction)
+    assert est.reprojection_error < 1.0 and est.points.shape[0] > 100
+    assert est.focal_source == "estimated" and "field-of-view priors" in est.method
     given = poses.estimate_cameras(synthetic_views["paths"], focal=true_f)
-    # baselines of at least 0.25 m (a tenth of the scene's median depth): 9 of the 10 pairs
-    rot, direction = _relative_errors(true_vms, given.viewmats.numpy(), min_baseline=0.25)
+    rot, direction = _relative_errors(true_vms, given.viewmats.numpy())
     assert rot < 1.0 and direction < 2.0, (rot, direction)
     assert given.focal_source == "given" and float(given.Ks[0, 0, 0]) == pytest.approx(true_f)
-    est = sfm_estimate
-    assert abs(float(est.Ks[0, 0, 0]) / true_f - 1) < 0.1
-    rot, direction = _relative_errors(true_vms, est.viewmats.numpy())
-    assert rot < 3.0 and direction < 8.0, (rot, direction)
-    assert est.reprojection_error < 1.0 and est.points.shape[0] > 100
 
 
 def _reconstruct(loaded, images, Ks, viewmats):
@@ -143,12 +139,12 @@ def test_reconstruction_from_estimated_poses_scores_as_from_true_ones(
     scores = {"true": image_metrics(true_pose_targets[0], gt)["psnr"],
               "estimated": image_metrics(_render_targets(shipped, g, est.Ks[tgt],
                                                          est.viewmats[tgt]), gt)["psnr"]}
-    # The goal is 1 dB. Measured 2026-12-15: with the 64² checkpoint true 20.69 dB, estimated
-    # 20.76; with the 128² sh38 default, which is sharper and so more sensitive to the
-    # estimated focal length's 5% error, true 21.22, estimated 19.99 (1.23 dB: the goal is
-    # missed); with the 0.03-voxel sh38 default, true 21.88, estimated 20.63 (1.25 dB). The
-    # bound guards that gap from growing.
-    assert abs(scores["estimated"] - scores["true"]) < 1.5, scores
+    # The goal is 1 dB. Measured 2026-12-15 with the focal length chosen over priors (1.5 %
+    # short): the 0.03-voxel sh38 checkpoint true 21.88 dB, estimated 21.01 (0.87 dB; 20.63
+    # with COLMAP's own 5 %-off focal length); the sharper centroid-anchored 0.02-voxel default
+    # true 21.98, estimated 20.92 (1.05 dB: the goal is missed by 0.05 dB). The bound guards
+    # that gap from growing.
+    assert abs(scores["estimated"] - scores["true"]) < 1.25, scores
     assert scores["true"] > 12.0, scores
 
 

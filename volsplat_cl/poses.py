@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import shutil
 import tempfile
 from typing import List, Optional, Sequence, Tuple
 
@@ -273,9 +274,25 @@ def _import_pycolmap():
     return pycolmap
 
 
+# Horizontal-or-vertical fields of view (of the longer side) tried as fixed focal lengths when
+# the focal length is estimated. COLMAP refines the focal length from one prior (1.2 x the
+# longer side, i.e. 45 deg); with few views its bundle adjustment stops in whichever minimum is
+# nearest: on a 5-view orbit of a synthetic room (tests/test_poses.py) the refined focal length
+# is 5 % off, the translation directions 4.8 deg, while priors from 40 to 100 deg give 0.2 to
+# 16 deg. So the mapper runs once per prior with the focal length fixed, each reconstruction
+# gets a final bundle adjustment with the focal length free, and the one with the lowest mean
+# reprojection error among those that register every image (and keep most observations) wins.
+FOCAL_SWEEP_FOV_DEG = tuple(float(f) for f in range(40, 101, 5))
+# a reconstruction that keeps fewer observations than this share of the best one's is not a
+# candidate: dropping hard observations lowers the mean error without fitting better
+MIN_OBSERVATION_SHARE = 0.8
+
+
 def estimate_sfm(paths: Sequence[str], focal: Optional[float] = None) -> EstimatedCameras:
     """pycolmap incremental SfM: SIFT, exhaustive matching, one shared SIMPLE_PINHOLE camera
-    (principal point at the centre) where the images share a size, else one per image."""
+    (principal point at the centre) where the images share a size, else one per image. The
+    focal length is ``focal`` (pixels) when given, else chosen over :data:`FOCAL_SWEEP_FOV_DEG`
+    and refined."""
     pycolmap = _import_pycolmap()
     imgs = [_gray(p) for p in paths]  # a missing or undecodable file says so first
     base = [os.path.basename(p) for p in paths]
@@ -291,9 +308,6 @@ def estimate_sfm(paths: Sequence[str], focal: Optional[float] = None) -> Estimat
         db = os.path.join(tmp, "database.db")
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = "SIMPLE_PINHOLE"
-        if focal is not None:
-            h, w = imgs[0].shape
-            reader.camera_params = f"{focal},{w / 2},{h / 2}"
         mode = pycolmap.CameraMode.SINGLE if len(sizes) == 1 else pycolmap.CameraMode.PER_IMAGE
         # One thread each: the same images give the same poses. A low peak threshold, as on
         # the two-view path: small images and soft textures give few features otherwise.
@@ -306,18 +320,23 @@ def estimate_sfm(paths: Sequence[str], focal: Optional[float] = None) -> Estimat
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = 1
         pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
-        options = pycolmap.IncrementalPipelineOptions()
-        options.ba_refine_focal_length = focal is None
-        options.random_seed = 0
-        options.num_threads = 1
-        maps = pycolmap.incremental_mapping(db, image_dir, os.path.join(tmp, "sparse"), options)
-    rec = max(maps.values(), key=lambda r: r.num_reg_images()) if maps else None
-    by_name = {im.name: im for im in rec.images.values() if im.has_pose} if rec else {}
-    missing = [b for b in base if b not in by_name]
-    if missing:
+        fovs = [None] if focal is not None else FOCAL_SWEEP_FOV_DEG
+        runs = [_map_with_focal(pycolmap, db, image_dir, tmp, i, focal, fov)
+                for i, fov in enumerate(fovs)]
+    complete = [r for r in runs if r is not None and _registered(r, base) == len(base)]
+    if not complete:
+        best = max((r for r in runs if r is not None), key=lambda r: _registered(r, base),
+                   default=None)
+        by_name = _posed_images(best) if best is not None else {}
+        missing = [b for b in base if b not in by_name]
         raise PoseEstimationError(f"--images: could not register {', '.join(missing)} "
                                   f"({len(base) - len(missing)} of {len(base)} registered; "
                                   "they need more overlap with the others)")
+    most = max(r.compute_num_observations() for r in complete)
+    rec = min((r for r in complete
+               if r.compute_num_observations() >= MIN_OBSERVATION_SHARE * most),
+              key=lambda r: r.compute_mean_reprojection_error())
+    by_name = _posed_images(rec)
     Ks, viewmats = [], []
     for b in base:
         im = by_name[b]
@@ -332,11 +351,59 @@ def estimate_sfm(paths: Sequence[str], focal: Optional[float] = None) -> Estimat
     points = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
     points = points @ first[:3, :3].T + first[:3, 3]
     h, w = imgs[0].shape
+    method = "pycolmap incremental SfM"
+    if focal is None:
+        method += (f", focal length chosen over {len(fovs)} field-of-view priors "
+                   f"({len(complete)} registered every image)")
     return EstimatedCameras(
         names=list(paths), Ks=torch.from_numpy(np.stack(Ks)), viewmats=torch.from_numpy(viewmats),
         points=torch.from_numpy(points), reprojection_error=float(rec.compute_mean_reprojection_error()),
-        method="pycolmap incremental SfM", focal_source="given" if focal else "estimated",
-        width=w, height=h)
+        method=method, focal_source="given" if focal else "estimated", width=w, height=h)
+
+
+def _map_with_focal(pycolmap, db: str, image_dir: str, tmp: str, run: int,
+                    focal: Optional[float], fov_deg: Optional[float]):
+    """The largest reconstruction of the incremental mapper with every camera's focal length
+    fixed (``focal`` pixels, or the field of view ``fov_deg`` of its longer side), then (for a
+    field of view) one global bundle adjustment with the focal lengths free; None if nothing
+    reconstructs."""
+    run_db = os.path.join(tmp, f"run{run}.db")
+    shutil.copyfile(db, run_db)
+    database = pycolmap.Database.open(run_db)
+    try:
+        for cam in database.read_all_cameras():
+            params = cam.params.copy()
+            params[0] = (focal if focal is not None else
+                         max(cam.width, cam.height) / 2 / math.tan(math.radians(fov_deg) / 2))
+            cam.params = params
+            cam.has_prior_focal_length = True
+            database.update_camera(cam)
+    finally:
+        database.close()
+    options = pycolmap.IncrementalPipelineOptions()
+    options.ba_refine_focal_length = False
+    options.random_seed = 0
+    options.num_threads = 1
+    maps = pycolmap.incremental_mapping(run_db, image_dir, os.path.join(tmp, f"sparse{run}"),
+                                        options)
+    if not maps:
+        return None
+    rec = max(maps.values(), key=lambda r: r.num_reg_images())
+    if fov_deg is not None:
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.refine_focal_length = True
+        ba.print_summary = False
+        pycolmap.bundle_adjustment(rec, ba)
+    return rec
+
+
+def _posed_images(rec) -> dict:
+    return {im.name: im for im in rec.images.values() if im.has_pose}
+
+
+def _registered(rec, names: Sequence[str]) -> int:
+    posed = _posed_images(rec)
+    return sum(n in posed for n in names)
 
 
 def estimate_cameras(paths: Sequence[str], focal: Optional[float] = None) -> EstimatedCameras:

@@ -104,7 +104,9 @@ class DepthPredictor(nn.Module):
                                        learned=cfg.learned_cost)
         if cfg.second_scale:
             self.half_proj = nn.Conv2d(half_channels + feat_channels, feat_channels, 1)
-            self.regressor2 = CostRegressor(cfg.second_num_depths, feat_channels, cfg)
+            # with the NCC prior on, the second scale gets it too, at its own stride 2
+            self.regressor2 = CostRegressor(cfg.second_num_depths, feat_channels, cfg,
+                                            prior=cfg.ncc_prior)
         r = cfg.refine_channels
         self.refine = nn.Sequential(nn.Conv2d(3 + 2 + half_channels, r, 3, 1, 1), nn.GELU(),
                                     nn.Conv2d(r, r, 3, 1, 1), nn.GELU(), nn.Conv2d(r, 1, 3, 1, 1))
@@ -167,7 +169,11 @@ class DepthPredictor(nn.Module):
             Ks_half[..., 1, :] *= h2 / H
             cost2 = sweep_neighbours(f2.view(b, v, *f2.shape[1:]), Ks_half, viewmats, depths2,
                                neighbours)
-            logits2 = self.regressor2(cost2, f2)
+            prior2 = None
+            if cfg.ncc_prior:
+                prior2 = ncc_cost_volume(images, neighbours, Ks, viewmats, depths2,
+                                         cfg.ncc_patch, H // h2)
+            logits2 = self.regressor2(cost2, f2, prior2)
             depth = soft_argmax_depth(logits2, depths2)
             conf = torch.softmax(logits2, 1).max(1).values
 

@@ -17,6 +17,7 @@ from torch import nn
 from ..gaussian_math import rgb_to_sh0
 
 HEADS: Dict[str, Type["GaussianHead"]] = {}
+MEAN_ANCHORS = ("center", "centroid")
 
 
 def register_head(name: str) -> Callable[[Type["GaussianHead"]], Type["GaussianHead"]]:
@@ -36,10 +37,18 @@ class HeadConfig:
     offset_range: float = 3.0    # r = offset_range * voxel_size (the paper's r = 3 v_s)
     min_scale: float = 1e-3      # in voxel sizes (or pixel footprints): keeps Σ well conditioned
     sh_degree: int = 2
+    # Where a voxel's Gaussian sits before its learned offset: "center" (the paper's voxel
+    # centre) or "centroid" (the mean of the voxel's points, differentiable through the depth:
+    # no quantisation to the grid, and the renders' gradient reaches the depth as it does for
+    # the pixel-aligned head).
+    mean_anchor: str = "center"
 
     def __post_init__(self):
         if self.kind not in HEADS:
             raise ValueError(f"head kind must be one of {tuple(HEADS)}, got {self.kind!r}")
+        if self.mean_anchor not in MEAN_ANCHORS:
+            raise ValueError(f"head mean_anchor must be one of {MEAN_ANCHORS}, got "
+                             f"{self.mean_anchor!r}")
 
 
 class GaussianHead(nn.Module):
@@ -78,8 +87,8 @@ class _VoxelHead(GaussianHead):
         nn.init.normal_(last.weight, std=1e-3)
         nn.init.zeros_(last.bias)
 
-    def _means(self, offset, centers, voxel_size):
-        return centers + self.cfg.offset_range * voxel_size * (torch.sigmoid(offset) - 0.5)
+    def _means(self, offset, anchors, voxel_size):
+        return anchors + self.cfg.offset_range * voxel_size * (torch.sigmoid(offset) - 0.5)
 
 
 @register_head("seed18")
@@ -90,9 +99,10 @@ class Seed18Head(_VoxelHead):
 
     out_dims = 18
 
-    def forward(self, feats: torch.Tensor, centers: torch.Tensor, voxel_rgb: torch.Tensor,
+    def forward(self, feats: torch.Tensor, anchors: torch.Tensor, voxel_rgb: torch.Tensor,
                 voxel_size: float):
-        """feats [M,C], centers [M,3] voxel centres, voxel_rgb [M,3] mean input colour."""
+        """feats [M,C], anchors [M,3] (voxel centres or centroids, ``HeadConfig.mean_anchor``),
+        voxel_rgb [M,3] mean input colour."""
         offset, opacity, chol, colour = self.mlp(feats).split([3, 1, 6, 8], dim=-1)
         m = feats.shape[0]
         # L = v_s * (diag(softplus(d) + min) + strictly-lower part): SPD by construction.
@@ -103,7 +113,7 @@ class Seed18Head(_VoxelHead):
         L = L.index_put((torch.arange(m)[:, None], rows[None], cols[None]), lower * 0.5)
         sh0 = rgb_to_sh0(voxel_rgb.clamp(0, 1))
         sh = torch.cat([sh0[:, None, :], colour[:, :, None].expand(m, 8, 3)], 1)
-        return dict(means=self._means(offset, centers, voxel_size),
+        return dict(means=self._means(offset, anchors, voxel_size),
                     opacities=torch.sigmoid(opacity.squeeze(-1)),
                     covars=L @ L.transpose(-1, -2), sh=sh)
 
@@ -120,13 +130,13 @@ class SH38Head(_VoxelHead):
 
     out_dims = 38
 
-    def forward(self, feats: torch.Tensor, centers: torch.Tensor, voxel_rgb: torch.Tensor,
+    def forward(self, feats: torch.Tensor, anchors: torch.Tensor, voxel_rgb: torch.Tensor,
                 voxel_size: float):
         opacity, offset, scale, quat, sh = self.mlp(feats).split([1, 3, 3, 4, 27], dim=-1)
         scales = (F.softplus(scale + 0.5413) + self.cfg.min_scale) * voxel_size * 0.5
         sh = sh.view(feats.shape[0], 9, 3)
         sh = torch.cat([sh[:, :1] + rgb_to_sh0(voxel_rgb.clamp(0, 1))[:, None], sh[:, 1:]], 1)
-        return dict(means=self._means(offset, centers, voxel_size),
+        return dict(means=self._means(offset, anchors, voxel_size),
                     opacities=torch.sigmoid(opacity.squeeze(-1)), scales=scales,
                     quats=_unit_quats(quat), sh=sh)
 

@@ -40,10 +40,13 @@ class VolSplatConfig:
         if head not in HEADS:
             raise ValueError(f"head must be one of {tuple(HEADS)}, got {head!r}")
         if name == "cpu-small":
-            # 64 candidates and the NCC prior: depth that holds on photographs (README,
-            # "what moved the numbers"); 0.05 voxels: ~2 pixels of a 128² view at 2.5 m.
+            # 64 candidates and the NCC prior: depth that holds on photographs; Gaussians
+            # anchored at their voxel's centroid (README, "what moved the numbers"); 0.05
+            # voxels, ~2 pixels of a 128² view at 2.5 m, for the first full stage (the shipped
+            # checkpoint finishes at 0.02: `train --voxel-size`).
             return cls(depth=DepthConfig(num_depths=64, ncc_prior=True),
-                       lift=LiftConfig(voxel_size=0.05), head=HeadConfig(kind=head))
+                       lift=LiftConfig(voxel_size=0.05),
+                       head=HeadConfig(kind=head, mean_anchor="centroid"))
         # the public VolSplat code's widths
         return cls(backbone=BackboneConfig(stem_channels=64, stage_channels=(64, 96, 128),
                                            feature_channels=128, attention_layers=6,
@@ -160,7 +163,9 @@ class VolSplat(nn.Module):
                 with stage("head"):
                     c = self.lifter.cfg.channels
                     voxel_rgb = grid.feats[:, c:c + 3]
-                    out = self.head(refined, grid.centers().to(refined.dtype), voxel_rgb,
+                    anchors = (grid.mean_points if self.head.cfg.mean_anchor == "centroid"
+                               else grid.centers())
+                    out = self.head(refined, anchors.to(refined.dtype), voxel_rgb,
                                     grid.voxel_size)
                     g = Gaussians(batch_index=grid.coords[:, 0].long(), batch_size=b, **out)
         return (g, aux) if return_aux else g
