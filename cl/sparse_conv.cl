@@ -547,6 +547,48 @@ __kernel void sconv_weight_grad(__global const real_t *x, __global const real_t 
     }
 }
 
+/* Weight gradient for CPU drivers: the partial sums of sconv_weight_grad with no local memory
+ * and no barrier. CPU drivers run a work-group's items one after another, and keep values that
+ * live across a barrier in memory, not registers (the accumulators above); here each work-item
+ * reads its pairs' gradient rows from global memory, and a split is short (about 2k pairs) so
+ * that the rows the group's first work-item reads are still in cache for the others.
+ * Global (ceil(CIN / RI), ceil(COUT / CT), kvol * nsplit), local (ceil(CIN / RI), 1, 1). */
+__kernel void sconv_weight_grad_direct(__global const real_t *x, __global const real_t *g,
+                                       __global const int *pair_in, __global const int *pair_out,
+                                       __global const uint *offsets, const uint kvol,
+                                       const uint nsplit, __global real_t *part) {
+    const uint ci0 = get_global_id(0) * RI, ct0 = get_group_id(1) * CT;
+    const uint ks = get_group_id(2);
+    if (ci0 >= CIN) return;
+    const uint k = ks / nsplit, split = ks - k * nsplit;
+    const uint begin = offsets[k], count = offsets[k + 1] - begin;
+    const uint chunk = (count + nsplit - 1) / nsplit;
+    const uint pb = begin + min(count, split * chunk), pe = begin + min(count, (split + 1) * chunk);
+    vec_t acc[RI][CTV];
+    UNROLL for (int i = 0; i < RI; ++i)
+        UNROLL for (int v = 0; v < CTV; ++v) acc[i][v] = (vec_t)(0);
+    for (uint p = pb; p < pe; ++p) {
+        __global const real_t *xr = x + (size_t)pair_in[p] * CIN + ci0;
+        __global const real_t *gr = g + (size_t)pair_out[p] * COUT + ct0;
+        real_t a[RI];
+        UNROLL for (int i = 0; i < RI; ++i) a[i] = ci0 + i < CIN ? xr[i] : REAL_C(0.0);
+        UNROLL for (int v = 0; v < CTV; ++v) {
+            const vec_t gv = ct0 + v * VW < COUT ? VLOAD(v, gr) : (vec_t)(0);
+            UNROLL for (int i = 0; i < RI; ++i)
+                acc[i][v] = MUL_ADD((vec_t)(a[i]), gv, acc[i][v]);
+        }
+    }
+    __global real_t *dst = part + (size_t)ks * CIN * COUT;
+    UNROLL for (int i = 0; i < RI; ++i) {
+        if (ci0 + i >= CIN) break;
+        UNROLL for (int v = 0; v < CTV; ++v) {
+            const uint col = ct0 + v * VW;
+            if (col >= COUT) break;
+            VSTORE(acc[i][v], 0, dst + (size_t)(ci0 + i) * COUT + col);
+        }
+    }
+}
+
 /* grad_w[k] = sum over splits of part[k, split], in split order. */
 __kernel void sconv_reduce_splits(__global const real_t *part, const uint kvol, const uint nsplit,
                                   __global real_t *grad_w) {

@@ -65,6 +65,21 @@ def test_bench_case_without_fp64_has_no_fp64_rows():
     assert bench.fp32_vs_fp64(rows) == []
 
 
+def test_spconv_peer_rows_agree_with_the_reference():
+    """With the optional extra ``bench`` (spconv), the sparse-conv case carries spconv's rows
+    beside ours, against the same fp64 reference: fp32 sums over 27 x 32 products (~1e-6
+    relative; forward and every gradient), so 1e-4 leaves room but catches a wrong weight
+    layout or offset order (an O(1) error)."""
+    pytest.importorskip("spconv.pytorch", reason="spconv missing: pip install 'volsplat-cl[bench]'")
+    case = bench.sparse_conv_cases(quick=True)[0]
+    assert list(case.peers) == ["spconv (1 thread)"]
+    rows = bench.bench_case(case, repeats=1, opencl=opencl_available())
+    peer = [r for r in rows if r["backend"] == "spconv (1 thread)"]
+    assert [r["mode"] for r in peer] == ["fwd", "fwd+bwd"]
+    for r in peer:
+        assert r["max_rel_err"] < 1e-4 and r["median_ms"] > 0, r
+
+
 def test_matmul_peak_is_a_rate():
     assert 0 < bench.matmul_peak_gflops(n=128, repeats=1) < 1e5
 

@@ -77,6 +77,28 @@ def test_group_norm_is_per_batch_element():
                                    rtol=0)
 
 
+def test_group_norm_of_one_scene_matches_the_batched_form():
+    """One scene takes plain reductions, a batch the scatter form: the same numbers (fp32,
+    reductions in different orders: 1e-5 of unit-variance outputs), gradients included."""
+    feats, coords = _scene(channels=8)
+    norm = SparseGroupNorm(8, 2)
+    with torch.no_grad():
+        norm.weight.copy_(torch.linspace(0.5, 2.0, 8))
+        norm.bias.copy_(torch.linspace(-1.0, 1.0, 8))
+    first = coords[:, 0] == coords[0, 0]
+    other = coords.clone()
+    other[:, 0] = 1 - (coords[:, 0] == coords[0, 0]).int()  # two scenes, the first one as 0
+    x = feats[first].clone().requires_grad_()
+    x_batched = feats.clone().requires_grad_()
+    one = norm(x, coords[first])
+    batched = norm(x_batched, other)
+    torch.testing.assert_close(one, batched[first], atol=1e-5, rtol=1e-5)
+    probe = torch.randn(one.shape, generator=torch.Generator().manual_seed(2))
+    (one * probe).sum().backward()
+    (batched[first] * probe).sum().backward()
+    torch.testing.assert_close(x.grad, x_batched.grad[first], atol=1e-5, rtol=1e-5)
+
+
 @requires_opencl
 @pytest.mark.parametrize("norm", ["batch", "group"])
 def test_unet_opencl_matches_torch_backend(norm):

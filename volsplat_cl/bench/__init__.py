@@ -101,11 +101,14 @@ def machine_load() -> Dict[str, float]:
 
 class Case:
     """One op at one size. ``prepare(dtype)`` -> state; ``call(state, backend, backward)`` ->
-    list of tensors (outputs, or gradients of a fixed random projection of them)."""
+    list of tensors (outputs, or gradients of a fixed random projection of them). ``peers``
+    maps a peer library's name to a ``call(state, backward)`` of its own on the same fp32 state
+    (rows beside ours, timed in the same run)."""
 
-    def __init__(self, op, size, prepare, call, work_fwd, unit, note=""):
+    def __init__(self, op, size, prepare, call, work_fwd, unit, note="", peers=None):
         self.op, self.size, self.prepare, self.call = op, size, prepare, call
         self.work_fwd, self.unit, self.note = work_fwd, unit, note
+        self.peers = peers or {}
 
 
 def _leaves(tensors, dtype, grad):
@@ -205,10 +208,55 @@ def sparse_conv_cases(quick: bool) -> List[Case]:
                     return [out]
                 out.backward(state[3])
             return [x.grad, w.grad, b.grad]
+        peer = _spconv_peer(coords, grid, cin, cout)
         cases.append(Case("sparse_conv", f"{coords.shape[0]} sites {grid}^3 {cin}->{cout} 3^3",
                           prepare, call, 2.0 * pairs * cin * cout, "GFLOP/s",
-                          "2*pairs*Cin*Cout per GEMM (kernel map cached); fwd+bwd 3x fwd"))
+                          "2*pairs*Cin*Cout per GEMM (kernel map cached); fwd+bwd 3x fwd",
+                          peers={"spconv (1 thread)": peer} if peer else None))
     return cases
+
+
+def _spconv_peer(coords: torch.Tensor, grid: int, cin: int, cout: int):
+    """spconv 2.x's CPU submanifold convolution on the same sites and weights (the optional
+    extra ``bench``), or None without it: algorithm Native (the only one on CPU), its indices
+    built once and reused (as our kernel map is cached), one torch thread (spconv 2.3.8 gives
+    wrong sums with more). Weights [27, Cin, Cout] in our offset order are its
+    [Cout, 3, 3, 3, Cin]."""
+    try:
+        import spconv.pytorch as spconv
+        import spconv.pytorch.ops as spconv_ops
+        from spconv.core import ConvAlgo
+    except ImportError:
+        return None
+    # its CPU backward asks torch for a CUDA stream handle; 0 is the null stream it accepts
+    spconv_ops.get_current_stream = lambda: 0
+    conv = spconv.SubMConv3d(cin, cout, 3, bias=True, indice_key="bench", algo=ConvAlgo.Native)
+    base = spconv.SparseConvTensor(torch.zeros(coords.shape[0], cin), coords.int(), [grid] * 3, 1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            conv(base)  # builds and caches the indices in base.indice_dict
+    finally:
+        torch.set_num_threads(threads)
+
+    def call(state, backward):
+        x = state[0].clone().requires_grad_(backward)
+        conv.weight = torch.nn.Parameter(state[1].view(3, 3, 3, cin, cout)
+                                         .permute(4, 0, 1, 2, 3).contiguous())
+        conv.bias = torch.nn.Parameter(state[2].clone())
+        torch.set_num_threads(1)
+        try:
+            with torch.set_grad_enabled(backward):
+                out = conv(base.replace_feature(x)).features
+                if not backward:
+                    return [out]
+                out.backward(state[3])
+        finally:
+            torch.set_num_threads(threads)
+        grad_w = conv.weight.grad.permute(1, 2, 3, 4, 0).reshape(27, cin, cout)
+        return [x.grad, grad_w, conv.bias.grad]
+    return call
 
 
 def rasterize_cases(quick: bool) -> List[Case]:
@@ -289,6 +337,18 @@ def bench_case(case: Case, repeats: int, opencl: bool,
             if backend == "torch":
                 base_ms = t["median_ms"]
             mode_rows.append(row)
+        for name, peer in case.peers.items():
+            state = case.prepare(torch.float32)
+            fn = lambda: peer(state, backward)  # noqa: E731
+            got = [t.detach() for t in fn()]
+            abs_err, rel_err = max_errors(got, want)
+            del got
+            t = time_stats(fn, repeats, warmup=0)
+            mode_rows.append({"op": case.op, "size": case.size, "mode": mode, "backend": name,
+                              "dtype": "float32", **t, "max_abs_err": abs_err,
+                              "max_rel_err": rel_err,
+                              "throughput": _throughput(case, mode, t["median_ms"]),
+                              "unit": case.unit, "peak_mib": float("nan")})
         for row in mode_rows:
             row["speedup_vs_torch"] = base_ms / row["median_ms"]
         rows += mode_rows

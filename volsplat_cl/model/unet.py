@@ -140,7 +140,17 @@ class SparseGroupNorm(nn.Module):
         m, c = feats.shape
         if m == 0:
             return feats * self.weight + self.bias
-        _, batch = torch.unique(coords[:, 0], return_inverse=True)
+        scene = coords[:, 0]
+        if bool((scene == scene[0]).all()):
+            # one scene (inference): one reduction and one fused multiply-add per row; the
+            # scatter form below took 0.4 s of the U-Net's 1.7 s at 6 views of 256² (296k
+            # voxels)
+            var, mean = torch.var_mean(feats.reshape(m, self.groups, c // self.groups),
+                                       dim=(0, 2), correction=0)
+            per = c // self.groups
+            scale = torch.rsqrt(var + self.eps).repeat_interleave(per) * self.weight
+            return torch.addcmul(self.bias - mean.repeat_interleave(per) * scale, feats, scale)
+        _, batch = torch.unique(scene, return_inverse=True)
         nb = int(batch.max()) + 1
         x = feats.reshape(m, self.groups, c // self.groups)
         rows = torch.zeros(nb, dtype=feats.dtype).index_add_(0, batch, feats.new_ones(m))

@@ -506,6 +506,11 @@ class GemmConfig:
 # gathering inside the tile beats a gathered copy + the same GEMM by 2x (64->64 subm: 83 vs
 # 165 ms, 164->64: 106 vs 237 ms, stride 2: 6 vs 16 ms).
 FUSED_GATHER = True
+# Pairs per split of the CPU weight gradient (sconv_weight_grad_direct), measured on PoCL 3.1,
+# 50k surface sites, 2 Xeon cores shared with a training run (so relative figures): 64->64
+# 56.6 ms with the local-memory kernel, 55.9 / 49.5 / 47.1 / 52.8 ms at 512 / 1024 / 2048 / 4096
+# pairs; 164->64 276 ms against 176 / 138 / 146 / 149.
+WGRAD_SPLIT_PAIRS = 2048
 
 
 def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[bool] = None
@@ -635,19 +640,25 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
         return grad_w.torch().zero_()
     cfg = cfg or gemm_config(rt, cin, cout, dtype)
     defines = _defines(rt, dtype, cin, cout, cfg)
-    kern = rt.kernel(_PROGRAM, "sconv_weight_grad", defines)
-    tiles = (-(-cin // cfg.ri)) * (-(-cout // cfg.ct))
-    # Split the pairs of each offset so that the device has enough work-items; the partial sums
-    # are reduced in a fixed order, so the result does not depend on the split.
-    want = (8 * rt.limits.compute_units) if rt.limits.is_cpu else 64 * rt.limits.compute_units * 4
     per_offset = max(1, max(kmap.pairs_per_offset()))
-    nsplit = int(max(1, min(-(-want // (kvol * tiles)), per_offset // 256 or 1)))
+    ci_tiles = -(-cin // cfg.ri)
+    # The partial sums of the splits of each offset are reduced in a fixed order, so the result
+    # does not depend on the split.
+    if rt.limits.is_cpu:
+        kern = rt.kernel(_PROGRAM, "sconv_weight_grad_direct", defines)
+        nsplit = -(-per_offset // WGRAD_SPLIT_PAIRS)
+        local = (min(rt.local_size(kern, 256, 256), ci_tiles), 1, 1)
+    else:
+        # enough work-items for the device
+        kern = rt.kernel(_PROGRAM, "sconv_weight_grad", defines)
+        tiles = ci_tiles * (-(-cout // cfg.ct))
+        want = 64 * rt.limits.compute_units * 4
+        nsplit = int(max(1, min(-(-want // (kvol * tiles)), per_offset // 256 or 1)))
+        local = (min(rt.local_size(kern, 256, 256), 1 << (ci_tiles - 1).bit_length()), 1, 1)
     d_in, d_out, d_offs = kmap.device_arrays(rt)
     dx = rt.upload(x)
     dg = rt.upload(grad_out)
     part = grad_w if nsplit == 1 else rt.scratch((kvol * nsplit, cin, cout), dtype)
-    ci_tiles = -(-cin // cfg.ri)
-    local = (min(rt.local_size(kern, 256, 256), 1 << (ci_tiles - 1).bit_length()), 1, 1)
     rt.launch(kern, (ci_tiles, -(-cout // cfg.ct), kvol * nsplit), local, dx, dg,
               d_in, d_out, d_offs, kvol, nsplit, part)
     if nsplit > 1:
