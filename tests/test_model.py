@@ -154,7 +154,7 @@ def test_centroid_anchor_places_gaussians_at_the_points_mean_and_reaches_the_dep
     torch.testing.assert_close(grid.mean_points.detach(), centroids, rtol=0, atol=1e-5)
     # the head's last layer starts at ~0 (std 1e-3), so the offsets are ~0: means ~ centroids,
     # while the centroids are up to half a voxel from the centres
-    assert float((g.means - centroids).abs().max()) < 0.01 * grid.voxel_size
+    assert float((g.means.detach() - centroids).abs().max()) < 0.01 * grid.voxel_size
     assert float((centroids - grid.centers()).abs().max()) > 0.1 * grid.voxel_size
     g.means.square().sum().backward()
     grads = [p.grad for p in model.depth.refine[-1].parameters()]
@@ -162,7 +162,7 @@ def test_centroid_anchor_places_gaussians_at_the_points_mean_and_reaches_the_dep
     model.config.head.mean_anchor = "center"  # the paper's (and stored configs' default)
     with use_backend("torch"):
         g_c = model(images, Ks, viewmats, near, far)
-    assert float((g_c.means - grid.centers()).abs().max()) < 0.01 * grid.voxel_size
+    assert float((g_c.means.detach() - grid.centers()).abs().max()) < 0.01 * grid.voxel_size
     from volsplat_cl.model.heads import HeadConfig
     assert HeadConfig(kind="sh38").mean_anchor == "center"
     with pytest.raises(ValueError, match="mean_anchor must be one of"):
