@@ -278,7 +278,7 @@ def test_shipped_checkpoint_is_small_and_documented():
 
 def test_demo_on_the_shipped_checkpoint(tmp_path, capsys):
     """The README's main command end to end (short video). The shipped checkpoint (128² sh38,
-    0.02 voxels, centroid anchors) scored 20.19 dB on this scene (scene 0, 2 context views, 128²) with both
+    0.02 voxels, centroid anchors, four stages) scored 20.29 dB on this scene (scene 0, 2 context views, 128²) with both
     backends; the floor leaves 1 dB for other platforms' rounding."""
     rc = main(["demo", "--out", str(tmp_path / "demo"), "--video-frames", "4", "--quiet"])
     out = capsys.readouterr().out

@@ -140,11 +140,10 @@ def test_reconstruction_from_estimated_poses_scores_as_from_true_ones(
               "estimated": image_metrics(_render_targets(shipped, g, est.Ks[tgt],
                                                          est.viewmats[tgt]), gt)["psnr"]}
     # The goal is 1 dB. Measured 2026-12-15 with the focal length chosen over priors (1.5 %
-    # short): the 0.03-voxel sh38 checkpoint true 21.88 dB, estimated 21.01 (0.87 dB; 20.63
-    # with COLMAP's own 5 %-off focal length); the sharper centroid-anchored 0.02-voxel default
-    # true 21.98, estimated 20.92 (1.05 dB: the goal is missed by 0.05 dB). The bound guards
-    # that gap from growing.
-    assert abs(scores["estimated"] - scores["true"]) < 1.25, scores
+    # short): the shipped default true 21.68 dB, estimated 20.90 (0.77 dB); its third-stage
+    # checkpoint 21.98 / 20.92 (1.05), the 0.03-voxel one of release 780cb42 21.88 / 21.01
+    # (0.87; 20.63 with COLMAP's own 5 %-off focal length).
+    assert abs(scores["estimated"] - scores["true"]) < 1.0, scores
     assert scores["true"] > 12.0, scores
 
 
