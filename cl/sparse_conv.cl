@@ -490,6 +490,30 @@ __kernel void sconv_gather_rows(__global const real_t *x, __global const int *pa
     xg[(size_t)p * CIN + c] = x[(size_t)pair_in[p0 + p] * CIN + c];
 }
 
+/* The pairs [pb, pe) of split `ks % nsplit` of offset `ks / nsplit` (both weight-gradient
+ * kernels split an offset's pairs the same way). */
+inline void wgrad_split_range(__global const uint *offsets, const uint ks, const uint nsplit,
+                              uint *pb, uint *pe) {
+    const uint k = ks / nsplit, split = ks - k * nsplit;
+    const uint begin = offsets[k], count = offsets[k + 1] - begin;
+    const uint chunk = (count + nsplit - 1) / nsplit;
+    *pb = begin + min(count, split * chunk);
+    *pe = begin + min(count, (split + 1) * chunk);
+}
+
+/* dst[ci0 + i][ct0 + v * VW ...] = acc[i][v] for the rows and columns inside CIN x COUT. */
+inline void wgrad_store_partial(vec_t acc[RI][CTV], const uint ci0, const uint ct0,
+                                __global real_t *dst) {
+    UNROLL for (int i = 0; i < RI; ++i) {
+        if (ci0 + i >= CIN) break;
+        UNROLL for (int v = 0; v < CTV; ++v) {
+            const uint col = ct0 + v * VW;
+            if (col >= COUT) break;
+            VSTORE(acc[i][v], 0, dst + (size_t)(ci0 + i) * COUT + col);
+        }
+    }
+}
+
 /* Weight gradient: part[k, split][ci, co] = sum over the split's pairs of x[in][ci] * g[out][co].
  * Global (ceil(CIN / RI) rounded up to the local size, ceil(COUT / CT), kvol * nsplit), local
  * (L, 1, 1): a work-group shares one (offset, split, column tile); it stages the gradient rows of
@@ -504,10 +528,8 @@ __kernel void sconv_weight_grad(__global const real_t *x, __global const real_t 
     const uint ci0 = get_global_id(0) * RI, ct0 = get_group_id(1) * CT;
     const uint ks = get_group_id(2);
     const bool active = ci0 < CIN;
-    const uint k = ks / nsplit, split = ks - k * nsplit;
-    const uint begin = offsets[k], count = offsets[k + 1] - begin;
-    const uint chunk = (count + nsplit - 1) / nsplit;
-    const uint pb = begin + min(count, split * chunk), pe = begin + min(count, (split + 1) * chunk);
+    uint pb, pe;
+    wgrad_split_range(offsets, ks, nsplit, &pb, &pe);
     vec_t acc[RI][CTV];
     UNROLL for (int i = 0; i < RI; ++i)
         UNROLL for (int v = 0; v < CTV; ++v) acc[i][v] = (vec_t)(0);
@@ -536,15 +558,7 @@ __kernel void sconv_weight_grad(__global const real_t *x, __global const real_t 
         }
     }
     if (!active) return;
-    __global real_t *dst = part + (size_t)ks * CIN * COUT;
-    UNROLL for (int i = 0; i < RI; ++i) {
-        if (ci0 + i >= CIN) break;
-        UNROLL for (int v = 0; v < CTV; ++v) {
-            const uint col = ct0 + v * VW;
-            if (col >= COUT) break;
-            VSTORE(acc[i][v], 0, dst + (size_t)(ci0 + i) * COUT + col);
-        }
-    }
+    wgrad_store_partial(acc, ci0, ct0, part + (size_t)ks * CIN * COUT);
 }
 
 /* Weight gradient for CPU drivers: the partial sums of sconv_weight_grad with no local memory
@@ -560,10 +574,8 @@ __kernel void sconv_weight_grad_direct(__global const real_t *x, __global const 
     const uint ci0 = get_global_id(0) * RI, ct0 = get_group_id(1) * CT;
     const uint ks = get_group_id(2);
     if (ci0 >= CIN) return;
-    const uint k = ks / nsplit, split = ks - k * nsplit;
-    const uint begin = offsets[k], count = offsets[k + 1] - begin;
-    const uint chunk = (count + nsplit - 1) / nsplit;
-    const uint pb = begin + min(count, split * chunk), pe = begin + min(count, (split + 1) * chunk);
+    uint pb, pe;
+    wgrad_split_range(offsets, ks, nsplit, &pb, &pe);
     vec_t acc[RI][CTV];
     UNROLL for (int i = 0; i < RI; ++i)
         UNROLL for (int v = 0; v < CTV; ++v) acc[i][v] = (vec_t)(0);
@@ -578,15 +590,7 @@ __kernel void sconv_weight_grad_direct(__global const real_t *x, __global const 
                 acc[i][v] = MUL_ADD((vec_t)(a[i]), gv, acc[i][v]);
         }
     }
-    __global real_t *dst = part + (size_t)ks * CIN * COUT;
-    UNROLL for (int i = 0; i < RI; ++i) {
-        if (ci0 + i >= CIN) break;
-        UNROLL for (int v = 0; v < CTV; ++v) {
-            const uint col = ct0 + v * VW;
-            if (col >= COUT) break;
-            VSTORE(acc[i][v], 0, dst + (size_t)(ci0 + i) * COUT + col);
-        }
-    }
+    wgrad_store_partial(acc, ci0, ct0, part + (size_t)ks * CIN * COUT);
 }
 
 /* grad_w[k] = sum over splits of part[k, split], in split order. */
