@@ -306,13 +306,18 @@ def _throughput(case: Case, mode: str, ms: float) -> float:
 
 def bench_case(case: Case, repeats: int, opencl: bool,
                fp64: bool = True) -> List[Dict[str, object]]:
-    """Rows for (opencl fp32, opencl fp64, torch fp32) x (fwd, fwd+bwd) of one case (no OpenCL
-    fp64 rows where ``fp64`` is False: a device without cl_khr_fp64); every engine gets the
-    same ``repeats`` (one sample of the reference made --quick's speed-ups noise)."""
+    """Rows for (opencl fp32, opencl fp64, torch fp32, the case's peers in fp32) x (fwd,
+    fwd+bwd) of one case (no OpenCL fp64 rows where ``fp64`` is False: a device without
+    cl_khr_fp64); every engine is measured the same way, with the same ``repeats`` (one sample
+    of the reference made --quick's speed-ups noise)."""
     configs = [("torch", torch.float32)]
     if opencl:
         configs = ([("opencl", torch.float32)] + ([("opencl", torch.float64)] if fp64 else [])
                    + configs)
+    # (row name, dtype, call(state, backward)): our engines, then the peers on fp32
+    engines = [(backend, dtype, lambda state, backward, backend=backend:
+                case.call(state, backend, backward)) for backend, dtype in configs]
+    engines += [(name, torch.float32, peer) for name, peer in case.peers.items()]
     rows = []
     state64 = case.prepare(torch.float64)
     for mode in ("fwd", "fwd+bwd"):
@@ -320,35 +325,23 @@ def bench_case(case: Case, repeats: int, opencl: bool,
         want = [t.detach() for t in case.call(state64, "torch", backward)]
         base_ms = None
         mode_rows = []
-        for backend, dtype in configs:
+        for name, dtype, call in engines:
             state = case.prepare(dtype)
-            fn = lambda: case.call(state, backend, backward)  # noqa: E731
+            fn = lambda: call(state, backward)  # noqa: E731
             # the first call: warm-up (kernel builds), the result and the peak memory
             got: List[torch.Tensor] = []
             mem = peak_rss_growth_mib(lambda: got.extend(t.detach() for t in fn()))
             abs_err, rel_err = max_errors(got, want)
             del got
             t = time_stats(fn, repeats, warmup=0)
-            row = {"op": case.op, "size": case.size, "mode": mode, "backend": backend,
+            row = {"op": case.op, "size": case.size, "mode": mode, "backend": name,
                    "dtype": str(dtype).replace("torch.", ""), **t,
                    "max_abs_err": abs_err, "max_rel_err": rel_err,
                    "throughput": _throughput(case, mode, t["median_ms"]), "unit": case.unit,
                    "peak_mib": mem}
-            if backend == "torch":
+            if name == "torch":
                 base_ms = t["median_ms"]
             mode_rows.append(row)
-        for name, peer in case.peers.items():
-            state = case.prepare(torch.float32)
-            fn = lambda: peer(state, backward)  # noqa: E731
-            got = [t.detach() for t in fn()]
-            abs_err, rel_err = max_errors(got, want)
-            del got
-            t = time_stats(fn, repeats, warmup=0)
-            mode_rows.append({"op": case.op, "size": case.size, "mode": mode, "backend": name,
-                              "dtype": "float32", **t, "max_abs_err": abs_err,
-                              "max_rel_err": rel_err,
-                              "throughput": _throughput(case, mode, t["median_ms"]),
-                              "unit": case.unit, "peak_mib": float("nan")})
         for row in mode_rows:
             row["speedup_vs_torch"] = base_ms / row["median_ms"]
         rows += mode_rows
