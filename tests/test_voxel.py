@@ -135,6 +135,39 @@ def test_gradcheck_fp64():
     assert torch.autograd.gradcheck(fn, (feats,), eps=1e-6, atol=1e-8)
 
 
+def _inside_voxels(n, voxel_size, dtype=torch.float32):
+    """Points at least 0.2 voxel from every voxel face: a finite-difference step cannot move
+    one into another voxel, so the voxel assignment stays fixed under gradcheck."""
+    ijk = torch.randint(-4, 4, (n, 3)).to(dtype)
+    return (ijk + (torch.rand(n, 3, dtype=dtype) - 0.5) * 0.6) * voxel_size
+
+
+@requires_opencl
+def test_mean_points_gradcheck_fp64():
+    requires_fp64()
+    pts = _inside_voxels(80, 0.1, torch.float64).requires_grad_(True)
+    feats = torch.randn(80, 2, dtype=torch.float64, requires_grad=True)
+    batch = torch.randint(0, 2, (80,))
+
+    def fn(p, f):
+        g = voxel_scatter_mean(p, f, 0.1, batch_index=batch, backend="opencl")
+        return g.feats, g.mean_points
+    assert torch.autograd.gradcheck(fn, (pts, feats), eps=1e-6, atol=1e-8)
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("opencl", marks=requires_opencl)])
+def test_mean_points_gradient(backend):
+    # d mean_points / d points is 1/count for a point's own voxel and 0 elsewhere; a float32
+    # reciprocal of a count below 2^24 is within 1 ulp.
+    pts = _clustered(3000).requires_grad_(True)
+    g = voxel_scatter_mean(pts, torch.randn(3000, 5), 0.1, backend=backend)
+    upstream = torch.randn_like(g.mean_points)
+    (grad,) = torch.autograd.grad((g.mean_points * upstream).sum(), pts)
+    counts = g.counts[g.point_to_voxel].to(torch.float32)
+    torch.testing.assert_close(grad, upstream[g.point_to_voxel] / counts[:, None],
+                               rtol=1e-6, atol=0)
+
+
 @requires_opencl
 def test_gradient_matches_reference_fp32():
     pts = _clustered(2000)

@@ -57,15 +57,11 @@ class Lifter(nn.Module):
 
     def forward(self, images, depth, confidence, fused, Ks, viewmats, near, far) -> VoxelGrid:
         """The voxel grid of every pixel's features; its ``mean_points`` (the voxels' centroids)
-        carry the gradient back to the depth: the points ride along as 3 more feature channels,
-        since the op differentiates its features, not its points."""
+        carry the gradient back to the depth."""
         b, v, _, H, W = images.shape
         pix = self.pixel_features(images, depth, confidence, fused, near, far)
         c = pix.shape[1]
         points = unproject_depth(depth, Ks, viewmats).reshape(-1, 3)
         feats = pix.view(b, v, c, H, W).permute(0, 1, 3, 4, 2).reshape(-1, c)
         batch = torch.arange(b).repeat_interleave(v * H * W)
-        grid = voxel_scatter_mean(points, torch.cat([feats, points.to(feats.dtype)], 1),
-                                  self.cfg.voxel_size, batch_index=batch)
-        return dataclasses.replace(grid, feats=grid.feats[:, :c].contiguous(),
-                                   mean_points=grid.feats[:, c:].contiguous())
+        return voxel_scatter_mean(points, feats, self.cfg.voxel_size, batch_index=batch)

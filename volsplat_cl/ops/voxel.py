@@ -78,7 +78,7 @@ def _empty_grid(points, feats, voxel_size) -> VoxelGrid:
     return VoxelGrid(coords=torch.zeros(0, 4, dtype=torch.int32),
                      feats=feats.new_zeros(0, feats.shape[1]) + feats.sum() * 0,
                      counts=torch.zeros(0, dtype=torch.int32),
-                     mean_points=points.new_zeros(0, 3),
+                     mean_points=points.new_zeros(0, 3) + points.sum() * 0,
                      point_to_voxel=torch.zeros(0, dtype=torch.int64),
                      voxel_size=voxel_size, batch_size=0)
 
@@ -89,7 +89,8 @@ def _empty_grid(points, feats, voxel_size) -> VoxelGrid:
 
 def voxel_scatter_mean_reference(points: torch.Tensor, feats: torch.Tensor, voxel_size: float,
                                  batch_index: Optional[torch.Tensor] = None) -> VoxelGrid:
-    """The same function in plain torch ops (differentiable through index_add)."""
+    """The same function in plain torch ops (differentiable through index_add: feats and
+    mean_points; the voxel assignment is piecewise constant in the points)."""
     voxel_size = _check_inputs(points, feats, voxel_size, batch_index, check_finite=True)
     if points.shape[0] == 0:
         return _empty_grid(points, feats, voxel_size)
@@ -112,7 +113,7 @@ def voxel_scatter_mean_reference(points: torch.Tensor, feats: torch.Tensor, voxe
     m = uniq.shape[0]
     sums = torch.zeros(m, feats.shape[1], dtype=feats.dtype).index_add(0, inverse, feats)
     mean_feats = sums / counts[:, None].to(feats.dtype)
-    point_sums = torch.zeros(m, 3, dtype=points.dtype).index_add(0, inverse, points.detach())
+    point_sums = torch.zeros(m, 3, dtype=points.dtype).index_add(0, inverse, points)
     mean_points = point_sums / counts[:, None].to(points.dtype)
     k = uniq % s[2]
     rest = uniq // s[2]
@@ -240,16 +241,22 @@ class _VoxelScatterMeanOpenCL(torch.autograd.Function):
             points, feats, voxel_size, batch_index)
         ctx.save_for_backward(p2v, counts)
         ctx.batch_size = batch_size
-        ctx.mark_non_differentiable(coords, counts, mean_points, p2v)
+        ctx.mark_non_differentiable(coords, counts, p2v)
+        ctx.set_materialize_grads(False)  # an unused output's gradient stays None: no launch
         return out, coords, counts, mean_points, p2v
 
     @staticmethod
-    def backward(ctx, grad_out, *_):
+    def backward(ctx, grad_out, _coords, _counts, grad_mean_points, _p2v):
+        # both outputs are segment means, so both gradients are the same kernel: each point
+        # gets its voxel's upstream row over the voxel's count
         p2v, counts = ctx.saved_tensors
-        grad = None
+        grad_feats = grad_points = None
         if ctx.needs_input_grad[0]:
-            grad = _voxel_backward_opencl(grad_out, p2v, counts)
-        return grad, None, None, None
+            grad_feats = (_voxel_backward_opencl(grad_out, p2v, counts) if grad_out is not None
+                          else None)
+        if ctx.needs_input_grad[1] and grad_mean_points is not None:
+            grad_points = _voxel_backward_opencl(grad_mean_points, p2v, counts)
+        return grad_feats, grad_points, None, None
 
 
 def voxel_scatter_mean(points: torch.Tensor, feats: torch.Tensor, voxel_size: float,
@@ -257,8 +264,9 @@ def voxel_scatter_mean(points: torch.Tensor, feats: torch.Tensor, voxel_size: fl
                        backend: Optional[str] = None) -> VoxelGrid:
     """Average ``feats`` of the points falling in each voxel (i, j, k) = round(points / voxel_size).
 
-    points [P,3] and feats [P,C] float32/float64 (feats carries the gradient); batch_index [P]
-    int (>= 0) keeps scenes of a batch apart. Returns a :class:`VoxelGrid` sorted by (b, i, j, k).
+    points [P,3] and feats [P,C] float32/float64; batch_index [P] int (>= 0) keeps scenes of a
+    batch apart. Gradients flow to feats (through ``feats``) and to points (through
+    ``mean_points``, the voxels' centroids); the voxel assignment itself has none. Returns a :class:`VoxelGrid` sorted by (b, i, j, k).
     """
     tensors = [t for t in (points, feats, batch_index) if isinstance(t, torch.Tensor)]
     dtype = feats.dtype if isinstance(feats, torch.Tensor) else None
