@@ -82,6 +82,31 @@ def test_ranking_is_by_speedup_not_by_time(monkeypatch):
     assert "[0] 5.00x (40.0 ms)" in why and "[1] 3.00x" in why and "planted failure" in why
 
 
+def test_a_verdict_calibrated_on_a_busy_machine_is_retaken_when_quiet(tmp_path, monkeypatch):
+    # Kept while the machine is still busy (a re-take would be no better), dropped once it is
+    # quiet; a quiet verdict is kept whatever the load now. The listing shows it either way.
+    monkeypatch.setenv("VOLSPLAT_CACHE", str(tmp_path))
+    Info = collections.namedtuple("Info", "platform name version driver")
+    cl_dir = runtime.find_cl_dir()
+    verdicts = {"busy": Info("p", "busy device", "OpenCL 3.0", "1"),
+                "quiet": Info("p", "quiet device", "OpenCL 3.0", "1")}
+    for what, info in verdicts.items():
+        key = device_choice.fingerprint(info, cl_dir)
+        path = device_choice._verdict_path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        load = 2 * device_choice.BUSY_LOAD_PER_CPU if what == "busy" else 0.1
+        path.write_text(json.dumps({"fingerprint": key, "trusted": True, "speedup": 2.0,
+                                    "load_per_cpu": load}))
+    for now, kept in ((3.0, True), (0.2, False), (None, True)):
+        monkeypatch.setattr(device_choice, "load_per_cpu", lambda now=now: now)
+        assert (device_choice.cached_verdict(verdicts["busy"], cl_dir) is not None) == kept
+        assert device_choice.cached_verdict(verdicts["quiet"], cl_dir) is not None
+        assert device_choice.cached_verdict(verdicts["busy"], cl_dir, retake_busy=False)
+    assert device_choice.calibrated_busy({"load_per_cpu": 1.0})
+    assert not device_choice.calibrated_busy({"load_per_cpu": 0.3})
+    assert not device_choice.calibrated_busy({})  # verdicts from before the load was recorded
+
+
 @pytest.fixture
 def planted_cache(tmp_path, monkeypatch):
     """A private verdict cache for this process; the process's runtime is chosen afresh after."""

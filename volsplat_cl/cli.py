@@ -53,8 +53,9 @@ def _cmd_devices(args: argparse.Namespace) -> int:
         print(f"      fp64 {'yes' if lim.fp64 else 'no'}, fp16 {'yes' if lim.fp16 else 'no'}, "
               f"int64 atomics {'yes' if lim.int64_atomics else 'no'}, "
               f"host-unified memory {'yes' if lim.host_unified_memory else 'no'}")
-        verdict = checked.get(d.index) or device_choice.cached_verdict(d, cl_dir)
-        print(f"      self-test: {_verdict_line(verdict, d, runtime)}")
+        verdict = checked.get(d.index) or device_choice.cached_verdict(d, cl_dir,
+                                                                       retake_busy=False)
+        print(f"      self-test: {_verdict_line(verdict, d)}")
     if rt is not None:
         print(f"chosen: [{chosen}] {rt.device_name}: {rt.choice_reason}")
         if rt.limits != rt.info.limits:
@@ -62,15 +63,19 @@ def _cmd_devices(args: argparse.Namespace) -> int:
     return 0 if all(v.get("trusted") for v in checked.values()) else 1
 
 
-def _verdict_line(verdict, device, runtime) -> str:
+def _verdict_line(verdict, device) -> str:
+    from . import device_choice
+
     if runtime._is_simulator(device):
         return "not run (a simulator)"
     if verdict is None:
         return "not run yet for this driver and these kernels (volsplat-cl devices --check)"
     if verdict.get("trusted"):
+        busy = (f", on a busy machine (load {float(verdict['load_per_cpu']):.2f} per CPU): "
+                "re-taken when it is quiet" if device_choice.calibrated_busy(verdict) else "")
         return (f"trustworthy ({verdict.get('reason')}; calibration "
                 f"{float(verdict.get('calibration_ms') or 0):.1f} ms, "
-                f"{float(verdict.get('speedup') or 0):.2f}x the torch reference)")
+                f"{float(verdict.get('speedup') or 0):.2f}x the torch reference{busy})")
     return f"NOT trustworthy: {verdict.get('reason')}"
 
 

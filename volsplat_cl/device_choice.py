@@ -12,6 +12,11 @@ Among trusted devices the default is the one with the largest calibration speedu
 sparse-convolution forward+backward, the hottest kernel in training, against the torch reference
 timed in the same rounds), whatever its type or place in the platform list.
 
+Other work on the machine changes that ranking (two trainings running once made pip's PoCL 3.0
+outrank Debian's 3.1, which is 1.4x faster on a quiet machine), so a verdict records the load
+it was calibrated under; one taken on a busy machine is re-taken by the first process that
+finds the machine quiet.
+
 This module takes the runtime's DeviceInfo records and imports nothing from the runtime.
 """
 from __future__ import annotations
@@ -33,6 +38,22 @@ SELFTEST_TIMEOUT_S = 900
 _MARK = "VOLSPLAT_SELFTEST "
 # Variables that would make the self-test process test something else than the device as is.
 _CHILD_UNSET = ("VOLSPLAT_CL_LIMITS", "VOLSPLAT_CL_SYNC", "VOLSPLAT_BACKEND")
+# Busy: more than half the CPUs' worth of runnable work over the last minute. The calibration
+# times the device and the torch reference on every core, so that much other work skews it.
+BUSY_LOAD_PER_CPU = 0.5
+
+
+def load_per_cpu() -> Optional[float]:
+    """The 1-minute load average over the CPU count (None where the OS has no load average)."""
+    try:
+        return os.getloadavg()[0] / (os.cpu_count() or 1)
+    except (AttributeError, OSError):
+        return None
+
+
+def calibrated_busy(verdict: Dict[str, object]) -> bool:
+    load = verdict.get("load_per_cpu")
+    return isinstance(load, (int, float)) and load > BUSY_LOAD_PER_CPU
 
 
 def _sources_hash(cl_dir: pathlib.Path) -> str:
@@ -55,13 +76,22 @@ def _verdict_path(key: str) -> pathlib.Path:
     return cache_dir() / "devices" / (hashlib.sha256(key.encode()).hexdigest()[:24] + ".json")
 
 
-def cached_verdict(info, cl_dir: pathlib.Path) -> Optional[Dict[str, object]]:
+def cached_verdict(info, cl_dir: pathlib.Path, retake_busy: bool = True
+                   ) -> Optional[Dict[str, object]]:
+    """The stored verdict, or None when there is none for this fingerprint, or when it was
+    calibrated on a busy machine that is quiet now (``retake_busy``: then it is worth re-taking)."""
     key = fingerprint(info, cl_dir)
     try:
         verdict = json.loads(_verdict_path(key).read_text())
     except (OSError, ValueError):
         return None
-    return verdict if verdict.get("fingerprint") == key else None
+    if verdict.get("fingerprint") != key:
+        return None
+    if retake_busy and calibrated_busy(verdict):
+        now = load_per_cpu()
+        if now is not None and now <= BUSY_LOAD_PER_CPU:
+            return None
+    return verdict
 
 
 def run_selftest(info, cl_dir: pathlib.Path) -> Dict[str, object]:
@@ -71,6 +101,7 @@ def run_selftest(info, cl_dir: pathlib.Path) -> Dict[str, object]:
     env = {k: v for k, v in os.environ.items() if k not in _CHILD_UNSET}
     env.update(VOLSPLAT_CL_DEVICE=str(info.index), VOLSPLAT_CL_SKIP_SELFTEST="1")
     cache = True
+    load = load_per_cpu()  # the other work's: the child has not started yet
     try:
         out = subprocess.run([sys.executable, "-m", "volsplat_cl.selftest"], env=env,
                              capture_output=True, text=True, timeout=SELFTEST_TIMEOUT_S)
@@ -85,7 +116,7 @@ def run_selftest(info, cl_dir: pathlib.Path) -> Dict[str, object]:
         verdict = {"trusted": False, "cases": [],
                    "reason": f"the self-test took over {SELFTEST_TIMEOUT_S} s"}
         cache = False
-    verdict.update(fingerprint=key, label=info.label)
+    verdict.update(fingerprint=key, label=info.label, load_per_cpu=load)
     if cache:
         try:
             path = _verdict_path(key)
