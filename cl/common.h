@@ -10,12 +10,14 @@
 
 #ifdef REAL_IS_DOUBLE
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
+#define REAL_NAME double  /* for vector type names: CAT(REAL_NAME, 8) -> double8 */
 typedef double real_t;
 typedef double2 real2_t;
 typedef double4 real4_t;
 #define REAL_C(x) (x)
 #define REAL_MAX DBL_MAX
 #else
+#define REAL_NAME float
 typedef float real_t;
 typedef float2 real2_t;
 typedef float4 real4_t;

@@ -100,7 +100,12 @@ __kernel void voxel_segment_starts(__global const uint *heads, __global const ui
 #endif
 
 /* out[v, c] = mean of feats[perm[t], c] over t in [starts[v], starts[v+1]) for the channels
- * c0 .. c0 + CHANNEL_VEC - 1 of this work-item; dim 0 = channel block, dim 1 = voxel. */
+ * c0 .. c0 + CHANNEL_VEC - 1 of this work-item; dim 0 = channel block, dim 1 = voxel.
+ * A full block keeps its Kahan sums in one vector each (CHANNEL_VEC lanes): an array of
+ * per-lane sums went to private memory on CPU drivers and ran at a tenth of the bandwidth. */
+#if CHANNEL_VEC > 1
+#define REAL_VEC CAT(REAL_NAME, CHANNEL_VEC)
+#endif
 __kernel void voxel_reduce_feats(__global const real_t *feats, __global const uint *perm,
                                  __global const uint *starts, const uint m, const uint c_total,
                                  __global real_t *out, __global int *err) {
@@ -109,27 +114,38 @@ __kernel void voxel_reduce_feats(__global const real_t *feats, __global const ui
     if (c0 >= c_total || v >= m) return;
     const uint nc = MIN_OF((uint)CHANNEL_VEC, c_total - c0);
     const uint begin = starts[v], end = starts[v + 1];
+    const real_t count = (real_t)(end - begin);
+    __global real_t *dst = out + (size_t)v * c_total + c0;
+#if CHANNEL_VEC > 1
+    if (nc == CHANNEL_VEC) {
+        REAL_VEC sum = (REAL_VEC)(REAL_C(0.0)), comp = sum, bad = sum;
+        for (uint t = begin; t < end; ++t) {
+            const REAL_VEC x = VEC_LOAD(REAL_VEC, CHANNEL_VEC, 0,
+                                        feats + (size_t)perm[t] * c_total + c0);
+            bad += x - x;  /* 0 while every x is finite, NaN from the first that is not */
+            const REAL_VEC y = x - comp;
+            const REAL_VEC s = sum + y;
+            comp = (s - sum) - y;
+            sum = s;
+        }
+        const REAL_VEC mean = sum / count;
+        VEC_STORE(REAL_VEC, CHANNEL_VEC, mean, 0, dst);
+        if (any(isnan(bad))) atomic_or(err, ERR_FEAT_NONFINITE);
+        return;
+    }
+#endif
     kahan_t acc[CHANNEL_VEC];
     for (int q = 0; q < CHANNEL_VEC; ++q) acc[q].sum = acc[q].comp = REAL_C(0.0);
     int finite = 1;
     for (uint t = begin; t < end; ++t) {
         __global const real_t *row = feats + (size_t)perm[t] * c_total + c0;
-        if (nc == CHANNEL_VEC) { /* full block: a fixed trip count the compiler vectorises */
-            for (int q = 0; q < CHANNEL_VEC; ++q) {
-                finite &= IS_FINITE(row[q]);
-                kahan_add(&acc[q], row[q]);
-            }
-        } else {
-            for (uint q = 0; q < nc; ++q) {
-                finite &= IS_FINITE(row[q]);
-                kahan_add(&acc[q], row[q]);
-            }
+        for (uint q = 0; q < nc; ++q) {
+            finite &= IS_FINITE(row[q]);
+            kahan_add(&acc[q], row[q]);
         }
     }
     /* The input check rides along the one read of every feature. */
     if (!finite) atomic_or(err, ERR_FEAT_NONFINITE);
-    const real_t count = (real_t)(end - begin);
-    __global real_t *dst = out + (size_t)v * c_total + c0;
     for (uint q = 0; q < nc; ++q) dst[q] = acc[q].sum / count;
 }
 

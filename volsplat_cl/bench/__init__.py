@@ -152,12 +152,11 @@ def voxel_cases(quick: bool) -> List[Case]:
     shapes = [(6 * 64 * 64, 64)] if quick else [(6 * 256 * 256, 64), (6 * 256 * 256, 164)]
     cases = []
     for p, c in shapes:
-        # fp32-representable points: fp32 and fp64 see the same input, so the error column
-        # measures the op; a point within an ulp of a voxel boundary can still round into
-        # the neighbour voxel in fp32 (x / voxel_size rounds differently): that voxel's mean
-        # then differs by O(1), in the torch fp32 reference too (an fp32 property, not a
-        # kernel error; bench/voxel.py compares against the fp32 reference: exact)
-        pts = bv.surface_points(p).float().double()
+        # fp32-representable points, none within 1e-4 voxel of a voxel face: fp32 and fp64 see
+        # the same input and put every point in the same voxel (x / voxel_size rounds
+        # differently in fp32 within an ulp of a face, and that voxel's mean then differs by
+        # O(1), in the torch fp32 reference too), so the error column measures the op
+        pts = bv.away_from_faces(bv.surface_points(p).double(), 0.04).float().double()
         feats = torch.randn(p, c, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
 
         def prepare(dtype, pts=pts, feats=feats):

@@ -38,6 +38,17 @@ def surface_points(n: int, seed: int = 0) -> torch.Tensor:
     return pts + 0.005 * torch.randn(n, 3, generator=g)
 
 
+def away_from_faces(points: torch.Tensor, voxel_size: float, margin: float = 1e-4
+                    ) -> torch.Tensor:
+    """``points`` with those within ``margin`` voxels of a voxel face moved 2 x ``margin``
+    voxels inward (a 1e-6 m nudge at 0.04: the distribution is unchanged)."""
+    q = points / voxel_size
+    off = q - torch.round(q)  # in [-0.5, 0.5]; +-0.5 on a face
+    near = (0.5 - off.abs()) < margin
+    return points - torch.where(near, torch.sign(off) * 2 * margin * voxel_size,
+                                torch.zeros_like(points))
+
+
 def run(quick: bool = False):
     torch.set_num_threads(max(1, torch.get_num_threads()))
     n = 6 * 128 * 128 if quick else 6 * 256 * 256
