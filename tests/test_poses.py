@@ -140,7 +140,8 @@ def test_reconstruction_from_estimated_poses_scores_as_from_true_ones(
               "estimated": image_metrics(_render_targets(shipped, g, est.Ks[tgt],
                                                          est.viewmats[tgt]), gt)["psnr"]}
     # The goal is 1 dB. Measured 2026-12-15 with the focal length chosen over priors (1.5 %
-    # short): the shipped default true 21.68 dB, estimated 20.90 (0.77 dB); its third-stage
+    # short): the shipped default (five stages) true 21.05 dB, estimated 20.26 (0.79 dB); the
+    # four-stage one of release d8b9e21 21.68 / 20.90 (0.77); its third-stage
     # checkpoint 21.98 / 20.92 (1.05), the 0.03-voxel one of release 780cb42 21.88 / 21.01
     # (0.87; 20.63 with COLMAP's own 5 %-off focal length).
     assert abs(scores["estimated"] - scores["true"]) < 1.0, scores
