@@ -30,7 +30,6 @@
  * its buffers), so every geometry function switches contraction off for itself. */
 #pragma OPENCL FP_CONTRACT ON
 
-
 /* VLOAD/VSTORE touch packed rows of device buffers: CP is a multiple of VEC and OpenCL aligns
  * buffers to CL_DEVICE_MEM_BASE_ADDR_ALIGN (at least the largest vector type), so every row is
  * vector-aligned and is read with whole aligned vector loads. PSTORE writes private arrays. */

@@ -102,7 +102,8 @@ __kernel void voxel_segment_starts(__global const uint *heads, __global const ui
 /* out[v, c] = mean of feats[perm[t], c] over t in [starts[v], starts[v+1]) for the channels
  * c0 .. c0 + CHANNEL_VEC - 1 of this work-item; dim 0 = channel block, dim 1 = voxel.
  * A full block keeps its Kahan sums in one vector each (CHANNEL_VEC lanes): an array of
- * per-lane sums went to private memory on CPU drivers and ran at a tenth of the bandwidth. */
+ * per-lane sums went to private memory on CPU drivers (the op's forward: 85 -> 70 ms at 393k
+ * points x 64 channels on PoCL 3.1). */
 #if CHANNEL_VEC > 1
 #define REAL_VEC CAT(REAL_NAME, CHANNEL_VEC)
 #endif
