@@ -87,7 +87,7 @@ def test_group_norm_of_one_scene_matches_the_batched_form():
         norm.bias.copy_(torch.linspace(-1.0, 1.0, 8))
     first = coords[:, 0] == coords[0, 0]
     other = coords.clone()
-    other[:, 0] = 1 - (coords[:, 0] == coords[0, 0]).int()  # two scenes, the first one as 0
+    other[:, 0] = (~first).int()  # two scenes, the first one as 0
     x = feats[first].clone().requires_grad_()
     x_batched = feats.clone().requires_grad_()
     one = norm(x, coords[first])

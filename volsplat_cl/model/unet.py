@@ -145,9 +145,9 @@ class SparseGroupNorm(nn.Module):
             # one scene (inference): one reduction and one fused multiply-add per row; the
             # scatter form below took 0.4 s of the U-Net's 1.7 s at 6 views of 256² (296k
             # voxels)
-            var, mean = torch.var_mean(feats.reshape(m, self.groups, c // self.groups),
-                                       dim=(0, 2), correction=0)
             per = c // self.groups
+            var, mean = torch.var_mean(feats.reshape(m, self.groups, per), dim=(0, 2),
+                                       correction=0)
             scale = torch.rsqrt(var + self.eps).repeat_interleave(per) * self.weight
             return torch.addcmul(self.bias - mean.repeat_interleave(per) * scale, feats, scale)
         _, batch = torch.unique(scene, return_inverse=True)

@@ -251,9 +251,8 @@ class _VoxelScatterMeanOpenCL(torch.autograd.Function):
         # gets its voxel's upstream row over the voxel's count
         p2v, counts = ctx.saved_tensors
         grad_feats = grad_points = None
-        if ctx.needs_input_grad[0]:
-            grad_feats = (_voxel_backward_opencl(grad_out, p2v, counts) if grad_out is not None
-                          else None)
+        if ctx.needs_input_grad[0] and grad_out is not None:
+            grad_feats = _voxel_backward_opencl(grad_out, p2v, counts)
         if ctx.needs_input_grad[1] and grad_mean_points is not None:
             grad_points = _voxel_backward_opencl(grad_mean_points, p2v, counts)
         return grad_feats, grad_points, None, None
@@ -266,7 +265,8 @@ def voxel_scatter_mean(points: torch.Tensor, feats: torch.Tensor, voxel_size: fl
 
     points [P,3] and feats [P,C] float32/float64; batch_index [P] int (>= 0) keeps scenes of a
     batch apart. Gradients flow to feats (through ``feats``) and to points (through
-    ``mean_points``, the voxels' centroids); the voxel assignment itself has none. Returns a :class:`VoxelGrid` sorted by (b, i, j, k).
+    ``mean_points``, the voxels' centroids); the voxel assignment itself has none. Returns a
+    :class:`VoxelGrid` sorted by (b, i, j, k).
     """
     tensors = [t for t in (points, feats, batch_index) if isinstance(t, torch.Tensor)]
     dtype = feats.dtype if isinstance(feats, torch.Tensor) else None
