@@ -12,7 +12,7 @@ from volsplat_cl.data import packaged_test_split, read_raw_chunk, write_index, w
 from volsplat_cl.model.geometry import unproject_depth
 from volsplat_cl.model.volsplat import VolSplatConfig
 from volsplat_cl.train import (StepExamples, TrainConfig, _collate, _RankSlots, apply_overrides,
-                               build_model, candidate_cross_entropy, compute_loss, flip_views,
+                               build_model, candidate_cross_entropy, check_config, compute_loss, flip_views,
                                photometric_jitter, render_targets, train)
 
 
@@ -139,6 +139,35 @@ def test_context_view_count_is_drawn_per_example_and_reproducible(one_scene):
     for e in (0, 5, 11):
         assert torch.equal(ds[e]["context"]["index"], again[e]["context"]["index"])
         assert torch.equal(ds[e]["context"]["images"], again[e]["context"]["images"])
+
+
+def test_near_far_jitter_scales_within_bounds_and_keeps_the_examples(one_scene):
+    plain = StepExamples(_tiny(data=one_scene, photometric_aug=True))
+    jit = StepExamples(_tiny(data=one_scene, photometric_aug=True, near_far_jitter=2.0))
+    val = StepExamples(_tiny(data=one_scene, near_far_jitter=2.0), stage="val")
+    scales = []
+    for e in range(32):
+        a, b = plain[e], jit[e]
+        # drawn after everything else: the same views, images and poses as without it
+        assert torch.equal(a["context"]["images"], b["context"]["images"])
+        assert torch.equal(a["target"]["index"], b["target"]["index"])
+        near, far = b["context"]["near"], b["context"]["far"]
+        assert bool((near == near[0]).all() and (far == far[0]).all())  # one range per example
+        assert torch.equal(b["target"]["near"][:1], near[:1])
+        scales.append((float(near[0]) / 0.5, float(far[0]) / 10.0))
+        assert float(val[e]["context"]["near"][0]) == 0.5  # validation keeps the fixed range
+    s = torch.tensor(scales).log2()
+    assert bool((s.abs() <= 1 + 1e-6).all())
+    # log-uniform in [-1, 1]: 32 draws span most of it, and near and far move independently
+    assert float(s.min()) < -0.5 and float(s.max()) > 0.5
+    assert abs(float(torch.corrcoef(s.T)[0, 1])) < 0.6
+
+
+def test_near_far_jitter_that_could_cross_near_and_far_is_refused(one_scene, tmp_path):
+    with pytest.raises(ValueError, match="--near-far-jitter"):
+        check_config(_tiny(data=one_scene, near=1.0, far=4.0, near_far_jitter=2.5))
+    with pytest.raises(ValueError, match="--near-far-jitter"):
+        check_config(_tiny(data=one_scene, near_far_jitter=0.5))
 
 
 def test_photometric_jitter_is_bounded_per_view_and_reproducible():

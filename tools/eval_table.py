@@ -30,6 +30,10 @@ def main(argv=None) -> int:
     p.add_argument("--backend", default=None, choices=BACKENDS)
     p.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="image size (default: each checkpoint's training size)")
+    p.add_argument("--near", type=float, default=None,
+                   help="nearest depth of the cost volume (default: each checkpoint's)")
+    p.add_argument("--far", type=float, default=None,
+                   help="farthest depth of the cost volume (default: each checkpoint's)")
     args = p.parse_args(argv)
     data = args.data or str(packaged_test_split())
     rows = []
@@ -40,8 +44,8 @@ def main(argv=None) -> int:
         loaded = load_model(path)
         for ctx in args.contexts:
             index = os.path.join(data, f"evaluation_index_ctx{ctx}.json")
-            result = evaluate(loaded, data, index, image_size=args.size, backend=args.backend,
-                              progress=False)
+            result = evaluate(loaded, data, index, image_size=args.size, near=args.near,
+                              far=args.far, backend=args.backend, progress=False)
             save_eval(result, os.path.join(args.out, f"{label}_ctx{ctx}"))
             m = result["mean"]
             rows.append({"model": label, "head": loaded.model.config.head.kind,

@@ -222,9 +222,13 @@ def _add_inference_commands(sub) -> None:
     p.add_argument("--out", default=None, help="directory for metrics.json and metrics.md")
     p.add_argument("--size", type=image_size, default=None,
                    help="image size N or HxW (default: the checkpoint's training size)")
-    p.add_argument("--near", type=float, default=None)
-    p.add_argument("--far", type=float, default=None)
-    p.add_argument("--lpips-net", choices=["vgg", "alex"], default="vgg")
+    p.add_argument("--near", type=float, default=None,
+                   help="nearest depth of the cost volume, scene units (default: the "
+                   "checkpoint's)")
+    p.add_argument("--far", type=float, default=None,
+                   help="farthest depth of the cost volume (default: the checkpoint's)")
+    p.add_argument("--lpips-net", choices=["vgg", "alex"], default="vgg",
+                   help="LPIPS network of the metric (default vgg)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_eval)
 

@@ -48,6 +48,9 @@ class TrainConfig:
     gap_warm_up_steps: int = 0
     near: float = 0.5
     far: float = 10.0
+    # > 1: each training example's near and far, each scaled by its own log-uniform factor in
+    # [1/J, J], so the depth cannot be learned as a place within one fixed candidate range
+    near_far_jitter: float = 1.0
     voxel_size: Optional[float] = None   # None: the preset's
     model_overrides: str = ""            # "depth.ncc_prior=false,lift.channels=48": model config fields
     batch_size: int = 1                  # per process
@@ -102,6 +105,7 @@ class StepExamples(Dataset):
             for v in views]
         self.flip = cfg.flip and stage == "train"
         self.augment = cfg.photometric_aug and stage == "train"
+        self.near_far_jitter = cfg.near_far_jitter if stage == "train" else 1.0
         self._chunks = ChunkCache(cache_chunks)
         self.examples_per_step = 1
 
@@ -132,6 +136,11 @@ class StepExamples(Dataset):
             out["context"], out["target"] = flip_views(out["context"]), flip_views(out["target"])
         if self.augment:
             out["context"]["images"] = photometric_jitter(out["context"]["images"], gen)
+        if self.near_far_jitter > 1:  # drawn last: the examples stay those of an unjittered run
+            scale = self.near_far_jitter ** (2 * torch.rand(2, generator=gen, dtype=torch.float64) - 1)
+            for part in ("context", "target"):
+                out[part]["near"] = out[part]["near"] * float(scale[0])
+                out[part]["far"] = out[part]["far"] * float(scale[1])
         return out
 
 
@@ -589,6 +598,8 @@ OPTION_HELP = {
                          "(default %(default)s: from the start)",
     "near": "nearest depth of the cost volume, world units (default %(default)s)",
     "far": "farthest depth of the cost volume, world units (default %(default)s)",
+    "near_far_jitter": "scale each training example's near and far by its own log-uniform "
+                       "factor in [1/J, J] (default %(default)s: fixed)",
     "voxel_size": "voxel edge, world units (default: the preset's)",
     "model_overrides": "model config fields to change, e.g. 'depth.ncc_prior=false,"
                        "depth.num_depths=32' (ablations; default: none)",
@@ -666,6 +677,12 @@ def check_config(cfg: TrainConfig) -> None:
         raise ValueError(f"--image-size: expected two positive multiples of 4, got {list(size)}")
     if not 0 < cfg.near < cfg.far < float("inf"):
         raise ValueError(f"--near/--far: expected 0 < near < far, got {cfg.near} and {cfg.far}")
+    if not cfg.near_far_jitter >= 1:
+        raise ValueError(f"--near-far-jitter: expected >= 1, got {cfg.near_far_jitter}")
+    if not cfg.near * cfg.near_far_jitter < cfg.far / cfg.near_far_jitter:
+        raise ValueError(f"--near-far-jitter: expected near·J < far/J so every draw keeps "
+                         f"near < far, got J={cfg.near_far_jitter} with near {cfg.near} and "
+                         f"far {cfg.far}")
     if cfg.voxel_size is not None and not cfg.voxel_size > 0:
         raise ValueError(f"--voxel-size: expected > 0, got {cfg.voxel_size}")
     at_least = {"context_views": 2, "target_views": 1, "min_gap": 1, "batch_size": 1, "steps": 1,
