@@ -5,8 +5,9 @@
  * once (radix_sort_pairs in scan_sort.cl). Forward maps visit their queries in that order
  * (kmap_query_sorted): for a fixed (dx, dy) the input sites then increase along the queries, so
  * a work-item walks a chunk of queries and the sorted keys together (galloping), and the z of
- * one run are consecutive keys. It writes a dense neighbour table nbr[k][o] (input row or -1)
- * and a count per (offset, chunk); the scanned counts place the pairs (kmap_emit_sorted).
+ * one run are consecutive keys. It writes a dense neighbour table nbr[k][t] (input row or -1,
+ * t the query's position in that order) and a count per (offset, chunk); the scanned counts
+ * place the pairs (kmap_emit_sorted).
  * Transposed maps (whose coarse sites do not increase along the fine queries) binary-search
  * every entry and compact 0/1 flags by a scan (kmap_query, kmap_compact). Pairs come grouped by
  * offset.
@@ -79,6 +80,15 @@ __kernel void kmap_pack_keys(__global const int *coords, const uint n, const int
     __global const int *c = coords + 4 * (size_t)r;
     keys[r] = pack_key(c[0], floor_div(c[1], div), floor_div(c[2], div), floor_div(c[3], div),
                        lo, s1, s2, s3);
+}
+
+/* unsorted[0] = 1 when a key is smaller than the one before it. Coordinates usually arrive in
+ * (b, i, j, k) order (the voxel op returns them so); the stable sort is then the identity and
+ * is skipped. Several work-items may store the same 1: the host only tests for non-zero. */
+__kernel void kmap_check_order(__global const ulong *keys, const uint n, __global int *unsorted) {
+    const uint i = get_global_id(0);
+    if (i == 0 || i >= n) return;
+    if (keys[i] < keys[i - 1]) unsorted[0] = 1;
 }
 
 /* err[0] = 1 when two sorted keys are equal (duplicate coordinates). Several work-items may
@@ -254,7 +264,8 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
                 while (p < ns && skeys[p] < key) ++p;
                 if (p < ns && skeys[p] == key) found = (int)sperm[p];
             }
-            nbr[plane + (size_t)tz * nq + q] = found;
+            /* by position t, not query q: sequential stores here and loads in the emit */
+            nbr[plane + (size_t)tz * nq + t] = found;
             found_per_z[tz] += found >= 0 ? 1u : 0u;
         }
     }
@@ -280,11 +291,10 @@ __kernel void kmap_emit_sorted(__global const int *nbr, __global const uint *qor
         __global const int *row = nbr + (size_t)k * nq;
         uint p = slots[(size_t)k * nparts + part];
         for (uint t = t0; t < t1; ++t) {
-            const uint q = qorder_identity ? t : qorder[t];
-            const int src = row[q];
+            const int src = row[t];
             if (src >= 0) {
                 pair_in[p] = src;
-                pair_out[p] = (int)q;
+                pair_out[p] = (int)(qorder_identity ? t : qorder[t]);
                 ++p;
             }
         }

@@ -170,10 +170,12 @@ def test_empty_input(backend):
 
 
 @requires_opencl
+@pytest.mark.parametrize("shuffle", [True, False], ids=["shuffled", "sorted"])
 @pytest.mark.parametrize("ks,stride,transposed", [(3, 1, False), (2, 2, False), (3, 2, False),
                                                    (3, 2, True), (2, 2, True)])
-def test_device_map_equals_reference_map(ks, stride, transposed):
-    fine = random_coords(300, extent=8, batches=3, seed=3)
+def test_device_map_equals_reference_map(ks, stride, transposed, shuffle):
+    # sorted coords take the path that skips the device sort (its permutation is the identity)
+    fine = random_coords(300, extent=8, batches=3, seed=3, shuffle=shuffle)
     if transposed:
         coarse = build_kernel_map_reference(fine, ks, stride).out_coords
         a = build_kernel_map_reference(coarse, ks, stride, True, fine)
@@ -314,6 +316,12 @@ def test_bad_inputs(backend):
     dup = torch.cat([coords, coords[:1]])
     with pytest.raises(ValueError, match="duplicate"):
         sparse_conv3d(torch.randn(dup.shape[0], 5), dup, weight, bias, backend=backend)
+    # a duplicate in sorted coords, which skip the device sort
+    ordered = random_coords(30, shuffle=False)
+    dup_sorted = torch.cat([ordered[:5], ordered[4:]])
+    with pytest.raises(ValueError, match="duplicate"):
+        sparse_conv3d(torch.randn(dup_sorted.shape[0], 5), dup_sorted, weight, bias,
+                      backend=backend)
     with pytest.raises(ValueError, match="weight"):
         sparse_conv3d(feats, coords, weight[:, :4], bias, backend=backend)
     with pytest.raises(ValueError, match="weight"):

@@ -249,6 +249,10 @@ def _sort_coords(rt, coords: torch.Tensor, div: int, dev_coords: DeviceArray = N
     rows = rt.scratch((n,), torch.int32)
     _launch(rt, rt.kernel(_PROGRAM, "kmap_pack_keys"), (n,), dev, n, lo,
             spans[1], spans[2], spans[3], div, keys, rows)
+    unsorted = rt.zeros((1,), torch.int32)
+    _launch(rt, rt.kernel(_PROGRAM, "kmap_check_order"), (n,), keys, n, unsorted)
+    if not int(unsorted.torch()[0]):  # already in key order: a stable sort is the identity
+        return lo, hi, spans, keys, rows, dev
     key_bits = bits_needed(int(np.prod(spans, dtype=object)) - 1)
     skeys, perm = radix_sort_pairs(rt, keys, n, key_bits, rows)
     return lo, hi, spans, skeys, perm, dev
