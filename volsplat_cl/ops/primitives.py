@@ -37,10 +37,12 @@ def launch_chunks(rt: Runtime, n: int) -> Tuple[int, int, int]:
     return items, chunk, local
 
 
-def exclusive_scan(rt: Runtime, values: DeviceArray, n: int, out: DeviceArray = None) -> int:
+def exclusive_scan(rt: Runtime, values: DeviceArray, n: int, out: DeviceArray = None,
+                   read_total: bool = True) -> int:
     """Exclusive prefix sum of ``values[:n]`` (uint32) into ``out`` (default: in place).
 
-    Returns the total. The total must fit in uint32 (callers scan counts of at most 2^32 - 1).
+    Returns the total (0 without ``read_total``: then nothing waits for the device). The total
+    must fit in uint32 (callers scan counts of at most 2^32 - 1).
     """
     out = values if out is None else out
     if n == 0:
@@ -52,6 +54,8 @@ def exclusive_scan(rt: Runtime, values: DeviceArray, n: int, out: DeviceArray = 
     rt.launch(rt.kernel(_PROGRAM, "scan_chunk_offsets"), (1,), (1,), sums, items)
     rt.launch(rt.kernel(_PROGRAM, "scan_chunk_write"), (items,), (local,),
               values, n, chunk, items, sums, out)
+    if not read_total:
+        return 0
     total = np.empty(1, np.uint32)
     rt.cl.enqueue_copy(rt.queue, total, sums.buf, src_offset=4 * items, is_blocking=True)
     return int(total[0])
@@ -87,7 +91,7 @@ def radix_sort_pairs(rt: Runtime, keys: DeviceArray, n: int, key_bits: int,
     for p in range(passes):
         shift = p * RADIX_BITS
         rt.launch(hist_k, (items,), (local,), keys_a, n, chunk, items, shift, hist)
-        exclusive_scan(rt, hist, nh)
+        exclusive_scan(rt, hist, nh, read_total=False)  # its total is n: no wait
         rt.launch(scatter_k, (items,), (local,), keys_a, vals_a, n, chunk, items,
                   shift, hist, keys_b, vals_b)
         keys_a, keys_b = keys_b, keys_a
