@@ -523,10 +523,15 @@ def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[boo
     work-item, GPUs narrow vectors and many work-items; local tiles fit half the local memory."""
     elem = 8 if dtype == torch.float64 else 4
     if rt.limits.is_cpu:
-        # a 512-bit register file: R pairs x CT channels of accumulators stay in registers
-        # (double: 8-wide vectors, still 16 accumulator registers); vectors no wider than the
-        # device's compiler takes (256 bits where it lacks AVX-512, see runtime)
-        ct_max, vw_max, rows, blocks, local, ri = 64, rt.vector_width(dtype), 4, 16, 8, 4
+        # R pairs (RI input channels in the weight gradient) x CT channels of accumulators
+        # stay in registers: with 512-bit vectors (32 registers) 4 x 64; with 256-bit ones (16
+        # registers: AVX2, as on AMD Zen 3) 2 x 32, half as many (4 x 64 spilled there: 64->64
+        # forward 81 -> 45 ms, fwd+bwd 248 -> 160 ms, 50k sites, pip PoCL 3.0 on 2 EPYC
+        # cores); vectors no wider than the device's compiler takes (see runtime)
+        vw_max = rt.vector_width(dtype)
+        wide = vw_max * elem >= 64
+        ct_max, rows, ri = (64, 4, 4) if wide else (4 * vw_max, 2, 2)
+        blocks, local = 16, 8
     else:
         ct_max, vw_max, rows, blocks, local, ri = 32, 4, 4, 1, 64, 4
     ct = min(ct_max, cout)
