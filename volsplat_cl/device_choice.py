@@ -57,11 +57,14 @@ def calibrated_busy(verdict: Dict[str, object]) -> bool:
 
 
 def _sources_hash(cl_dir: pathlib.Path) -> str:
-    """The kernels and the checks run on them: a change to either calls for a new verdict."""
+    """The kernels, their launches and the checks run on them: a change to any calls for a new
+    verdict."""
     here = pathlib.Path(__file__).resolve().parent
     paths = [p for p in sorted(cl_dir.iterdir()) if p.suffix in (".cl", ".h")]
     digest = hashlib.sha256()
-    for path in paths + [here / "selftest.py", here / "stress.py"]:
+    # the ops modules choose each kernel's -D specialisation and launch shape: part of what ran
+    ops = sorted((here / "ops").glob("*.py"))
+    for path in paths + ops + [here / "selftest.py", here / "stress.py"]:
         digest.update(path.name.encode() + b"\0" + path.read_bytes())
     return digest.hexdigest()[:16]
 
