@@ -8,9 +8,6 @@
  */
 #include "common.h"
 
-#define RADIX_BITS 8
-#define RADIX (1u << RADIX_BITS)
-#define RADIX_MASK (RADIX - 1u)
 
 /* Per-chunk totals of `in` (phase 1 of the scan). */
 __kernel void scan_chunk_sums(__global const uint *in, const uint n, const uint chunk,
@@ -52,16 +49,19 @@ __kernel void scan_chunk_write(__global const uint *in, const uint n, const uint
     }
 }
 
-/* Digit counts of one radix pass, laid out digit-major: hist[digit * items + chunk]. Scanning
- * that array gives every (digit, chunk) its first output slot, which keeps the sort stable. */
+/* Digit counts of one radix pass of `bits`-bit digits, laid out digit-major:
+ * hist[digit * items + chunk]. Scanning that array gives every (digit, chunk) its first output
+ * slot, which keeps the sort stable. */
 __kernel void radix_histogram(__global const ulong *keys, const uint n, const uint chunk,
-                              const uint items, const uint shift, __global uint *hist) {
+                              const uint items, const uint shift, const uint bits,
+                              __global uint *hist) {
     const uint gid = get_global_id(0);
     if (gid >= items) return;
-    for (uint d = 0; d < RADIX; ++d) hist[d * items + gid] = 0;
+    const uint radix = 1u << bits, mask = radix - 1u;
+    for (uint d = 0; d < radix; ++d) hist[d * items + gid] = 0;
     const uint begin = min(n, gid * chunk), end = min(n, begin + chunk);
     for (uint i = begin; i < end; ++i) {
-        const uint d = (uint)(keys[i] >> shift) & RADIX_MASK;
+        const uint d = (uint)(keys[i] >> shift) & mask;
         hist[d * items + gid] += 1;
     }
 }
@@ -69,14 +69,15 @@ __kernel void radix_histogram(__global const ulong *keys, const uint n, const ui
 /* Scatter one radix pass using the scanned histogram as running output positions. */
 __kernel void radix_scatter(__global const ulong *keys_in, __global const uint *vals_in,
                             const uint n, const uint chunk, const uint items, const uint shift,
-                            __global uint *offsets, __global ulong *keys_out,
+                            const uint bits, __global uint *offsets, __global ulong *keys_out,
                             __global uint *vals_out) {
     const uint gid = get_global_id(0);
     if (gid >= items) return;
+    const uint mask = (1u << bits) - 1u;
     const uint begin = min(n, gid * chunk), end = min(n, begin + chunk);
     for (uint i = begin; i < end; ++i) {
         const ulong k = keys_in[i];
-        const uint d = (uint)(k >> shift) & RADIX_MASK;
+        const uint d = (uint)(k >> shift) & mask;
         const uint pos = offsets[d * items + gid]++;
         keys_out[pos] = k;
         vals_out[pos] = vals_in[i];

@@ -146,8 +146,23 @@ def test_exclusive_scan(n):
     assert torch.equal(out.torch().long(), ref)
 
 
+def test_radix_passes_cover_the_key_with_bounded_digits():
+    for items in (1, 8, 16, 64, 4096):
+        for key_bits in range(1, 65):
+            passes, bits = primitives.radix_passes(key_bits, items)
+            assert passes * bits >= key_bits and (passes - 1) * bits < key_bits
+            assert bits <= primitives.MAX_RADIX_BITS
+            # the histogram stays small, and never narrower than 8-bit digits would allow
+            assert (1 << bits) * items <= max(primitives.MAX_HISTOGRAM, 256 * items)
+            assert passes <= -(-key_bits // primitives.RADIX_BITS)
+    assert primitives.radix_passes(17, 16) == (2, 9)    # a CPU driver: 2 passes, not 3
+    assert primitives.radix_passes(17, 4096) == (3, 6)  # a GPU: at most 8-bit digits
+    assert primitives.radix_passes(0, 16)[0] == 0
+
+
 @requires_opencl
-@pytest.mark.parametrize("n,bits", [(1, 1), (1000, 3), (70_000, 17), (50_000, 64)])
+@pytest.mark.parametrize("n,bits", [(1, 1), (1000, 3), (70_000, 17), (70_000, 22), (50_000, 31),
+                                    (50_000, 64)])
 def test_radix_sort_pairs_stable(n, bits):
     rt = runtime.get_runtime()
     if bits == 64:

@@ -13,7 +13,10 @@ import torch
 
 from ..runtime import DeviceArray, Runtime
 
-RADIX_BITS = 8
+# Digits of 8 bits, widened up to 11 while the digit-major histogram (2^bits x items) stays
+# within 2^15 counts: CPU drivers (16 items or fewer) then sort 17-22-bit keys in 2 passes
+# instead of 3, each pass 5 launches; GPUs (thousands of items) keep 8.
+RADIX_BITS, MAX_RADIX_BITS, MAX_HISTOGRAM = 8, 11, 1 << 15
 _PROGRAM = "scan_sort"
 
 
@@ -83,20 +86,30 @@ def radix_sort_pairs(rt: Runtime, keys: DeviceArray, n: int, key_bits: int,
         rt.launch(rt.kernel(_PROGRAM, "iota_uint"), (n,), None, vals_a, n)
     else:
         rt.cl.enqueue_copy(rt.queue, vals_a.buf, values.buf, byte_count=4 * n)
-    passes = -(-key_bits // RADIX_BITS)
-    hist = rt.scratch(((1 << RADIX_BITS) * items,), torch.int32)
+    passes, bits = radix_passes(key_bits, items)
+    nh = (1 << bits) * items
+    hist = rt.scratch((nh,), torch.int32)
     hist_k = rt.kernel(_PROGRAM, "radix_histogram")
     scatter_k = rt.kernel(_PROGRAM, "radix_scatter")
-    nh = (1 << RADIX_BITS) * items
     for p in range(passes):
-        shift = p * RADIX_BITS
-        rt.launch(hist_k, (items,), (local,), keys_a, n, chunk, items, shift, hist)
+        shift = p * bits
+        rt.launch(hist_k, (items,), (local,), keys_a, n, chunk, items, shift, bits, hist)
         exclusive_scan(rt, hist, nh, read_total=False)  # its total is n: no wait
         rt.launch(scatter_k, (items,), (local,), keys_a, vals_a, n, chunk, items,
-                  shift, hist, keys_b, vals_b)
+                  shift, bits, hist, keys_b, vals_b)
         keys_a, keys_b = keys_b, keys_a
         vals_a, vals_b = vals_b, vals_a
     return keys_a, vals_a
+
+
+def radix_passes(key_bits: int, items: int) -> Tuple[int, int]:
+    """(passes, digit bits) of a sort of ``key_bits``-bit keys in ``items`` chunks: as few
+    passes as digits of at most MAX_RADIX_BITS allow, the digits as even as possible."""
+    widest = RADIX_BITS
+    while widest < MAX_RADIX_BITS and (2 << widest) * items <= MAX_HISTOGRAM:
+        widest += 1
+    passes = -(-key_bits // widest)
+    return passes, (-(-key_bits // passes) if passes else RADIX_BITS)
 
 
 def bits_needed(max_value: int) -> int:
