@@ -54,6 +54,22 @@ def time_stats(fn: Callable[[], object], repeats: int, warmup: int = 1) -> Dict[
         t0 = time.perf_counter()
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
+    return _stats(times)
+
+
+def interleaved_stats(fns: List[Callable[[], object]], repeats: int) -> List[Dict[str, float]]:
+    """time_stats of each function, timed in rounds of one call each: when the machine's speed
+    drifts (load, clocks) every engine sees the same drift, so their ratios hold."""
+    times: List[List[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            times[i].append((time.perf_counter() - t0) * 1e3)
+    return [_stats(t) for t in times]
+
+
+def _stats(times: List[float]) -> Dict[str, float]:
     return {"median_ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times)}
 
 
@@ -322,25 +338,23 @@ def bench_case(case: Case, repeats: int, opencl: bool,
     for mode in ("fwd", "fwd+bwd"):
         backward = mode == "fwd+bwd"
         want = [t.detach() for t in case.call(state64, "torch", backward)]
-        base_ms = None
-        mode_rows = []
+        mode_rows, fns = [], []
         for name, dtype, call in engines:
             state = case.prepare(dtype)
-            fn = lambda: call(state, backward)  # noqa: E731
+            fn = lambda state=state, call=call: call(state, backward)  # noqa: E731
             # the first call: warm-up (kernel builds), the result and the peak memory
             got: List[torch.Tensor] = []
             mem = peak_rss_growth_mib(lambda: got.extend(t.detach() for t in fn()))
             abs_err, rel_err = max_errors(got, want)
             del got
-            t = time_stats(fn, repeats, warmup=0)
-            row = {"op": case.op, "size": case.size, "mode": mode, "backend": name,
-                   "dtype": str(dtype).replace("torch.", ""), **t,
-                   "max_abs_err": abs_err, "max_rel_err": rel_err,
-                   "throughput": _throughput(case, mode, t["median_ms"]), "unit": case.unit,
-                   "peak_mib": mem}
-            if name == "torch":
-                base_ms = t["median_ms"]
-            mode_rows.append(row)
+            fns.append(fn)
+            mode_rows.append({"op": case.op, "size": case.size, "mode": mode, "backend": name,
+                              "dtype": str(dtype).replace("torch.", ""),
+                              "max_abs_err": abs_err, "max_rel_err": rel_err, "unit": case.unit,
+                              "peak_mib": mem})
+        for row, t in zip(mode_rows, interleaved_stats(fns, repeats)):
+            row.update(t, throughput=_throughput(case, mode, t["median_ms"]))
+        base_ms = next(r["median_ms"] for r in mode_rows if r["backend"] == "torch")
         for row in mode_rows:
             row["speedup_vs_torch"] = base_ms / row["median_ms"]
         rows += mode_rows
