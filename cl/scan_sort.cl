@@ -8,7 +8,6 @@
  */
 #include "common.h"
 
-
 /* Per-chunk totals of `in` (phase 1 of the scan). */
 __kernel void scan_chunk_sums(__global const uint *in, const uint n, const uint chunk,
                               const uint items, __global uint *chunk_sums) {

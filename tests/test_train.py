@@ -12,8 +12,8 @@ from volsplat_cl.data import packaged_test_split, read_raw_chunk, write_index, w
 from volsplat_cl.model.geometry import unproject_depth
 from volsplat_cl.model.volsplat import VolSplatConfig
 from volsplat_cl.train import (StepExamples, TrainConfig, _collate, _RankSlots, apply_overrides,
-                               build_model, candidate_cross_entropy, check_config, compute_loss, flip_views,
-                               photometric_jitter, render_targets, train)
+                               build_model, candidate_cross_entropy, check_config, compute_loss,
+                               flip_views, photometric_jitter, render_targets, train)
 
 
 def _tiny(**overrides) -> TrainConfig:
@@ -163,7 +163,7 @@ def test_near_far_jitter_scales_within_bounds_and_keeps_the_examples(one_scene):
     assert abs(float(torch.corrcoef(s.T)[0, 1])) < 0.6
 
 
-def test_near_far_jitter_that_could_cross_near_and_far_is_refused(one_scene, tmp_path):
+def test_near_far_jitter_that_could_cross_near_and_far_is_refused(one_scene):
     with pytest.raises(ValueError, match="--near-far-jitter"):
         check_config(_tiny(data=one_scene, near=1.0, far=4.0, near_far_jitter=2.5))
     with pytest.raises(ValueError, match="--near-far-jitter"):

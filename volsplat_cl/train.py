@@ -137,7 +137,8 @@ class StepExamples(Dataset):
         if self.augment:
             out["context"]["images"] = photometric_jitter(out["context"]["images"], gen)
         if self.near_far_jitter > 1:  # drawn last: the examples stay those of an unjittered run
-            scale = self.near_far_jitter ** (2 * torch.rand(2, generator=gen, dtype=torch.float64) - 1)
+            u = torch.rand(2, generator=gen, dtype=torch.float64)
+            scale = self.near_far_jitter ** (2 * u - 1)
             for part in ("context", "target"):
                 out[part]["near"] = out[part]["near"] * float(scale[0])
                 out[part]["far"] = out[part]["far"] * float(scale[1])

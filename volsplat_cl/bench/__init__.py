@@ -34,7 +34,7 @@ import os
 import statistics
 import sys
 import time
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -57,16 +57,25 @@ def time_stats(fn: Callable[[], object], repeats: int, warmup: int = 1) -> Dict[
     return _stats(times)
 
 
-def interleaved_stats(fns: List[Callable[[], object]], repeats: int) -> List[Dict[str, float]]:
-    """time_stats of each function, timed in rounds of one call each: when the machine's speed
-    drifts (load, clocks) every engine sees the same drift, so their ratios hold."""
-    times: List[List[float]] = [[] for _ in fns]
+def interleaved_times(fns: List[Callable[[], object]], repeats: int
+                      ) -> Tuple[List[List[float]], List[List[float]]]:
+    """Wall and process-CPU milliseconds of every call of each function, timed in rounds of one
+    call each: when the machine's speed drifts (load, clocks) every engine sees the same drift,
+    so their ratios hold. CPU time counts every thread of the process."""
+    wall: List[List[float]] = [[] for _ in fns]
+    cpu: List[List[float]] = [[] for _ in fns]
     for _ in range(repeats):
         for i, fn in enumerate(fns):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
-            times[i].append((time.perf_counter() - t0) * 1e3)
-    return [_stats(t) for t in times]
+            wall[i].append((time.perf_counter() - t0) * 1e3)
+            cpu[i].append((time.process_time() - c0) * 1e3)
+    return wall, cpu
+
+
+def interleaved_stats(fns: List[Callable[[], object]], repeats: int) -> List[Dict[str, float]]:
+    """time_stats of each function, from interleaved_times' wall times."""
+    return [_stats(t) for t in interleaved_times(fns, repeats)[0]]
 
 
 def _stats(times: List[float]) -> Dict[str, float]:

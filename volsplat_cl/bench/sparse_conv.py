@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
-import time
 from typing import Callable, Dict, List, Tuple
 
 import torch
@@ -27,7 +26,7 @@ from ..ops.sparse_conv import (build_kernel_map, build_kernel_map_opencl,
                                sparse_conv3d_reference)
 from ..runtime import get_runtime, opencl_available
 from ..testing import max_errors, surface_coords
-from . import time_stats
+from . import interleaved_times, time_stats
 
 
 def _interleaved_medians(fns: Dict[str, Callable[[], object]], repeats: int
@@ -37,15 +36,8 @@ def _interleaved_medians(fns: Dict[str, Callable[[], object]], repeats: int
     shared machine. CPU time counts every thread of the process (torch's spinning included)."""
     for fn in fns.values():
         fn()
-    wall = {name: [] for name in fns}
-    cpu = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0, c0 = time.perf_counter(), time.process_time()
-            fn()
-            wall[name].append((time.perf_counter() - t0) * 1e3)
-            cpu[name].append((time.process_time() - c0) * 1e3)
-    med = lambda d: {name: statistics.median(t) for name, t in d.items()}  # noqa: E731
+    wall, cpu = interleaved_times(list(fns.values()), repeats)
+    med = lambda lists: {name: statistics.median(t) for name, t in zip(fns, lists)}  # noqa: E731
     return med(wall), med(cpu)
 
 
