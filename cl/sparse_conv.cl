@@ -571,36 +571,60 @@ __kernel void sconv_weight_grad(__global const real_t *x, __global const real_t 
     wgrad_store_partial(acc, ci0, ct0, part + (size_t)ks * CIN * COUT);
 }
 
-/* Weight gradient for CPU drivers: the partial sums of sconv_weight_grad with no local memory
- * and no barrier. CPU drivers run a work-group's items one after another, and keep values that
- * live across a barrier in memory, not registers (the accumulators above); here each work-item
- * reads its pairs' gradient rows from global memory, and a split is short (about 2k pairs) so
- * that the rows the group's first work-item reads are still in cache for the others.
- * Global (ceil(CIN / RI), ceil(COUT / CT), kvol * nsplit), local (ceil(CIN / RI), 1, 1). */
-__kernel void sconv_weight_grad_direct(__global const real_t *x, __global const real_t *g,
-                                       __global const int *pair_in, __global const int *pair_out,
-                                       __global const uint *offsets, const uint kvol,
-                                       const uint nsplit, __global real_t *part) {
-    const uint ci0 = get_global_id(0) * RI, ct0 = get_group_id(1) * CT;
-    const uint ks = get_group_id(2);
-    if (ci0 >= CIN) return;
+/* Weight gradient for CPU drivers: one work-item per (offset, split) computes all CIN x COUT
+ * partial sums of its split, PCH pairs at a time. It gathers the chunk's input and gradient rows
+ * into local memory (a few KiB: it stays in L1), then sweeps every RI x CT tile of the sums over
+ * the chunk with the tile in registers, loading it from and storing it to the split's partial
+ * sums (cache-resident) once per chunk. Without the chunking every tile streamed the whole
+ * split's rows, which exceed L2 (the kernel was cache-bound: 80 ms for 578k pairs 64->64 against
+ * 34 ms for the forward on 2 EPYC cores). No barrier: CPU drivers keep values that live across a
+ * barrier in memory. Each sum still runs over the split's pairs in order.
+ * Global (kvol * nsplit), local (1). */
+__kernel void sconv_weight_grad_chunked(__global const real_t *x, __global const real_t *g,
+                                        __global const int *pair_in,
+                                        __global const int *pair_out,
+                                        __global const uint *offsets, const uint kvol,
+                                        const uint nsplit, __global real_t *part) {
+    __local real_t xs[PCH * CIN];
+    __local real_t gs[PCH * COUT];
+    const uint ks = get_global_id(0);
+    if (ks >= kvol * nsplit) return;
     uint pb, pe;
     wgrad_split_range(offsets, ks, nsplit, &pb, &pe);
-    vec_t acc[RI][CTV];
-    UNROLL for (int i = 0; i < RI; ++i)
-        UNROLL for (int v = 0; v < CTV; ++v) acc[i][v] = (vec_t)(0);
-    for (uint p = pb; p < pe; ++p) {
-        __global const real_t *xr = x + (size_t)pair_in[p] * CIN + ci0;
-        __global const real_t *gr = g + (size_t)pair_out[p] * COUT + ct0;
-        real_t a[RI];
-        UNROLL for (int i = 0; i < RI; ++i) a[i] = ci0 + i < CIN ? xr[i] : REAL_C(0.0);
-        UNROLL for (int v = 0; v < CTV; ++v) {
-            const vec_t gv = ct0 + v * VW < COUT ? VLOAD(v, gr) : (vec_t)(0);
-            UNROLL for (int i = 0; i < RI; ++i)
-                acc[i][v] = MUL_ADD((vec_t)(a[i]), gv, acc[i][v]);
+    __global real_t *dst = part + (size_t)ks * CIN * COUT;
+    for (uint e = 0; e < (uint)CIN * COUT; ++e) dst[e] = REAL_C(0.0);
+    for (uint cb = pb; cb < pe; cb += PCH) {
+        const uint n = min((uint)PCH, pe - cb);
+        for (uint pp = 0; pp < n; ++pp) {
+            __global const real_t *xr = x + (size_t)pair_in[cb + pp] * CIN;
+            __global const real_t *gr = g + (size_t)pair_out[cb + pp] * COUT;
+            for (uint c = 0; c < CIN; ++c) xs[pp * CIN + c] = xr[c];
+            for (uint c = 0; c < COUT; c += VW) VSTORE(VLOAD(0, gr + c), 0, gs + pp * COUT + c);
+        }
+        for (uint ci0 = 0; ci0 < CIN; ci0 += RI) {
+            for (uint ct0 = 0; ct0 < COUT; ct0 += CT) {
+                vec_t acc[RI][CTV];
+                UNROLL for (int i = 0; i < RI; ++i)
+                    UNROLL for (int v = 0; v < CTV; ++v) {
+                        const bool in = ci0 + i < CIN && ct0 + v * VW < COUT;
+                        acc[i][v] = in ? VLOAD(0, dst + (size_t)(ci0 + i) * COUT + ct0 + v * VW)
+                                       : (vec_t)(0);
+                    }
+                for (uint pp = 0; pp < n; ++pp) {
+                    real_t a[RI];
+                    UNROLL for (int i = 0; i < RI; ++i)
+                        a[i] = ci0 + i < CIN ? xs[pp * CIN + ci0 + i] : REAL_C(0.0);
+                    UNROLL for (int v = 0; v < CTV; ++v) {
+                        const vec_t gv = ct0 + v * VW < COUT ? VLOAD(v, gs + pp * COUT + ct0)
+                                                             : (vec_t)(0);
+                        UNROLL for (int i = 0; i < RI; ++i)
+                            acc[i][v] = MUL_ADD((vec_t)(a[i]), gv, acc[i][v]);
+                    }
+                }
+                wgrad_store_partial(acc, ci0, ct0, dst);
+            }
         }
     }
-    wgrad_store_partial(acc, ci0, ct0, part + (size_t)ks * CIN * COUT);
 }
 
 /* grad_w[k] = sum over splits of part[k, split], in split order. */

@@ -270,3 +270,50 @@ def test_venv_drivers_leave_a_set_icd_list_alone(tmp_path, monkeypatch):
     monkeypatch.delenv("OCL_ICD_FILENAMES")
     runtime._register_venv_drivers()
     assert os.environ["OCL_ICD_FILENAMES"] == str(tmp_path / "lib" / "libx.so")
+
+
+def test_host_output_pool_reuses_only_free_blocks():
+    pool = runtime.HostOutputPool(max_free_bytes=64 * 2 ** 20)
+    shape = (300_000, 4)  # 4.8 MB: pooled
+    a = pool.empty(shape, torch.float32)
+    a.fill_(1.0)
+    view = a[10:]
+    ptr = a.data_ptr()
+    del a
+    b = pool.empty(shape, torch.float32)  # the first block is still used through the view
+    assert b.data_ptr() != ptr and torch.all(view == 1.0)
+    del view
+    c = pool.empty((290_000, 4), torch.float32)  # free now, and the same size class
+    assert c.data_ptr() == ptr and c.shape == (290_000, 4)
+    d = pool.empty((3_000_000,), torch.float64)  # another class: a new block
+    assert d.data_ptr() not in (ptr, b.data_ptr())
+    small = pool.empty((100,), torch.float32)  # under MIN_BYTES: plain torch memory
+    assert small.numel() == 100
+    used, free = pool.held_bytes()
+    assert free == 0 and used >= 3 * 4_800_000
+    del b, c, d
+    assert pool.held_bytes()[0] == 0
+    pool.free_held()
+    assert pool.held_bytes() == (0, 0)
+
+
+def test_host_output_pool_keeps_at_most_its_free_limit():
+    pool = runtime.HostOutputPool(max_free_bytes=3 * 2 ** 20)
+    blocks = [pool.empty((2 ** 20,), torch.uint8) for _ in range(4)]  # 1 MiB each
+    del blocks
+    kept = pool.empty((2 ** 18,), torch.float64)  # a 2 MiB request: trims the free blocks
+    used, free = pool.held_bytes()
+    assert used >= 2 * 2 ** 20 and free <= 3 * 2 ** 20 and kept.numel() == 2 ** 18
+
+
+@requires_opencl
+def test_kernel_outputs_recycle_host_memory():
+    rt = runtime.get_runtime()
+    if not rt.limits.host_unified_memory:
+        pytest.skip("outputs live in device memory")
+    first = rt.empty((1 << 19,), torch.float32)
+    ptr = first.torch().data_ptr()
+    rt.finish()
+    del first
+    again = rt.empty((1 << 19,), torch.float32)
+    assert again.torch().data_ptr() == ptr

@@ -18,6 +18,9 @@ falls back to the torch reference with one warning when none is; "opencl" raises
   ``max_work_group_size=64,local_mem_size=16384,fp64=0,int64_atomics=0``; kernels choose launch
   shapes from :attr:`Runtime.limits`, so this exercises the paths of small mobile GPUs
   (``is_cpu=0`` selects the launch shapes meant for GPUs).
+* ``VOLSPLAT_CL_HOST_POOL_MB`` (default 1024): how many MiB of free host blocks the pool of
+  kernel outputs keeps for reuse on host-unified devices (see :class:`HostOutputPool`); 0 keeps
+  none.
 * ``VOLSPLAT_CL_SYNC=1`` waits for every kernel launch to finish (like CUDA_LAUNCH_BLOCKING):
   an error or an Oclgrind report then belongs to the launch that caused it. The Oclgrind target
   sets it.
@@ -586,6 +589,75 @@ def find_cl_dir() -> pathlib.Path:
     raise FileNotFoundError(f"OpenCL sources not found next to {here} (looked in cl/ and ../cl/)")
 
 
+# torch's count of the references to a storage (private API; without it outputs are not pooled)
+_storage_use_count = getattr(torch._C, "_storage_Use_Count", None)
+
+
+class HostOutputPool:
+    """Recycled host memory for kernel outputs on host-unified devices.
+
+    A fresh allocation pays its page faults on first touch, inside the kernel that writes it:
+    filling 100 MB took 31 ms the first time and 5 ms the second (2-core EPYC), and glibc hands
+    blocks over 32 MB back to the system on free, so every call pays again; reusing the voxel
+    op's outputs made its forward+backward at 393k points 1.8x faster. Requests of ``MIN_BYTES``
+    or more come from blocks kept here, in size classes of 2^(k/4) bytes (at most 19 % unused).
+    A block is free again once no tensor uses its storage: its use count is the pool's own
+    reference alone (a view holds its base, so views keep it too). Free blocks beyond
+    ``max_free_bytes`` are released, largest first."""
+
+    MIN_BYTES = 1 << 20
+
+    def __init__(self, max_free_bytes: int):
+        self.max_free_bytes = max_free_bytes
+        self._blocks: Dict[int, List[torch.UntypedStorage]] = {}
+
+    @staticmethod
+    def _free(block: torch.UntypedStorage) -> bool:
+        return _storage_use_count(block._cdata) == 1
+
+    def empty(self, shape: Tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+        elem = torch.empty((), dtype=dtype).element_size()
+        nbytes = int(np.prod(shape, dtype=np.int64)) * elem
+        if nbytes < self.MIN_BYTES or _storage_use_count is None:
+            return torch.empty(shape, dtype=dtype)
+        size_class = int(np.ceil(4 * np.log2(nbytes)))
+        blocks = self._blocks.setdefault(size_class, [])
+        block = next((b for b in blocks if self._free(b)), None)
+        if block is None:
+            capacity = max(nbytes, int(np.ceil(2.0 ** (size_class / 4))))
+            block = torch.empty(capacity, dtype=torch.uint8).untyped_storage()
+            blocks.append(block)
+        out = torch.empty(0, dtype=dtype).set_(block, 0, shape)
+        self._trim()
+        return out
+
+    def held_bytes(self) -> Tuple[int, int]:
+        """(bytes in blocks some tensor uses, bytes in free blocks)."""
+        used = free = 0
+        for blocks in self._blocks.values():
+            for b in blocks:
+                if self._free(b):
+                    free += b.nbytes()
+                else:
+                    used += b.nbytes()
+        return used, free
+
+    def _trim(self, limit: Optional[int] = None) -> None:
+        limit = self.max_free_bytes if limit is None else limit
+        free = sorted(((b.nbytes(), c, b) for c, blocks in self._blocks.items()
+                       for b in blocks if self._free(b)), key=lambda e: -e[0])
+        total = sum(e[0] for e in free)
+        for nbytes, size_class, block in free:
+            if total <= limit:
+                break
+            self._blocks[size_class] = [b for b in self._blocks[size_class] if b is not block]
+            total -= nbytes
+
+    def free_held(self) -> None:
+        """Release every free block."""
+        self._trim(0)
+
+
 class Runtime:
     """One OpenCL context + in-order queue on the chosen device, and its program cache."""
 
@@ -610,6 +682,8 @@ class Runtime:
         self.choice_reason = ""  # why get_runtime chose this device (volsplat-cl devices shows it)
         self.synchronous = os.environ.get("VOLSPLAT_CL_SYNC", "0").strip() not in ("", "0")
         self._in_flight: List[torch.Tensor] = []
+        host_mb = float(os.environ.get("VOLSPLAT_CL_HOST_POOL_MB", "1024"))
+        self.host_pool = HostOutputPool(int(host_mb * 2 ** 20))
 
     @property
     def device_name(self) -> str:
@@ -759,7 +833,7 @@ class Runtime:
         if n == 0:
             return DeviceArray(self, self._dummy(), shape, dtype, torch.empty(shape, dtype=dtype))
         if self.limits.host_unified_memory:
-            host = torch.empty(shape, dtype=dtype)
+            host = self.host_pool.empty(shape, dtype)
             self._in_flight.append(host)  # kernels may still write it after the caller drops it
             buf = self.cl.Buffer(self.context,
                                  self.cl.mem_flags.READ_WRITE | self.cl.mem_flags.USE_HOST_PTR,

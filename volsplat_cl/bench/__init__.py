@@ -85,9 +85,11 @@ def _stats(times: List[float]) -> Dict[str, float]:
 def _release_pooled_buffers() -> None:
     from ..runtime import get_runtime, opencl_available
     if opencl_available():
-        pool = getattr(get_runtime(), "_pool", None)
+        rt = get_runtime()
+        pool = getattr(rt, "_pool", None)
         if pool is not None and hasattr(pool, "free_held"):
             pool.free_held()
+        rt.host_pool.free_held()
 
 
 def peak_rss_growth_mib(fn: Callable[[], object]) -> float:

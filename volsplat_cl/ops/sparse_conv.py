@@ -510,11 +510,11 @@ class GemmConfig:
 # gathering inside the tile beats a gathered copy + the same GEMM by 2x (64->64 subm: 83 vs
 # 165 ms, 164->64: 106 vs 237 ms, stride 2: 6 vs 16 ms).
 FUSED_GATHER = True
-# Pairs per split of the CPU weight gradient (sconv_weight_grad_direct), measured on PoCL 3.1,
-# 50k surface sites, 2 Xeon cores shared with a training run (so relative figures): 64->64
-# 56.6 ms with the local-memory kernel, 55.9 / 49.5 / 47.1 / 52.8 ms at 512 / 1024 / 2048 / 4096
-# pairs; 164->64 276 ms against 176 / 138 / 146 / 149.
-WGRAD_SPLIT_PAIRS = 2048
+# Pairs per split of the CPU weight gradient (sconv_weight_grad_chunked): enough work-items
+# for the cores to share evenly, few partial sums to reduce.
+WGRAD_SPLIT_PAIRS = 8192
+# Bytes of input and gradient rows one chunk of that kernel gathers: within any CPU's L1.
+WGRAD_CHUNK_BYTES = 32768
 
 
 def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[bool] = None
@@ -543,7 +543,10 @@ def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[boo
     local = max(1, min(local, rt.limits.max_work_group_size))
     if tk < cin:
         blocks = 1
-    pch = max(1, min(128 if rt.limits.is_cpu else 64, budget // (ct * elem)))
+    if rt.limits.is_cpu:
+        pch = max(1, WGRAD_CHUNK_BYTES // ((cin + cout) * elem))
+    else:
+        pch = max(1, min(64, budget // (ct * elem)))
     return GemmConfig(ct, vw, rows, blocks, tk, local, ri, pch,
                       FUSED_GATHER if fused is None else fused)
 
@@ -654,9 +657,8 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
     # The partial sums of the splits of each offset are reduced in a fixed order, so the result
     # does not depend on the split.
     if rt.limits.is_cpu:
-        kern = rt.kernel(_PROGRAM, "sconv_weight_grad_direct", defines)
+        kern = rt.kernel(_PROGRAM, "sconv_weight_grad_chunked", defines)
         nsplit = -(-per_offset // WGRAD_SPLIT_PAIRS)
-        local = (min(rt.local_size(kern, 256, 256), ci_tiles), 1, 1)
     else:
         # enough work-items for the device
         kern = rt.kernel(_PROGRAM, "sconv_weight_grad", defines)
@@ -668,8 +670,11 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
     dx = rt.upload(x)
     dg = rt.upload(grad_out)
     part = grad_w if nsplit == 1 else rt.scratch((kvol * nsplit, cin, cout), dtype)
-    rt.launch(kern, (ci_tiles, -(-cout // cfg.ct), kvol * nsplit), local, dx, dg,
-              d_in, d_out, d_offs, kvol, nsplit, part)
+    if rt.limits.is_cpu:
+        rt.launch(kern, (kvol * nsplit,), (1,), dx, dg, d_in, d_out, d_offs, kvol, nsplit, part)
+    else:
+        rt.launch(kern, (ci_tiles, -(-cout // cfg.ct), kvol * nsplit), local, dx, dg,
+                  d_in, d_out, d_offs, kvol, nsplit, part)
     if nsplit > 1:
         _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits", defines), (kvol * cin * cout,),
                   part, kvol, nsplit, grad_w)
