@@ -198,6 +198,20 @@ __kernel void kmap_query(__global const int *qcoords, const uint nq,
     }
 }
 
+/* table[key] = -1 for every key of the searched set's box (the dense lookup's empty cells). */
+__kernel void kmap_table_clear(__global int *table, const uint cells) {
+    const uint i = get_global_id(0);
+    if (i < cells) table[i] = -1;
+}
+
+/* table[skeys[i]] = sperm[i]: the row of every site at its key. Keys are unique (checked before
+ * any use of the map), so no two work-items store to one cell. */
+__kernel void kmap_table_fill(__global const ulong *skeys, __global const uint *sperm,
+                              const uint n, __global int *table) {
+    const uint i = get_global_id(0);
+    if (i < n) table[skeys[i]] = (int)sperm[i];
+}
+
 /* First position >= pos whose key is >= key, by galloping forward from pos (keys sorted). */
 inline uint gallop(__global const ulong *skeys, const uint n, uint pos, const ulong key) {
     if (pos >= n || skeys[pos] >= key) return pos;
@@ -218,11 +232,14 @@ inline uint gallop(__global const ulong *skeys, const uint n, uint pos, const ul
  * the t-th query in that order (or t itself when qorder_identity). For a fixed (dx, dy) the
  * input sites s*q + delta then increase with t, so one work-item walks a chunk of queries and
  * the sorted keys together (a merge join with galloping) instead of a binary search per query.
+ * dense: the searched set's box is small enough for a table of every key (kmap_table_fill),
+ * read directly instead (a few loads per query rather than a search).
  * Global (ceil(nq / chunk), ks * ks). */
 __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint *qorder,
                                 const int qorder_identity, const uint nq, const uint chunk,
                                 __global const ulong *skeys, __global const uint *sperm,
-                                const uint ns, const int4 lo, const int4 hi, const ulong s1,
+                                const uint ns, __global const int *table, const int dense,
+                                const int4 lo, const int4 hi, const ulong s1,
                                 const ulong s2, const ulong s3, const int ks, const int stride,
                                 __global int *nbr, __global uint *counts) {
     const uint part = get_global_id(0), dxy = get_global_id(1);
@@ -251,18 +268,24 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
         uint p = 0;
         if (box) {
             base = pack_key(b, (int)x, (int)y, lo.s3, lo, s1, s2, s3);
-            const ulong first = base + (ulong)(max(z0, (long)lo.s3) - lo.s3);
-            pos = started ? gallop(skeys, ns, pos, first) : lower_bound(skeys, ns, first);
-            started = true;
-            p = pos;
+            if (!dense) {
+                const ulong first = base + (ulong)(max(z0, (long)lo.s3) - lo.s3);
+                pos = started ? gallop(skeys, ns, pos, first) : lower_bound(skeys, ns, first);
+                started = true;
+                p = pos;
+            }
         }
         for (int tz = 0; tz < ks; ++tz) {
             const long z = z0 + tz;
             int found = -1;
             if (box && z >= lo.s3 && z <= hi.s3) {
                 const ulong key = base + (ulong)(z - lo.s3);
-                while (p < ns && skeys[p] < key) ++p;
-                if (p < ns && skeys[p] == key) found = (int)sperm[p];
+                if (dense) {
+                    found = table[key];
+                } else {
+                    while (p < ns && skeys[p] < key) ++p;
+                    if (p < ns && skeys[p] == key) found = (int)sperm[p];
+                }
             }
             /* by position t, not query q: sequential stores here and loads in the emit */
             nbr[plane + (size_t)tz * nq + t] = found;

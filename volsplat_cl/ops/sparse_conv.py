@@ -41,6 +41,10 @@ _PROGRAM = "sparse_conv"
 # Queries per work-item of the merge-join map query (one binary search, then galloping).
 _QUERY_CHUNK = 128
 _MAX_SORTED_KS = 8  # MAX_KS in cl/sparse_conv.cl
+# The merge-join query reads a dense table of the searched set's box instead of searching its
+# sorted keys when the box has at most this many cells per site: clearing the table then costs
+# about as much as the query's own stores (50k surface sites in 128^3: 42 cells per site).
+_DENSE_CELLS_PER_SITE = 64
 _KEY_LIMIT = 2 ** 63
 _COORD_LIMIT = 2 ** 30
 
@@ -338,8 +342,15 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
         counts = rt.scratch((kvol * nparts,), torch.int32)
         slots = rt.scratch((kvol * nparts,), torch.int32)
         order = (dev_q, qorder, qorder_identity, nq, chunk)
+        cells = int(np.prod(index.spans, dtype=object))
+        dense = cells <= _DENSE_CELLS_PER_SITE * n_in and cells < 2 ** 31
+        table = rt.scratch((cells if dense else 1,), torch.int32)
+        if dense:
+            _launch(rt, rt.kernel(_PROGRAM, "kmap_table_clear"), (cells,), table, cells)
+            _launch(rt, rt.kernel(_PROGRAM, "kmap_table_fill"), (n_in,), index.keys,
+                    index.perm, n_in, table)
         _launch(rt, rt.kernel(_PROGRAM, "kmap_query_sorted"), (nparts, kernel_size ** 2),
-                *order, index.keys, index.perm, n_in, *box, nbr, counts)
+                *order, index.keys, index.perm, n_in, table, int(dense), *box, nbr, counts)
         npairs = exclusive_scan(rt, counts, kvol * nparts, out=slots)
         pair_in = rt.empty((npairs,), torch.int32)
         pair_out = rt.empty((npairs,), torch.int32)
