@@ -100,7 +100,9 @@ __kernel void voxel_segment_starts(__global const uint *heads, __global const ui
 #endif
 
 /* out[v, c] = mean of feats[perm[t], c] over t in [starts[v], starts[v+1]) for the channels
- * c0 .. c0 + CHANNEL_VEC - 1 of this work-item; dim 0 = channel block, dim 1 = voxel.
+ * c0 .. c0 + CHANNEL_VEC - 1 of this work-item; dim 0 = channel block, dim 1 = a range of
+ * `per_item` voxels (CPU drivers: a few hundred, since a work-item's own overhead there is
+ * some 20 ns, as much as a voxel's reduction; GPUs: 1).
  * A full block keeps its Kahan sums in one vector each (CHANNEL_VEC lanes): an array of
  * per-lane sums went to private memory on CPU drivers (the op's forward: 85 -> 70 ms at 393k
  * points x 64 channels on PoCL 3.1). */
@@ -109,94 +111,111 @@ __kernel void voxel_segment_starts(__global const uint *heads, __global const ui
 #endif
 __kernel void voxel_reduce_feats(__global const real_t *feats, __global const uint *perm,
                                  __global const uint *starts, const uint m, const uint c_total,
-                                 __global real_t *out, __global int *err) {
-    const uint c0 = get_global_id(0) * CHANNEL_VEC;
-    const uint v = get_global_id(1);
-    if (c0 >= c_total || v >= m) return;
-    const uint nc = MIN_OF((uint)CHANNEL_VEC, c_total - c0);
-    const uint begin = starts[v], end = starts[v + 1];
-    const real_t count = (real_t)(end - begin);
-    __global real_t *dst = out + (size_t)v * c_total + c0;
-#if CHANNEL_VEC > 1
-    if (nc == CHANNEL_VEC) {
-        REAL_VEC sum = (REAL_VEC)(REAL_C(0.0)), comp = sum, bad = sum;
-        for (uint t = begin; t < end; ++t) {
-            const REAL_VEC x = VEC_LOAD(REAL_VEC, CHANNEL_VEC, 0,
-                                        feats + (size_t)perm[t] * c_total + c0);
-            bad += x - x;  /* 0 while every x is finite, NaN from the first that is not */
-            const REAL_VEC y = x - comp;
-            const REAL_VEC s = sum + y;
-            comp = (s - sum) - y;
-            sum = s;
-        }
-        const REAL_VEC mean = sum / count;
-        VEC_STORE(REAL_VEC, CHANNEL_VEC, mean, 0, dst);
-        if (any(isnan(bad))) atomic_or(err, ERR_FEAT_NONFINITE);
-        return;
-    }
-#endif
-    kahan_t acc[CHANNEL_VEC];
-    for (int q = 0; q < CHANNEL_VEC; ++q) acc[q].sum = acc[q].comp = REAL_C(0.0);
+                                 const uint per_item, __global real_t *out, __global int *err) {
+    const uint v0 = get_global_id(1) * per_item;
+    const uint v1 = MIN_OF(m, v0 + per_item);
+    const uint c_step = get_global_size(0) * CHANNEL_VEC;
     int finite = 1;
-    for (uint t = begin; t < end; ++t) {
-        __global const real_t *row = feats + (size_t)perm[t] * c_total + c0;
-        for (uint q = 0; q < nc; ++q) {
-            finite &= IS_FINITE(row[q]);
-            kahan_add(&acc[q], row[q]);
+#if CHANNEL_VEC > 1
+    REAL_VEC bad = (REAL_VEC)(REAL_C(0.0));
+#endif
+    for (uint v = v0; v < v1; ++v) {
+        const uint begin = starts[v], end = starts[v + 1];
+        const real_t count = (real_t)(end - begin);
+        for (uint c0 = get_global_id(0) * CHANNEL_VEC; c0 < c_total; c0 += c_step) {
+            __global real_t *dst = out + (size_t)v * c_total + c0;
+#if CHANNEL_VEC > 1
+            if (c0 + CHANNEL_VEC <= c_total) {
+                REAL_VEC sum = (REAL_VEC)(REAL_C(0.0)), comp = sum;
+                for (uint t = begin; t < end; ++t) {
+                    const REAL_VEC x = VEC_LOAD(REAL_VEC, CHANNEL_VEC, 0,
+                                                feats + (size_t)perm[t] * c_total + c0);
+                    bad += x - x;  /* 0 while every x is finite, NaN from the first that isn't */
+                    const REAL_VEC y = x - comp;
+                    const REAL_VEC s = sum + y;
+                    comp = (s - sum) - y;
+                    sum = s;
+                }
+                VEC_STORE(REAL_VEC, CHANNEL_VEC, sum / count, 0, dst);
+                continue;
+            }
+#endif
+            const uint nc = MIN_OF((uint)CHANNEL_VEC, c_total - c0);
+            kahan_t acc[CHANNEL_VEC];
+            for (int q = 0; q < CHANNEL_VEC; ++q) acc[q].sum = acc[q].comp = REAL_C(0.0);
+            for (uint t = begin; t < end; ++t) {
+                __global const real_t *row = feats + (size_t)perm[t] * c_total + c0;
+                for (uint q = 0; q < nc; ++q) {
+                    finite &= IS_FINITE(row[q]);
+                    kahan_add(&acc[q], row[q]);
+                }
+            }
+            for (uint q = 0; q < nc; ++q) dst[q] = acc[q].sum / count;
         }
     }
     /* The input check rides along the one read of every feature. */
+#if CHANNEL_VEC > 1
+    if (any(isnan(bad))) finite = 0;
+#endif
     if (!finite) atomic_or(err, ERR_FEAT_NONFINITE);
-    for (uint q = 0; q < nc; ++q) dst[q] = acc[q].sum / count;
 }
 
-/* Per voxel: (b, i, j, k), point count, mean point; and point_to_voxel for its points. */
+/* Per voxel: (b, i, j, k), point count, mean point; and point_to_voxel for its points. One
+ * work-item per range of `per_item` voxels. */
 __kernel void voxel_finalize(__global const point_t *points, __global const int *batch,
                              const int has_batch, __global const int *ijk,
                              __global const uint *perm, __global const uint *starts,
-                             const uint m, __global int *coords, __global int *counts,
-                             __global point_t *mean_points, __global int *point_to_voxel) {
-    const uint v = get_global_id(0);
-    if (v >= m) return;
-    const uint begin = starts[v], end = starts[v + 1];
-    const uint first = perm[begin];
-    coords[4 * v + 0] = has_batch ? batch[first] : 0;
-    coords[4 * v + 1] = ijk[3 * first + 0];
-    coords[4 * v + 2] = ijk[3 * first + 1];
-    coords[4 * v + 3] = ijk[3 * first + 2];
-    counts[v] = (int)(end - begin);
-    point_t sum[3] = {0, 0, 0}, comp[3] = {0, 0, 0};
-    for (uint t = begin; t < end; ++t) {
-        const uint p = perm[t];
-        point_to_voxel[p] = (int)v;
-        for (int a = 0; a < 3; ++a) {
-            const point_t y = points[3 * p + a] - comp[a];
-            const point_t s = sum[a] + y;
-            comp[a] = (s - sum[a]) - y;
-            sum[a] = s;
+                             const uint m, const uint per_item, __global int *coords,
+                             __global int *counts, __global point_t *mean_points,
+                             __global int *point_to_voxel) {
+    const uint v0 = get_global_id(0) * per_item;
+    const uint v1 = MIN_OF(m, v0 + per_item);
+    for (uint v = v0; v < v1; ++v) {
+        const uint begin = starts[v], end = starts[v + 1];
+        const uint first = perm[begin];
+        coords[4 * v + 0] = has_batch ? batch[first] : 0;
+        coords[4 * v + 1] = ijk[3 * first + 0];
+        coords[4 * v + 2] = ijk[3 * first + 1];
+        coords[4 * v + 3] = ijk[3 * first + 2];
+        counts[v] = (int)(end - begin);
+        point_t sum[3] = {0, 0, 0}, comp[3] = {0, 0, 0};
+        for (uint t = begin; t < end; ++t) {
+            const uint p = perm[t];
+            point_to_voxel[p] = (int)v;
+            for (int a = 0; a < 3; ++a) {
+                const point_t y = points[3 * p + a] - comp[a];
+                const point_t s = sum[a] + y;
+                comp[a] = (s - sum[a]) - y;
+                sum[a] = s;
+            }
         }
+        const point_t inv = (point_t)1 / (point_t)(end - begin);
+        for (int a = 0; a < 3; ++a) mean_points[3 * v + a] = sum[a] * inv;
     }
-    const point_t inv = (point_t)1 / (point_t)(end - begin);
-    for (int a = 0; a < 3; ++a) mean_points[3 * v + a] = sum[a] * inv;
 }
 
 /* grad_feats[p, c] = grad_out[point_to_voxel[p], c] / counts[point_to_voxel[p]]: a gather, so
- * the backward needs no reduction at all. dim 0 = channel block, dim 1 = point. */
+ * the backward needs no reduction at all. dim 0 = channel block, dim 1 = a range of
+ * `per_item` points. */
 __kernel void voxel_scatter_mean_backward(__global const real_t *grad_out,
                                           __global const int *point_to_voxel,
                                           __global const int *counts, const uint n,
-                                          const uint c_total, __global real_t *grad_feats) {
-    const uint c0 = get_global_id(0) * CHANNEL_VEC;
-    const uint p = get_global_id(1);
-    if (c0 >= c_total || p >= n) return;
-    const uint nc = MIN_OF((uint)CHANNEL_VEC, c_total - c0);
-    const int v = point_to_voxel[p];
-    const real_t inv = REAL_C(1.0) / (real_t)counts[v];
-    __global const real_t *src = grad_out + (size_t)v * c_total + c0;
-    __global real_t *dst = grad_feats + (size_t)p * c_total + c0;
-    if (nc == CHANNEL_VEC) {
-        for (int q = 0; q < CHANNEL_VEC; ++q) dst[q] = src[q] * inv;
-    } else {
-        for (uint q = 0; q < nc; ++q) dst[q] = src[q] * inv;
+                                          const uint c_total, const uint per_item,
+                                          __global real_t *grad_feats) {
+    const uint p0 = get_global_id(1) * per_item;
+    const uint p1 = MIN_OF(n, p0 + per_item);
+    const uint c_step = get_global_size(0) * CHANNEL_VEC;
+    for (uint p = p0; p < p1; ++p) {
+        const int v = point_to_voxel[p];
+        const real_t inv = REAL_C(1.0) / (real_t)counts[v];
+        for (uint c0 = get_global_id(0) * CHANNEL_VEC; c0 < c_total; c0 += c_step) {
+            __global const real_t *src = grad_out + (size_t)v * c_total + c0;
+            __global real_t *dst = grad_feats + (size_t)p * c_total + c0;
+            if (c0 + CHANNEL_VEC <= c_total) {
+                for (int q = 0; q < CHANNEL_VEC; ++q) dst[q] = src[q] * inv;
+            } else {
+                for (uint q = 0; q < c_total - c0; ++q) dst[q] = src[q] * inv;
+            }
+        }
     }
 }

@@ -120,8 +120,10 @@ def kernel_offsets(kernel_size: int) -> torch.Tensor:
 
 def _box(coords: torch.Tensor, name: str = "coords") -> Tuple[List[int], List[int]]:
     """Per-column minima and maxima; refuses sites beyond +-2^30 (offsets must not overflow)."""
-    lo = coords.min(0).values.tolist()
-    hi = coords.max(0).values.tolist()
+    # numpy: torch's min over a dim would wake its OpenMP workers (see ops/voxel.py)
+    c = coords.numpy()
+    lo = c.min(0).tolist() if c.shape[0] else [0] * c.shape[1]
+    hi = c.max(0).tolist() if c.shape[0] else [0] * c.shape[1]
     if min(lo) <= -_COORD_LIMIT or max(hi) >= _COORD_LIMIT:
         raise ValueError(f"{name} must lie within +-2^30, got range [{min(lo)}, {max(hi)}]")
     return lo, hi

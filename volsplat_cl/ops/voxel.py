@@ -136,15 +136,30 @@ def _channel_vec(rt) -> int:
     return 16 if rt.limits.is_cpu else 1
 
 
+def _rows_per_item(rt, rows: int) -> int:
+    """Rows (voxels or points) per work-item: CPU drivers take ranges, about 64 per core (a
+    work-item's own cost there, some 20 ns, is as much as a row's work: the reduction of 20k
+    voxels x 64 channels went from 2.3 to X ms); GPUs one row each."""
+    if not rt.limits.is_cpu:
+        return 1
+    return max(1, -(-rows // (64 * max(1, rt.limits.compute_units))))
+
+
 def _row_launch(rt, kernel, channels: int, rows: int):
-    """Global and local shape of a (channel block, row) kernel: a few hundred work-items per
-    group, channel blocks along dim 0."""
+    """Global and local shape of a (channel block, row range) kernel and its rows per range.
+    GPUs: a channel block per work-item along dim 0, a few hundred work-items per group. CPU
+    drivers: one work-item per group (the groups are what their threads share out) walking
+    every channel block of its rows, so that each row is read whole, once."""
+    per_item = _rows_per_item(rt, rows)
+    ranges = -(-rows // per_item)
+    if rt.limits.is_cpu:
+        return (1, ranges), (1, 1), per_item
     blocks = -(-channels // _channel_vec(rt))
     cap = rt.local_size(kernel, 256, 256)
     l0 = 1
     while l0 * 2 <= min(blocks, cap):
         l0 *= 2
-    return (blocks, rows), (l0, max(1, cap // l0))
+    return (blocks, ranges), (l0, max(1, cap // l0)), per_item
 
 
 def _raise_errors(err: int, where: str) -> None:
@@ -181,9 +196,11 @@ def _voxelize_opencl(points: torch.Tensor, feats: torch.Tensor, voxel_size: floa
     code = int(err.torch()[0])
     if code:
         _raise_errors(code, "quantize")
-    mm = minmax.torch()
-    lo = mm[:, :4].min(0).values.numpy().astype(np.int64)
-    hi = mm[:, 4:].max(0).values.numpy().astype(np.int64)
+    # numpy, not torch: torch's min over a dim enters an OpenMP region even for a few rows, and
+    # its worker then spins for milliseconds on the cores the OpenCL driver's threads need
+    mm = minmax.torch().numpy()
+    lo = mm[:, :4].min(0).astype(np.int64)
+    hi = mm[:, 4:].max(0).astype(np.int64)
     batch_size = int(hi[0]) + 1
     spans, key_bits = _key_layout(lo[1:], hi[1:], batch_size)
 
@@ -205,14 +222,15 @@ def _voxelize_opencl(points: torch.Tensor, feats: torch.Tensor, voxel_size: floa
     if c:
         fts = rt.upload(feats)
         reduce_k = kern("voxel_reduce_feats")
-        rt.launch(reduce_k, *_row_launch(rt, reduce_k, c, m), fts, perm, starts, m, c,
-                  out, err)
+        shape, local, per_item = _row_launch(rt, reduce_k, c, m)
+        rt.launch(reduce_k, shape, local, fts, perm, starts, m, c, per_item, out, err)
     coords = rt.empty((m, 4), torch.int32)
     counts = rt.empty((m,), torch.int32)
     mean_points = rt.empty((m, 3), point_real)
     p2v = rt.empty((n,), torch.int32)
-    rt.launch(kern("voxel_finalize"), (m,), None, pts, batch, has_batch, ijk,
-              perm, starts, m, coords, counts, mean_points, p2v)
+    per_voxel = _rows_per_item(rt, m)
+    rt.launch(kern("voxel_finalize"), (-(-m // per_voxel),), None, pts, batch, has_batch, ijk,
+              perm, starts, m, per_voxel, coords, counts, mean_points, p2v)
     code = int(err.torch()[0])
     if code:
         _raise_errors(code, "reduce")
@@ -228,9 +246,9 @@ def _voxel_backward_opencl(grad_out: torch.Tensor, point_to_voxel32: torch.Tenso
     if n and c:
         k = rt.kernel(_PROGRAM, "voxel_scatter_mean_backward",
                       rt.defines(grad_out.dtype, CHANNEL_VEC=_channel_vec(rt)))
-        rt.launch(k, *_row_launch(rt, k, c, n), rt.upload(grad_out.contiguous()),
-                  rt.upload(point_to_voxel32), rt.upload(counts), n,
-                  c, grad)
+        shape, local, per_item = _row_launch(rt, k, c, n)
+        rt.launch(k, shape, local, rt.upload(grad_out.contiguous()),
+                  rt.upload(point_to_voxel32), rt.upload(counts), n, c, per_item, grad)
     return grad.torch()
 
 
