@@ -139,7 +139,7 @@ def _channel_vec(rt) -> int:
 def _rows_per_item(rt, rows: int) -> int:
     """Rows (voxels or points) per work-item: CPU drivers take ranges, about 64 per core (a
     work-item's own cost there, some 20 ns, is as much as a row's work: the reduction of 20k
-    voxels x 64 channels went from 2.3 to X ms); GPUs one row each."""
+    voxels x 64 channels went from 2.3 to 1.5 ms on PoCL 3.1); GPUs one row each."""
     if not rt.limits.is_cpu:
         return 1
     return max(1, -(-rows // (64 * max(1, rt.limits.compute_units))))
