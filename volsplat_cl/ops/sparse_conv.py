@@ -43,8 +43,10 @@ _QUERY_CHUNK = 128
 _MAX_SORTED_KS = 8  # MAX_KS in cl/sparse_conv.cl
 # The merge-join query reads a dense table of the searched set's box instead of searching its
 # sorted keys when the box has at most this many cells per site: clearing the table then costs
-# about as much as the query's own stores (50k surface sites in 128^3: 42 cells per site).
+# about as much as the query's own stores (50k surface sites in 128^3: 42 cells per site), and
+# at most _DENSE_MAX_CELLS (64 MiB of int32, within a small GPU's allocation limit).
 _DENSE_CELLS_PER_SITE = 64
+_DENSE_MAX_CELLS = 1 << 24
 _KEY_LIMIT = 2 ** 63
 _COORD_LIMIT = 2 ** 30
 
@@ -345,7 +347,7 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
         slots = rt.scratch((kvol * nparts,), torch.int32)
         order = (dev_q, qorder, qorder_identity, nq, chunk)
         cells = int(np.prod(index.spans, dtype=object))
-        dense = cells <= _DENSE_CELLS_PER_SITE * n_in and cells < 2 ** 31
+        dense = cells <= min(_DENSE_CELLS_PER_SITE * n_in, _DENSE_MAX_CELLS)
         table = rt.scratch((cells if dense else 1,), torch.int32)
         if dense:
             _launch(rt, rt.kernel(_PROGRAM, "kmap_table_clear"), (cells,), table, cells)
