@@ -278,7 +278,7 @@ def test_shipped_checkpoint_is_small_and_documented():
 
 def test_demo_on_the_shipped_checkpoint(tmp_path, capsys):
     """The README's main command end to end (short video). The shipped checkpoint (128² sh38,
-    0.02 voxels, centroid anchors, five stages) scored 19.87 dB on this scene (scene 0, 2 context
+    0.02 voxels, centroid anchors, six stages) scored 20.25 dB on this scene (scene 0, 2 context
     views, 128²) with both backends; the floor leaves 1 dB for other platforms' rounding."""
     rc = main(["demo", "--out", str(tmp_path / "demo"), "--video-frames", "4", "--quiet"])
     out = capsys.readouterr().out
@@ -294,7 +294,7 @@ def test_demo_on_the_shipped_checkpoint(tmp_path, capsys):
     assert "PSNR" in out and "wrote" in out
 
 
-DEMO_PSNR_FLOOR = 18.8
+DEMO_PSNR_FLOOR = 19.2
 
 
 def test_export_checkpoint_keeps_what_inference_needs(tmp_path):
