@@ -99,8 +99,9 @@ __kernel void voxel_segment_starts(__global const uint *heads, __global const ui
 #define CHANNEL_VEC 1
 #endif
 
-/* out[v, c] = mean of feats[perm[t], c] over t in [starts[v], starts[v+1]) for the channels
- * c0 .. c0 + CHANNEL_VEC - 1 of this work-item; dim 0 = channel block, dim 1 = a range of
+/* out[v, c] = mean of feats[perm[t], c] over t in [starts[v], starts[v+1]), CHANNEL_VEC
+ * channels at a time: dim 0 strides over the channel blocks (GPUs: one block per work-item; CPU
+ * drivers: one work-item walks them all, so each row is read whole), dim 1 = a range of
  * `per_item` voxels (CPU drivers: a few hundred, since a work-item's own overhead there is
  * some 20 ns, as much as a voxel's reduction; GPUs: 1).
  * A full block keeps its Kahan sums in one vector each (CHANNEL_VEC lanes): an array of
@@ -195,8 +196,8 @@ __kernel void voxel_finalize(__global const point_t *points, __global const int 
 }
 
 /* grad_feats[p, c] = grad_out[point_to_voxel[p], c] / counts[point_to_voxel[p]]: a gather, so
- * the backward needs no reduction at all. dim 0 = channel block, dim 1 = a range of
- * `per_item` points. */
+ * the backward needs no reduction at all. dim 0 strides over the channel blocks, dim 1 = a
+ * range of `per_item` points (as voxel_reduce_feats). */
 __kernel void voxel_scatter_mean_backward(__global const real_t *grad_out,
                                           __global const int *point_to_voxel,
                                           __global const int *counts, const uint n,

@@ -668,28 +668,25 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
     cfg = cfg or gemm_config(rt, cin, cout, dtype)
     defines = _defines(rt, dtype, cin, cout, cfg)
     per_offset = max(1, max(kmap.pairs_per_offset()))
-    ci_tiles = -(-cin // cfg.ri)
     # The partial sums of the splits of each offset are reduced in a fixed order, so the result
     # does not depend on the split.
     if rt.limits.is_cpu:
         kern = rt.kernel(_PROGRAM, "sconv_weight_grad_chunked", defines)
         nsplit = -(-per_offset // WGRAD_SPLIT_PAIRS)
+        shape, local = (kvol * nsplit,), (1,)
     else:
         # enough work-items for the device
         kern = rt.kernel(_PROGRAM, "sconv_weight_grad", defines)
-        tiles = ci_tiles * (-(-cout // cfg.ct))
+        ci_tiles, ct_tiles = -(-cin // cfg.ri), -(-cout // cfg.ct)
         want = 64 * rt.limits.compute_units * 4
-        nsplit = int(max(1, min(-(-want // (kvol * tiles)), per_offset // 256 or 1)))
+        nsplit = int(max(1, min(-(-want // (kvol * ci_tiles * ct_tiles)),
+                                per_offset // 256 or 1)))
+        shape = (ci_tiles, ct_tiles, kvol * nsplit)
         local = (min(rt.local_size(kern, 256, 256), 1 << (ci_tiles - 1).bit_length()), 1, 1)
     d_in, d_out, d_offs = kmap.device_arrays(rt)
-    dx = rt.upload(x)
-    dg = rt.upload(grad_out)
     part = grad_w if nsplit == 1 else rt.scratch((kvol * nsplit, cin, cout), dtype)
-    if rt.limits.is_cpu:
-        rt.launch(kern, (kvol * nsplit,), (1,), dx, dg, d_in, d_out, d_offs, kvol, nsplit, part)
-    else:
-        rt.launch(kern, (ci_tiles, -(-cout // cfg.ct), kvol * nsplit), local, dx, dg,
-                  d_in, d_out, d_offs, kvol, nsplit, part)
+    rt.launch(kern, shape, local, rt.upload(x), rt.upload(grad_out), d_in, d_out, d_offs, kvol,
+              nsplit, part)
     if nsplit > 1:
         _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits", defines), (kvol * cin * cout,),
                   part, kvol, nsplit, grad_w)
