@@ -198,18 +198,28 @@ __kernel void kmap_query(__global const int *qcoords, const uint nq,
     }
 }
 
-/* table[key] = -1 for every key of the searched set's box (the dense lookup's empty cells). */
-__kernel void kmap_table_clear(__global int *table, const uint cells) {
-    const uint i = get_global_id(0);
-    if (i < cells) table[i] = -1;
+/* The dense lookup: an occupancy bitmap of the searched set's box (bit key of word key / 32)
+ * with the rank of each word (the number of sites before it, an exclusive scan of the words'
+ * popcounts), so that a site's position in the sorted keys is rank + the set bits below it. At
+ * 1 bit per cell plus a word's rank per 32 cells the bench case's box (2M cells) takes 512 KiB,
+ * which stays in cache, where an int32 row per cell took 8 MiB of cache misses. */
+__kernel void kmap_bits_clear(__global uint *bits, const uint words) {
+    const uint w = get_global_id(0);
+    if (w < words) bits[w] = 0u;
 }
 
-/* table[skeys[i]] = sperm[i]: the row of every site at its key. Keys are unique (checked before
- * any use of the map), so no two work-items store to one cell. */
-__kernel void kmap_table_fill(__global const ulong *skeys, __global const uint *sperm,
-                              const uint n, __global int *table) {
+/* Set the bit of every sorted key. The words are shared, hence the 32-bit atomic or (core
+ * OpenCL C 1.1); the result does not depend on the order. */
+__kernel void kmap_bits_fill(__global const ulong *skeys, const uint n, __global uint *bits) {
     const uint i = get_global_id(0);
-    if (i < n) table[skeys[i]] = (int)sperm[i];
+    if (i < n) atomic_or(bits + (size_t)(skeys[i] >> 5), 1u << (uint)(skeys[i] & 31ul));
+}
+
+/* counts[w] = the set bits of word w (scanned into the words' ranks). */
+__kernel void kmap_bits_count(__global const uint *bits, const uint words,
+                              __global uint *counts) {
+    const uint w = get_global_id(0);
+    if (w < words) counts[w] = popcount(bits[w]);
 }
 
 /* First position >= pos whose key is >= key, by galloping forward from pos (keys sorted). */
@@ -232,13 +242,14 @@ inline uint gallop(__global const ulong *skeys, const uint n, uint pos, const ul
  * the t-th query in that order (or t itself when qorder_identity). For a fixed (dx, dy) the
  * input sites s*q + delta then increase with t, so one work-item walks a chunk of queries and
  * the sorted keys together (a merge join with galloping) instead of a binary search per query.
- * dense: the searched set's box is small enough for a table of every key (kmap_table_fill),
- * read directly instead (a few loads per query rather than a search).
+ * dense: the searched set's box is small enough for its occupancy bitmap (kmap_bits_fill),
+ * read instead (a word, its rank and a popcount per lookup rather than a search).
  * Global (ceil(nq / chunk), ks * ks). */
 __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint *qorder,
                                 const int qorder_identity, const uint nq, const uint chunk,
                                 __global const ulong *skeys, __global const uint *sperm,
-                                const uint ns, __global const int *table, const int dense,
+                                const uint ns, __global const uint *bits,
+                                __global const uint *rank, const int dense,
                                 const int4 lo, const int4 hi, const ulong s1,
                                 const ulong s2, const ulong s3, const int ks, const int stride,
                                 __global int *nbr, __global uint *counts) {
@@ -281,7 +292,10 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
             if (box && z >= lo.s3 && z <= hi.s3) {
                 const ulong key = base + (ulong)(z - lo.s3);
                 if (dense) {
-                    found = table[key];
+                    const size_t w = (size_t)(key >> 5);
+                    const uint word = bits[w], bit = (uint)(key & 31ul);
+                    if ((word >> bit) & 1u)
+                        found = (int)sperm[rank[w] + popcount(word & ((1u << bit) - 1u))];
                 } else {
                     while (p < ns && skeys[p] < key) ++p;
                     if (p < ns && skeys[p] == key) found = (int)sperm[p];

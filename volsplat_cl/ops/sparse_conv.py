@@ -41,10 +41,10 @@ _PROGRAM = "sparse_conv"
 # Queries per work-item of the merge-join map query (one binary search, then galloping).
 _QUERY_CHUNK = 128
 _MAX_SORTED_KS = 8  # MAX_KS in cl/sparse_conv.cl
-# The merge-join query reads a dense table of the searched set's box instead of searching its
-# sorted keys when the box has at most this many cells per site: clearing the table then costs
-# about as much as the query's own stores (50k surface sites in 128^3: 42 cells per site), and
-# at most _DENSE_MAX_CELLS (64 MiB of int32, within a small GPU's allocation limit).
+# The merge-join query reads an occupancy bitmap of the searched set's box (with a rank per
+# 32-bit word) instead of searching its sorted keys when the box has at most this many cells per
+# site (50k surface sites in 128^3: 42), so that building the bitmap costs no more than the
+# query's own stores, and at most _DENSE_MAX_CELLS (4 MiB of bits and 2 MiB of ranks).
 _DENSE_CELLS_PER_SITE = 64
 _DENSE_MAX_CELLS = 1 << 24
 _KEY_LIMIT = 2 ** 63
@@ -348,13 +348,17 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
         order = (dev_q, qorder, qorder_identity, nq, chunk)
         cells = int(np.prod(index.spans, dtype=object))
         dense = cells <= min(_DENSE_CELLS_PER_SITE * n_in, _DENSE_MAX_CELLS)
-        table = rt.scratch((cells if dense else 1,), torch.int32)
+        words = -(-cells // 32) if dense else 1
+        bits = rt.scratch((words,), torch.int32)
+        rank = rt.scratch((words,), torch.int32)
         if dense:
-            _launch(rt, rt.kernel(_PROGRAM, "kmap_table_clear"), (cells,), table, cells)
-            _launch(rt, rt.kernel(_PROGRAM, "kmap_table_fill"), (n_in,), index.keys,
-                    index.perm, n_in, table)
+            _launch(rt, rt.kernel(_PROGRAM, "kmap_bits_clear"), (words,), bits, words)
+            _launch(rt, rt.kernel(_PROGRAM, "kmap_bits_fill"), (n_in,), index.keys, n_in, bits)
+            _launch(rt, rt.kernel(_PROGRAM, "kmap_bits_count"), (words,), bits, words, rank)
+            exclusive_scan(rt, rank, words, read_total=False)
         _launch(rt, rt.kernel(_PROGRAM, "kmap_query_sorted"), (nparts, kernel_size ** 2),
-                *order, index.keys, index.perm, n_in, table, int(dense), *box, nbr, counts)
+                *order, index.keys, index.perm, n_in, bits, rank, int(dense), *box, nbr,
+                counts)
         npairs = exclusive_scan(rt, counts, kvol * nparts, out=slots)
         pair_in = rt.empty((npairs,), torch.int32)
         pair_out = rt.empty((npairs,), torch.int32)
