@@ -198,16 +198,12 @@ __kernel void kmap_query(__global const int *qcoords, const uint nq,
     }
 }
 
-/* The dense lookup: an occupancy bitmap of the searched set's box (bit key of word key / 32)
- * with the rank of each word (the number of sites before it, an exclusive scan of the words'
- * popcounts), so that a site's position in the sorted keys is rank + the set bits below it. At
- * 1 bit per cell plus a word's rank per 32 cells the bench case's box (2M cells) takes 512 KiB,
- * which stays in cache, where an int32 row per cell took 8 MiB of cache misses. */
-__kernel void kmap_bits_clear(__global uint *bits, const uint words) {
-    const uint w = get_global_id(0);
-    if (w < words) bits[w] = 0u;
-}
-
+/* The dense lookup: an occupancy bitmap of the searched set's box (the bit of key k is bit
+ * k % 32 of word k / 32; the host zeroes the words) with the rank of each word (the number of
+ * sites before it, an exclusive scan of the words' popcounts), so that a site's position in the
+ * sorted keys is its word's rank + the set bits below it. At 1 bit per cell plus a rank per 32
+ * cells the bench case's box (2M cells) takes 512 KiB, within a core's L2, where an int32 row per
+ * cell took 8 MiB. */
 /* Set the bit of every sorted key. The words are shared, hence the 32-bit atomic or (core
  * OpenCL C 1.1); the result does not depend on the order. */
 __kernel void kmap_bits_fill(__global const ulong *skeys, const uint n, __global uint *bits) {

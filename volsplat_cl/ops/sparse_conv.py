@@ -44,7 +44,7 @@ _MAX_SORTED_KS = 8  # MAX_KS in cl/sparse_conv.cl
 # The merge-join query reads an occupancy bitmap of the searched set's box (with a rank per
 # 32-bit word) instead of searching its sorted keys when the box has at most this many cells per
 # site (50k surface sites in 128^3: 42), so that building the bitmap costs no more than the
-# query's own stores, and at most _DENSE_MAX_CELLS (4 MiB of bits and 2 MiB of ranks).
+# query's own stores, and at most _DENSE_MAX_CELLS (2 MiB of bits and 2 MiB of ranks).
 _DENSE_CELLS_PER_SITE = 64
 _DENSE_MAX_CELLS = 1 << 24
 _KEY_LIMIT = 2 ** 63
@@ -349,10 +349,9 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
         cells = int(np.prod(index.spans, dtype=object))
         dense = cells <= min(_DENSE_CELLS_PER_SITE * n_in, _DENSE_MAX_CELLS)
         words = -(-cells // 32) if dense else 1
-        bits = rt.scratch((words,), torch.int32)
+        bits = rt.zeros((words,), torch.int32) if dense else rt.scratch((1,), torch.int32)
         rank = rt.scratch((words,), torch.int32)
         if dense:
-            _launch(rt, rt.kernel(_PROGRAM, "kmap_bits_clear"), (words,), bits, words)
             _launch(rt, rt.kernel(_PROGRAM, "kmap_bits_fill"), (n_in,), index.keys, n_in, bits)
             _launch(rt, rt.kernel(_PROGRAM, "kmap_bits_count"), (words,), bits, words, rank)
             exclusive_scan(rt, rank, words, read_total=False)
