@@ -122,3 +122,17 @@ def test_unet_opencl_matches_torch_backend(norm):
     torch.testing.assert_close(g_cl, g_t, atol=1e-3, rtol=1e-3)
     for name in p_t:
         torch.testing.assert_close(p_cl[name], p_t[name], atol=2e-3, rtol=2e-3, msg=name)
+
+
+def test_group_norm_of_one_scene_holds_with_a_large_offset():
+    """Channel means far from zero against a small spread (centred two-pass statistics, not
+    E[x²] - E[x]², whose fp32 error here, about 0.06, is 6x the variance): features 1000 + 0.1 z
+    normalise to zero mean and unit variance per group. fp32 resolves 1000 to 6.1e-5, 6e-4 of
+    the spread, and eps (1e-5) is 1e-3 of the variance, hence 1e-2 on it."""
+    feats, coords = _scene(channels=8)
+    feats = 1000.0 + 0.1 * (feats - feats.mean(0)) / feats.std(0)
+    one_scene = torch.cat([torch.zeros_like(coords[:, :1]), coords[:, 1:]], 1)
+    y = SparseGroupNorm(8, 2)(feats, one_scene)
+    rows = y.reshape(-1, 2, 4)
+    torch.testing.assert_close(rows.mean((0, 2)), torch.zeros(2), atol=1e-3, rtol=0)
+    torch.testing.assert_close(rows.var((0, 2), unbiased=False), torch.ones(2), atol=1e-2, rtol=0)

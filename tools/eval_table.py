@@ -16,6 +16,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from volsplat_cl.data import packaged_test_split  # noqa: E402
+from volsplat_cl.host_memory import retain_freed_host_memory  # noqa: E402
 from volsplat_cl.inference import evaluate, load_model, save_eval  # noqa: E402
 from volsplat_cl.io import write_json, write_text  # noqa: E402
 from volsplat_cl.runtime import BACKENDS  # noqa: E402
@@ -35,6 +36,7 @@ def main(argv=None) -> int:
     p.add_argument("--far", type=float, default=None,
                    help="farthest depth of the cost volume (default: each checkpoint's)")
     args = p.parse_args(argv)
+    retain_freed_host_memory()  # as the commands do (volsplat_cl/host_memory.py)
     data = args.data or str(packaged_test_split())
     rows = []
     for item in args.checkpoints:

@@ -9,6 +9,7 @@ from typing import List, Optional
 from . import runtime
 from .arguments import USER_ERRORS, ArgumentParser, image_size
 from .checkpoint import TRUSTED_FOR_CONVERSION
+from .host_memory import retain_freed_host_memory
 
 
 def _cmd_devices(args: argparse.Namespace) -> int:
@@ -421,6 +422,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     if args.device is not None:
         os.environ["VOLSPLAT_CL_DEVICE"] = args.device
     try:
+        retain_freed_host_memory()
         return int(args.func(args) or 0)
     except USER_ERRORS as exc:
         # Bad input: one line naming what was wrong, no traceback.

@@ -120,16 +120,23 @@ class WindowAttention(nn.Module):
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, q_tokens, kv_tokens, mask=None):
-        # q_tokens [N, nWin, Tq, C], kv_tokens [N, nWin, Tk, C], mask [nWin, Tq, Tk] bool
+        # q_tokens [N, nWin, Tq, C], kv_tokens [N, nWin, Tk, C], mask [nWin, Tq, Tk] bool.
+        # Attention runs on 4-D [N*nWin, heads, T, C/heads] with an additive float mask: torch's
+        # fused CPU kernel takes 4-D inputs only, and 5-D ones or a bool mask fall back to its
+        # unfused path (6 views of 64x64 tokens, 128 keys: 105 ms against 32 ms)
         n, nw, tq, c = q_tokens.shape
         tk = kv_tokens.shape[2]
         hd = c // self.heads
-        q = self.q(q_tokens).view(n, nw, tq, self.heads, hd).transpose(2, 3)
-        k, v = self.kv(kv_tokens).view(n, nw, tk, 2, self.heads, hd).unbind(3)
-        k, v = k.transpose(2, 3), v.transpose(2, 3)
-        attn_mask = None if mask is None else mask[None, :, None]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
-        return self.proj(out.transpose(2, 3).reshape(n, nw, tq, c))
+        q = self.q(q_tokens).view(n * nw, tq, self.heads, hd).transpose(1, 2)
+        k, v = self.kv(kv_tokens).view(n * nw, tk, 2, self.heads, hd).unbind(2)
+        k, v = k.transpose(1, 2), v.transpose(1, 2)
+        bias = None
+        if mask is not None:
+            bias = torch.zeros(mask.shape, dtype=q.dtype, device=q.device)
+            bias = bias.masked_fill_(~mask, float("-inf"))[None].expand(n, nw, tq, tk)
+            bias = bias.reshape(n * nw, 1, tq, tk)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
+        return self.proj(out.transpose(1, 2).reshape(n, nw, tq, c))
 
 
 class CrossViewLayer(nn.Module):
@@ -223,7 +230,8 @@ class Backbone(nn.Module):
 
     def forward(self, images: torch.Tensor, viewmats: torch.Tensor):
         b, v = images.shape[:2]
-        x = (images.flatten(0, 1) - self.mean) / self.std
+        x = ((images.flatten(0, 1) - self.mean) / self.std).contiguous(
+            memory_format=torch.channels_last)
         half, mono = self.encoder(x)
         mono = mono.view(b, v, *mono.shape[1:])
         fused = self.transformer(mono, viewmats)

@@ -142,7 +142,11 @@ class DepthPredictor(nn.Module):
                 cost = up(cost) if cost is not None else None
                 feats = torch.cat([up(half.flatten(0, 1)), up(feats)], 1)
             elif prior.shape[-2:] != (h, w):
-                prior = F.adaptive_avg_pool2d(prior, (h, w))
+                ph, pw = prior.shape[-2:]
+                # the NCC stride divides the features' (2 into 4): a plain average pool, the
+                # same means as adaptive_avg_pool2d, 3x faster on CPU at 6 x 64 x 128²
+                prior = (F.avg_pool2d(prior, (ph // h, pw // w)) if ph % h == 0 and pw % w == 0
+                         else F.adaptive_avg_pool2d(prior, (h, w)))
         logits = self.regressor(cost, feats, prior)
         depth = soft_argmax_depth(logits, depths)
         prob = torch.softmax(logits, 1)
@@ -184,7 +188,8 @@ class DepthPredictor(nn.Module):
         conf_up = F.interpolate(conf[:, None], size=(H, W), mode="bilinear", align_corners=False)
         half_up = F.interpolate(half.flatten(0, 1), size=(H, W), mode="bilinear",
                                 align_corners=False)
-        res = self.refine(torch.cat([images.flatten(0, 1), inv_up, conf_up, half_up], 1))
+        res = self.refine(torch.cat([images.flatten(0, 1), inv_up, conf_up, half_up], 1)
+                          .contiguous(memory_format=torch.channels_last))
         inv_full = (inv_up + res).clamp(0.0, 1.0)[:, 0]
         depth_full = 1.0 / (inv_far + inv_full * (inv_near - inv_far))
         return {"depth": depth_full.view(b, v, H, W),

@@ -28,7 +28,8 @@ class PixelFeatureRegressor(nn.Module):
                                  nn.GELU(), nn.Conv2d(cfg.hidden, cfg.channels, 3, 1, 1))
 
     def forward(self, rgb, inv_depth_n, conf, feats):
-        return self.net(torch.cat([rgb, inv_depth_n, conf, feats], 1))
+        return self.net(torch.cat([rgb, inv_depth_n, conf, feats], 1)
+                        .contiguous(memory_format=torch.channels_last))
 
 
 class Lifter(nn.Module):

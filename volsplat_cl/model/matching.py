@@ -37,7 +37,8 @@ def normalized_patches(images: torch.Tensor, patch: int, stride: int) -> torch.T
     n, _, h, w = g.shape
     cols = F.unfold(F.pad(g, [patch // 2] * 4, mode="replicate"), patch)  # [N, p², h*w]
     cols = cols - cols.mean(1, keepdim=True)
-    norm = cols.norm(dim=1, keepdim=True)
+    # (a sum of squares: torch's norm over a strided dim was 7x slower at 6 x 49 x 128²)
+    norm = torch.square(cols).sum(1, keepdim=True).sqrt()
     flat = norm < 1e-3 * patch  # an 8-bit quantisation step per pixel, over p² pixels
     cols = torch.where(flat, torch.zeros_like(cols), cols / norm.clamp_min(1e-12))
     return cols.view(n, patch * patch, h, w)

@@ -142,12 +142,18 @@ class SparseGroupNorm(nn.Module):
             return feats * self.weight + self.bias
         scene = coords[:, 0]
         if bool((scene == scene[0]).all()):
-            # one scene (inference): one reduction and one fused multiply-add per row; the
+            # one scene (inference): column reductions and one fused multiply-add per row; the
             # scatter form below took 0.4 s of the U-Net's 1.7 s at 6 views of 256² (296k
-            # voxels)
+            # voxels). Per-channel mean and centred variance first (torch's var_mean over a
+            # [M, G, C/G] view's dims 0 and 2 was 2.5x slower at 292k x 32), then each group's
+            # from its channels' (equal counts): the mean of their means, and the mean of their
+            # variances plus the variance of their means.
             per = c // self.groups
-            var, mean = torch.var_mean(feats.reshape(m, self.groups, per), dim=(0, 2),
-                                       correction=0)
+            mean_c = feats.mean(0)
+            var_c = torch.square(feats - mean_c).mean(0).view(self.groups, per)
+            mean_gc = mean_c.view(self.groups, per)
+            mean = mean_gc.mean(1)
+            var = var_c.mean(1) + torch.square(mean_gc - mean[:, None]).mean(1)
             scale = torch.rsqrt(var + self.eps).repeat_interleave(per) * self.weight
             return torch.addcmul(self.bias - mean.repeat_interleave(per) * scale, feats, scale)
         _, batch = torch.unique(scene, return_inverse=True)
