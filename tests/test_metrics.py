@@ -202,6 +202,29 @@ def test_lpips_properties_and_gradient(net):
     assert torch.isfinite(p.grad).all() and float(p.grad.abs().sum()) > 0
 
 
+@pytest.mark.parametrize("net", ["alex", "vgg"])
+def test_lpips_against_fixed_targets_equals_the_joint_pass(net):
+    """A loss against targets without gradients runs the targets' network pass apart (no
+    backward through it): the same distances and the same gradient as one joint batch, whichever
+    side carries the gradient (fp32; the batches differ in size, so conv algorithms may differ:
+    1e-5)."""
+    need_weights(net)
+    pred, gt = natural_pairs(40, 48, n=3)
+    pred, gt = pred.float(), gt.float()
+    for moving_is_pred in (True, False):
+        joint = [t.clone().requires_grad_() for t in (pred, gt)]
+        apart = [t.clone().requires_grad_(i == (0 if moving_is_pred else 1))
+                 for i, t in enumerate((pred, gt))]
+        d_joint = metrics.lpips(*joint, net=net)
+        d_apart = metrics.lpips(*apart, net=net)
+        torch.testing.assert_close(d_apart, d_joint, rtol=1e-5, atol=1e-7)
+        probe = torch.tensor([0.3, -1.0, 2.0])
+        (d_joint * probe).sum().backward()
+        (d_apart * probe).sum().backward()
+        k = 0 if moving_is_pred else 1
+        torch.testing.assert_close(apart[k].grad, joint[k].grad, rtol=1e-5, atol=1e-7)
+
+
 def test_lpips_directional_derivative_fp64():
     """Gradient equals the central finite difference along a random direction (fp64, AlexNet)."""
     need_weights("alex")

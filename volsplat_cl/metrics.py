@@ -169,13 +169,26 @@ class LPIPSNetwork(torch.nn.Module):
 
     def forward(self, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
         n = x0.shape[0]
-        feats = self.tap_features(torch.cat([x0, x1], dim=0))
+        if torch.is_grad_enabled() and x1.requires_grad != x0.requires_grad:
+            # a loss against fixed targets: the side without gradients runs apart, without
+            # autograd; one batch of both would back-propagate through its half too (twice
+            # the network's backward in training)
+            with torch.no_grad():
+                fixed = self.tap_features(x1 if x0.requires_grad else x0)
+            moving = self.tap_features(x0 if x0.requires_grad else x1)
+            pairs = list(zip(moving, fixed))
+        else:
+            pairs = [(f[:n], f[n:]) for f in self.tap_features(torch.cat([x0, x1], dim=0))]
         total = 0
-        for k, f in enumerate(feats):
-            f = f / (torch.sqrt(f.square().sum(dim=1, keepdim=True)) + 1e-10)
-            d = (f[:n] - f[n:]).square()
+        for k, (f0, f1) in enumerate(pairs):
+            d = (_unit_channels(f0) - _unit_channels(f1)).square()
             total = total + F.conv2d(d, getattr(self, f"lin{k}")).mean(dim=(1, 2, 3))
         return total
+
+
+def _unit_channels(f: torch.Tensor) -> torch.Tensor:
+    """Features divided by their norm over channels (LPIPS's normalisation)."""
+    return f / (torch.sqrt(f.square().sum(dim=1, keepdim=True)) + 1e-10)
 
 
 _NETWORKS: Dict[Tuple[str, torch.device, torch.dtype], LPIPSNetwork] = {}
