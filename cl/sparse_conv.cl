@@ -418,12 +418,14 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
         UNROLL for (int r = 0; r < R; ++r)
             UNROLL for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
 #endif
-        int src[R];
-        UNROLL for (int r = 0; r < R; ++r) src[r] = pb + r < np ? SRC_ROW(pb + r) : -1;
+        /* Rows past the end repeat the last pair's (their sums are never stored): the loads
+         * below stay unconditional, so they broadcast straight from memory. */
+        __global const real_t *row[R];
+        UNROLL for (int r = 0; r < R; ++r)
+            row[r] = x + (size_t)SRC_ROW(min(pb + r, np - 1)) * CIN + k0;
         for (uint c = 0; c < kn; ++c) {
             real_t a[R];
-            UNROLL for (int r = 0; r < R; ++r)
-                a[r] = src[r] >= 0 ? x[(size_t)src[r] * CIN + k0 + c] : REAL_C(0.0);
+            UNROLL for (int r = 0; r < R; ++r) a[r] = row[r][c];
             UNROLL for (int v = 0; v < CTV; ++v) {
                 const vec_t bw = VLOAD(v, wl + c * CT);
                 UNROLL for (int r = 0; r < R; ++r)
@@ -488,12 +490,13 @@ __kernel void sconv_gemm_parts(__global const real_t *x, __global const real_t *
             vec_t acc[R][CTV];
             UNROLL for (int r = 0; r < R; ++r)
                 UNROLL for (int v = 0; v < CTV; ++v) acc[r][v] = (vec_t)(0);
-            int src[R];
-            UNROLL for (int r = 0; r < R; ++r) src[r] = pb + r < pend ? pair_in[pb + r] : -1;
+            /* as in sconv_gemm: rows past the end repeat the last pair's, loads unconditional */
+            __global const real_t *row[R];
+            UNROLL for (int r = 0; r < R; ++r)
+                row[r] = x + (size_t)pair_in[min(pb + r, pend - 1)] * CIN;
             for (uint c = 0; c < CIN; ++c) {
                 real_t a[R];
-                UNROLL for (int r = 0; r < R; ++r)
-                    a[r] = src[r] >= 0 ? x[(size_t)src[r] * CIN + c] : REAL_C(0.0);
+                UNROLL for (int r = 0; r < R; ++r) a[r] = row[r][c];
                 UNROLL for (int v = 0; v < CTV; ++v) {
                     const vec_t bw = VLOAD(v, wl + c * CT);
                     UNROLL for (int r = 0; r < R; ++r)
