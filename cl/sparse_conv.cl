@@ -663,6 +663,63 @@ __kernel void sconv_weight_grad_chunked(__global const real_t *x, __global const
     }
 }
 
+/* Weight gradient for CPU drivers over a map built in query order (its parts, as in
+ * sconv_gemm_parts): work-item `item` takes the parts [item * per_item, + per_item) and, part by
+ * part, walks every offset's pairs of that part, adding x[in] (x) g[out] into its own partial
+ * sums part[k, item] (CIN x COUT per offset). A part's gradient rows and its neighbours' input
+ * rows are read from memory once and stay in cache across its offsets; a work-item per (offset,
+ * split) instead gathers every pair's two rows afresh (539k pairs x 512 B for 64->64 at 50k
+ * sites), and that gather, not the arithmetic, bounded it. The sums of offset k run over items,
+ * then parts, then pairs in order (sconv_reduce_splits adds the items in order).
+ * Global (nitems), local (1). */
+__kernel void sconv_weight_grad_parts(__global const real_t *x, __global const real_t *g,
+                                      __global const int *pair_in, __global const int *pair_out,
+                                      __global const uint *slots, const uint nparts,
+                                      const uint kvol, const uint npairs, const uint per_item,
+                                      const uint nitems, __global real_t *part) {
+    const uint item = get_global_id(0);
+    if (item >= nitems) return;
+    const size_t per = (size_t)CIN * COUT;
+    for (uint k = 0; k < kvol; ++k) {
+        __global real_t *dst = part + ((size_t)k * nitems + item) * per;
+        for (size_t e = 0; e < per; ++e) dst[e] = REAL_C(0.0);
+    }
+    const uint p1 = min(nparts, (item + 1) * per_item);
+    for (uint p = item * per_item; p < p1; ++p) {
+        for (uint k = 0; k < kvol; ++k) {
+            const size_t slot = (size_t)k * nparts + p;
+            const uint pbeg = slots[slot];
+            const uint pend = slot + 1 < (size_t)kvol * nparts ? slots[slot + 1] : npairs;
+            if (pbeg == pend) continue;
+            __global real_t *dst = part + ((size_t)k * nitems + item) * per;
+            for (uint ci0 = 0; ci0 < CIN; ci0 += RI) {
+                for (uint ct0 = 0; ct0 < COUT; ct0 += CT) {
+                    vec_t acc[RI][CTV];
+                    UNROLL for (int i = 0; i < RI; ++i)
+                        UNROLL for (int v = 0; v < CTV; ++v) {
+                            const bool in = ci0 + i < CIN && ct0 + v * VW < COUT;
+                            acc[i][v] = in ? VLOAD(0, dst + (size_t)(ci0 + i) * COUT + ct0 + v * VW)
+                                           : (vec_t)(0);
+                        }
+                    for (uint pp = pbeg; pp < pend; ++pp) {
+                        __global const real_t *xr = x + (size_t)pair_in[pp] * CIN + ci0;
+                        __global const real_t *gr = g + (size_t)pair_out[pp] * COUT + ct0;
+                        real_t a[RI];
+                        UNROLL for (int i = 0; i < RI; ++i)
+                            a[i] = ci0 + i < CIN ? xr[i] : REAL_C(0.0);
+                        UNROLL for (int v = 0; v < CTV; ++v) {
+                            const vec_t gv = ct0 + v * VW < COUT ? VLOAD(v, gr) : (vec_t)(0);
+                            UNROLL for (int i = 0; i < RI; ++i)
+                                acc[i][v] = MUL_ADD((vec_t)(a[i]), gv, acc[i][v]);
+                        }
+                    }
+                    wgrad_store_partial(acc, ci0, ct0, dst);
+                }
+            }
+        }
+    }
+}
+
 /* grad_w[k] = sum over splits of part[k, split], in split order. */
 __kernel void sconv_reduce_splits(__global const real_t *part, const uint kvol, const uint nsplit,
                                   __global real_t *grad_w) {

@@ -11,6 +11,7 @@ from volsplat_cl.ops.sparse_conv import (build_kernel_map, build_kernel_map_open
                                          build_kernel_map_reference, kernel_map_cache,
                                          sparse_conv3d, sparse_conv3d_reference)
 from volsplat_cl.runtime import get_runtime, opencl_available
+from volsplat_cl.testing import surface_coords
 
 requires_opencl = pytest.mark.skipif(
     os.environ.get("VOLSPLAT_BACKEND", "").lower() == "torch" or not opencl_available(),
@@ -258,6 +259,35 @@ def test_gemm_launch_shapes(cfg, parts):
     # sums over up to ~300 pairs of O(1) products
     torch.testing.assert_close(sc._weight_grad_opencl(feats, grad_out, kmap, cfg=cfg), w.grad,
                                atol=5e-4, rtol=1e-4)
+
+
+@requires_opencl
+@pytest.mark.parametrize("per_item,max_items", [(1, 32), (2, 32), (1, 3)])
+def test_weight_grad_over_parts_in_several_work_items(monkeypatch, per_item, max_items):
+    """The CPU weight gradient over a query-ordered map's parts: the partial sums of several
+    work-items (one or two parts each, or regrouped under a cap of 3 items: 3, 3 and 2 parts),
+    reduced in order, equal the reference in fp64 and agree with the per-offset kernel in fp32."""
+    if not get_runtime().limits.is_cpu:
+        pytest.skip("the parts kernel is the CPU drivers' path")
+    coords = surface_coords(900, grid=24, seed=2)  # 8 parts of 128 queries
+    for dtype, tol in ((torch.float64, 1e-11), (torch.float32, 1e-4)):
+        if dtype == torch.float64 and not get_runtime().limits.fp64:
+            continue
+        feats, weight, _ = _data(coords, cin=6, cout=9, ks=3, dtype=dtype)
+        kmap = build_kernel_map(coords, 3, 1, backend="opencl")
+        assert kmap.part_slots is not None and kmap.nparts == 8
+        grad_out = torch.randn(coords.shape[0], 9, dtype=dtype)
+        w = weight.clone().requires_grad_()
+        (sparse_conv3d_reference(feats, kmap, w) * grad_out).sum().backward()
+        monkeypatch.setattr(sc, "WGRAD_PARTS_PER_ITEM", per_item)
+        monkeypatch.setattr(sc, "WGRAD_MAX_ITEMS", max_items)
+        got = sc._weight_grad_opencl(feats, grad_out, kmap)
+        # sums of ~900 O(1) products: fp32 rounding ~1e-5 relative
+        torch.testing.assert_close(got, w.grad, atol=tol, rtol=tol)
+        with monkeypatch.context() as m:  # the per-(offset, split) kernel (the map is cached)
+            m.setattr(kmap, "part_slots", None)
+            torch.testing.assert_close(got, sc._weight_grad_opencl(feats, grad_out, kmap),
+                                       atol=tol, rtol=tol)
 
 
 @requires_opencl

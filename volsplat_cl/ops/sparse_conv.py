@@ -533,6 +533,11 @@ FUSED_GATHER = True
 WGRAD_SPLIT_PAIRS = 8192
 # Bytes of input and gradient rows one chunk of that kernel gathers: within any CPU's L1.
 WGRAD_CHUNK_BYTES = 32768
+# Parts of a query-ordered map per work-item of sconv_weight_grad_parts, and at most this many
+# work-items (each holds kvol x Cin x Cout partial sums): enough items for the cores to share
+# evenly; fixed numbers, so the sums' order does not depend on the thread count.
+WGRAD_PARTS_PER_ITEM = 16
+WGRAD_MAX_ITEMS = 32
 
 
 def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[bool] = None
@@ -673,6 +678,19 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
     per_offset = max(1, max(kmap.pairs_per_offset()))
     # The partial sums of the splits of each offset are reduced in a fixed order, so the result
     # does not depend on the split.
+    d_in, d_out, d_offs = kmap.device_arrays(rt)
+    if rt.limits.is_cpu and kmap.part_slots is not None:
+        nitems = min(WGRAD_MAX_ITEMS, -(-kmap.nparts // WGRAD_PARTS_PER_ITEM))
+        per_item = -(-kmap.nparts // nitems)
+        nitems = -(-kmap.nparts // per_item)
+        part = grad_w if nitems == 1 else rt.scratch((kvol * nitems, cin, cout), dtype)
+        rt.launch(rt.kernel(_PROGRAM, "sconv_weight_grad_parts", defines), (nitems,), (1,),
+                  rt.upload(x), rt.upload(grad_out), d_in, d_out, kmap.part_slots, kmap.nparts,
+                  kvol, kmap.num_pairs, per_item, nitems, part)
+        if nitems > 1:
+            _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits", defines),
+                    (kvol * cin * cout,), part, kvol, nitems, grad_w)
+        return grad_w.torch()
     if rt.limits.is_cpu:
         kern = rt.kernel(_PROGRAM, "sconv_weight_grad_chunked", defines)
         nsplit = -(-per_offset // WGRAD_SPLIT_PAIRS)
@@ -686,7 +704,6 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
                                 per_offset // 256 or 1)))
         shape = (ci_tiles, ct_tiles, kvol * nsplit)
         local = (min(rt.local_size(kern, 256, 256), 1 << (ci_tiles - 1).bit_length()), 1, 1)
-    d_in, d_out, d_offs = kmap.device_arrays(rt)
     part = grad_w if nsplit == 1 else rt.scratch((kvol * nsplit, cin, cout), dtype)
     rt.launch(kern, shape, local, rt.upload(x), rt.upload(grad_out), d_in, d_out, d_offs, kvol,
               nsplit, part)
