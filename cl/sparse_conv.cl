@@ -732,13 +732,18 @@ __kernel void sconv_reduce_splits(__global const real_t *part, const uint kvol, 
     grad_w[e] = s;
 }
 
-/* grad_bias[co] = sum over rows of g[row][co], rows in order (deterministic). */
-__kernel void sconv_bias_grad(__global const real_t *g, const uint m, __global real_t *grad_b) {
-    const uint col = get_global_id(0) * VW;
-    if (col >= COUT) return;
+/* part[chunk][co] = sum of g[row][co] over the rows [chunk * rows, + rows), in order; the
+ * chunks are added in order by sconv_reduce_splits (CIN = 1): deterministic, and enough
+ * work-items for every core (one per column vector took 21 ms for 50k rows on Intel's runtime).
+ * Global (ceil(COUT / VW), chunks). */
+__kernel void sconv_bias_grad(__global const real_t *g, const uint m, const uint rows,
+                              const uint chunks, __global real_t *part) {
+    const uint col = get_global_id(0) * VW, chunk = get_global_id(1);
+    if (chunk >= chunks || col >= COUT) return;
+    const uint r0 = chunk * rows, r1 = min(m, r0 + rows);
     vec_t s = (vec_t)(0);
-    for (uint row = 0; row < m; ++row) s += VLOAD(0, g + (size_t)row * COUT + col);
-    VSTORE(s, 0, grad_b + col);
+    for (uint row = r0; row < r1; ++row) s += VLOAD(0, g + (size_t)row * COUT + col);
+    VSTORE(s, 0, part + (size_t)chunk * COUT + col);
 }
 
 #endif /* CIN */

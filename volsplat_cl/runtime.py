@@ -820,8 +820,10 @@ class Runtime:
         # ``x.contiguous()``): it stays referenced until the next sync point.
         self._in_flight.append(t)
         if self.limits.host_unified_memory:
-            flags = (cl.mem_flags.READ_WRITE if writable else cl.mem_flags.READ_ONLY)
-            buf = cl.Buffer(self.context, flags | cl.mem_flags.USE_HOST_PTR, hostbuf=_np_view(t))
+            # READ_WRITE even for inputs: Intel's CPU runtime copies a READ_ONLY buffer whose host
+            # pointer is not 128-byte aligned (torch aligns to 64), 18 ms per 12.8 MB
+            buf = cl.Buffer(self.context, cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR,
+                            hostbuf=_np_view(t))
             return DeviceArray(self, buf, t.shape, t.dtype, t)
         buf = self._allocate(t.numel() * t.element_size())
         cl.enqueue_copy(self.queue, buf, _np_view(t), is_blocking=False)

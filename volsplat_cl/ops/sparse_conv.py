@@ -538,6 +538,8 @@ WGRAD_CHUNK_BYTES = 32768
 # evenly; fixed numbers, so the sums' order does not depend on the thread count.
 WGRAD_PARTS_PER_ITEM = 16
 WGRAD_MAX_ITEMS = 32
+# Rows per partial sum of the bias gradient (the partial sums are added in order).
+BIAS_GRAD_ROWS = 1024
 
 
 def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[bool] = None
@@ -720,8 +722,14 @@ def _bias_grad_opencl(grad_out: torch.Tensor) -> torch.Tensor:
     if m == 0 or cout == 0:
         return out.torch().zero_()
     cfg = gemm_config(rt, 1, cout, grad_out.dtype)
-    kern = rt.kernel(_PROGRAM, "sconv_bias_grad", _defines(rt, grad_out.dtype, 1, cout, cfg))
-    _launch(rt, kern, (-(-cout // cfg.vw),), rt.upload(grad_out), m, out)
+    defines = _defines(rt, grad_out.dtype, 1, cout, cfg)
+    chunks = -(-m // BIAS_GRAD_ROWS)
+    part = out if chunks == 1 else rt.scratch((chunks, cout), grad_out.dtype)
+    _launch(rt, rt.kernel(_PROGRAM, "sconv_bias_grad", defines), (-(-cout // cfg.vw), chunks),
+            rt.upload(grad_out), m, BIAS_GRAD_ROWS, chunks, part)
+    if chunks > 1:
+        _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits", defines), (cout,), part, 1,
+                chunks, out)
     return out.torch()
 
 
