@@ -138,7 +138,7 @@ def test_program_cache_and_build_error():
 def test_exclusive_scan(n):
     rt = runtime.get_runtime()
     vals = torch.randint(0, 5, (n,), dtype=torch.int32)
-    buf = rt.upload(vals.clone(), writable=True)
+    buf = rt.upload(vals.clone())
     out = rt.empty((n,), torch.int32)
     total = primitives.exclusive_scan(rt, buf, n, out=out)
     ref = primitives.exclusive_scan_reference(vals)

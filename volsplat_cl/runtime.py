@@ -807,8 +807,9 @@ class Runtime:
             self.finish()
 
     # ---- buffers -----------------------------------------------------------------------------
-    def upload(self, t: torch.Tensor, writable: bool = False) -> DeviceArray:
-        """A device view of a host tensor (zero-copy on host-unified devices)."""
+    def upload(self, t: torch.Tensor) -> DeviceArray:
+        """A device view of a host tensor (zero-copy on host-unified devices); kernels may
+        write it."""
         t = t.detach()
         if t.dtype == torch.bool:
             t = t.to(torch.uint8)

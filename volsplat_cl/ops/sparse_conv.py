@@ -677,9 +677,6 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
         return grad_w.torch().zero_()
     cfg = cfg or gemm_config(rt, cin, cout, dtype)
     defines = _defines(rt, dtype, cin, cout, cfg)
-    per_offset = max(1, max(kmap.pairs_per_offset()))
-    # The partial sums of the splits of each offset are reduced in a fixed order, so the result
-    # does not depend on the split.
     d_in, d_out, d_offs = kmap.device_arrays(rt)
     if rt.limits.is_cpu and kmap.part_slots is not None:
         nitems = min(WGRAD_MAX_ITEMS, -(-kmap.nparts // WGRAD_PARTS_PER_ITEM))
@@ -693,6 +690,9 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
             _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits", defines),
                     (kvol * cin * cout,), part, kvol, nitems, grad_w)
         return grad_w.torch()
+    per_offset = max(1, max(kmap.pairs_per_offset()))
+    # The partial sums of the splits of each offset are reduced in a fixed order, so the result
+    # does not depend on the split.
     if rt.limits.is_cpu:
         kern = rt.kernel(_PROGRAM, "sconv_weight_grad_chunked", defines)
         nsplit = -(-per_offset // WGRAD_SPLIT_PAIRS)
