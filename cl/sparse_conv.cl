@@ -547,6 +547,30 @@ inline void wgrad_split_range(__global const uint *offsets, const uint ks, const
     *pe = begin + min(count, (split + 1) * chunk);
 }
 
+/* acc[i][v] = dst[ci0 + i][ct0 + v * VW ...] inside CIN x COUT, 0 outside. */
+inline void wgrad_load_partial(vec_t acc[RI][CTV], const uint ci0, const uint ct0,
+                               __global const real_t *dst) {
+    UNROLL for (int i = 0; i < RI; ++i)
+        UNROLL for (int v = 0; v < CTV; ++v) {
+            const bool in = ci0 + i < CIN && ct0 + v * VW < COUT;
+            acc[i][v] = in ? VLOAD(0, dst + (size_t)(ci0 + i) * COUT + ct0 + v * VW) : (vec_t)(0);
+        }
+}
+
+/* acc[i][v] += xr[i] * gr[v * VW ...]: one pair's product into a register tile; xr points at
+ * input channel ci0 of its row, gr at output channel ct0 of its gradient row. A macro, as the
+ * CPU kernels read the rows from local or from global memory. */
+#define WGRAD_ADD_PAIR(acc, xr, gr, ci0, ct0)                                                 \
+    do {                                                                                     \
+        real_t a_[RI];                                                                       \
+        UNROLL for (int i_ = 0; i_ < RI; ++i_) a_[i_] = (ci0) + i_ < CIN ? (xr)[i_] : REAL_C(0.0); \
+        UNROLL for (int v_ = 0; v_ < CTV; ++v_) {                                            \
+            const vec_t gv_ = (ct0) + v_ * VW < COUT ? VLOAD(v_, gr) : (vec_t)(0);          \
+            UNROLL for (int i_ = 0; i_ < RI; ++i_)                                           \
+                (acc)[i_][v_] = MUL_ADD((vec_t)(a_[i_]), gv_, (acc)[i_][v_]);               \
+        }                                                                                    \
+    } while (0)
+
 /* dst[ci0 + i][ct0 + v * VW ...] = acc[i][v] for the rows and columns inside CIN x COUT. */
 inline void wgrad_store_partial(vec_t acc[RI][CTV], const uint ci0, const uint ct0,
                                 __global real_t *dst) {
@@ -640,23 +664,9 @@ __kernel void sconv_weight_grad_chunked(__global const real_t *x, __global const
         for (uint ci0 = 0; ci0 < CIN; ci0 += RI) {
             for (uint ct0 = 0; ct0 < COUT; ct0 += CT) {
                 vec_t acc[RI][CTV];
-                UNROLL for (int i = 0; i < RI; ++i)
-                    UNROLL for (int v = 0; v < CTV; ++v) {
-                        const bool in = ci0 + i < CIN && ct0 + v * VW < COUT;
-                        acc[i][v] = in ? VLOAD(0, dst + (size_t)(ci0 + i) * COUT + ct0 + v * VW)
-                                       : (vec_t)(0);
-                    }
-                for (uint pp = 0; pp < n; ++pp) {
-                    real_t a[RI];
-                    UNROLL for (int i = 0; i < RI; ++i)
-                        a[i] = ci0 + i < CIN ? xs[pp * CIN + ci0 + i] : REAL_C(0.0);
-                    UNROLL for (int v = 0; v < CTV; ++v) {
-                        const vec_t gv = ct0 + v * VW < COUT ? VLOAD(v, gs + pp * COUT + ct0)
-                                                             : (vec_t)(0);
-                        UNROLL for (int i = 0; i < RI; ++i)
-                            acc[i][v] = MUL_ADD((vec_t)(a[i]), gv, acc[i][v]);
-                    }
-                }
+                wgrad_load_partial(acc, ci0, ct0, dst);
+                for (uint pp = 0; pp < n; ++pp)
+                    WGRAD_ADD_PAIR(acc, xs + pp * CIN + ci0, gs + pp * COUT + ct0, ci0, ct0);
                 wgrad_store_partial(acc, ci0, ct0, dst);
             }
         }
@@ -695,24 +705,10 @@ __kernel void sconv_weight_grad_parts(__global const real_t *x, __global const r
             for (uint ci0 = 0; ci0 < CIN; ci0 += RI) {
                 for (uint ct0 = 0; ct0 < COUT; ct0 += CT) {
                     vec_t acc[RI][CTV];
-                    UNROLL for (int i = 0; i < RI; ++i)
-                        UNROLL for (int v = 0; v < CTV; ++v) {
-                            const bool in = ci0 + i < CIN && ct0 + v * VW < COUT;
-                            acc[i][v] = in ? VLOAD(0, dst + (size_t)(ci0 + i) * COUT + ct0 + v * VW)
-                                           : (vec_t)(0);
-                        }
-                    for (uint pp = pbeg; pp < pend; ++pp) {
-                        __global const real_t *xr = x + (size_t)pair_in[pp] * CIN + ci0;
-                        __global const real_t *gr = g + (size_t)pair_out[pp] * COUT + ct0;
-                        real_t a[RI];
-                        UNROLL for (int i = 0; i < RI; ++i)
-                            a[i] = ci0 + i < CIN ? xr[i] : REAL_C(0.0);
-                        UNROLL for (int v = 0; v < CTV; ++v) {
-                            const vec_t gv = ct0 + v * VW < COUT ? VLOAD(v, gr) : (vec_t)(0);
-                            UNROLL for (int i = 0; i < RI; ++i)
-                                acc[i][v] = MUL_ADD((vec_t)(a[i]), gv, acc[i][v]);
-                        }
-                    }
+                    wgrad_load_partial(acc, ci0, ct0, dst);
+                    for (uint pp = pbeg; pp < pend; ++pp)
+                        WGRAD_ADD_PAIR(acc, x + (size_t)pair_in[pp] * CIN + ci0,
+                                       g + (size_t)pair_out[pp] * COUT + ct0, ci0, ct0);
                     wgrad_store_partial(acc, ci0, ct0, dst);
                 }
             }
