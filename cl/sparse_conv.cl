@@ -1,13 +1,17 @@
 /* Sparse 3D convolution (docs/design.md, kernel family 3): kernel map + gather-GEMM-scatter.
  *
  * Kernel map. Coordinates (b, i, j, k) are packed mixed-radix, relative to the box of the
- * searched set, into ulong keys whose order is (b, i, j, k) order; the searched set is sorted
- * once (radix_sort_pairs in scan_sort.cl). Forward maps visit their queries in that order
- * (kmap_query_sorted): for a fixed (dx, dy) the input sites then increase along the queries, so
- * a work-item walks a chunk of queries and the sorted keys together (galloping), and the z of
- * one run are consecutive keys. It writes a dense neighbour table nbr[k][t] (input row or -1,
- * t the query's position in that order) and a count per (offset, chunk); the scanned counts
- * place the pairs (kmap_emit_sorted).
+ * searched set widened by KEY_PAD sites along i, j and k, into ulong keys whose order is
+ * (b, i, j, k) order; the searched set is sorted once (radix_sort_pairs in scan_sort.cl).
+ * Submanifold maps query the searched set itself in that order: the neighbour at offset delta
+ * has the key key + shift(delta), so each offset is a merge join of the sorted keys with
+ * themselves shifted (kmap_shift_count, then kmap_shift_emit from the scanned counts), read in
+ * an occupancy bitmap of the box when it is small. Strided forward maps visit their coarse
+ * queries in sorted order (kmap_query_sorted): for a fixed (dx, dy) the input sites then
+ * increase along the queries, so a work-item walks a chunk of queries and the sorted keys
+ * together (galloping, or the bitmap), and the z of one run are consecutive keys. It writes a
+ * dense neighbour table nbr[k][t] (input row or -1) and a count per (offset, chunk); the
+ * scanned counts place the pairs (kmap_emit_sorted).
  * Transposed maps (whose coarse sites do not increase along the fine queries) binary-search
  * every entry and compact 0/1 flags by a scan (kmap_query, kmap_compact). Pairs come grouped by
  * offset.
@@ -199,23 +203,24 @@ __kernel void kmap_query(__global const int *qcoords, const uint nq,
 }
 
 /* The dense lookup: an occupancy bitmap of the searched set's box (the bit of key k is bit
- * k % 32 of word k / 32; the host zeroes the words) with the rank of each word (the number of
- * sites before it, an exclusive scan of the words' popcounts), so that a site's position in the
- * sorted keys is its word's rank + the set bits below it. At 1 bit per cell plus a rank per 32
- * cells the bench case's box (2M cells) takes 512 KiB, within a core's L2, where an int32 row per
- * cell took 8 MiB. */
-/* Set the bit of every sorted key. The words are shared, hence the 32-bit atomic or (core
- * OpenCL C 1.1); the result does not depend on the order. */
-__kernel void kmap_bits_fill(__global const ulong *skeys, const uint n, __global uint *bits) {
+ * k % 32 of word k / 32) with the rank of each word (the number of sites before it), so that a
+ * site's position in the sorted keys is its word's rank + the set bits below it; occ[2w] is
+ * word w and occ[2w + 1] its rank, side by side so that a lookup touches one cache line. At 64
+ * bits per 32 cells the bench case's box (2M cells) takes 512 KiB, within a core's L2, where an
+ * int32 row per cell took 8 MiB. Built from the sorted keys, one work-item per key: the first
+ * key of each word sets the word's bits from the keys that follow it (a word's keys are
+ * consecutive) and its rank is that key's position; no atomics and no scan. The host zeroes
+ * occ, so a word without sites reads 0 and rank 0. */
+__kernel void kmap_bits_sorted(__global const ulong *skeys, const uint n, __global uint *occ) {
     const uint i = get_global_id(0);
-    if (i < n) atomic_or(bits + (size_t)(skeys[i] >> 5), 1u << (uint)(skeys[i] & 31ul));
-}
-
-/* counts[w] = the set bits of word w (scanned into the words' ranks). */
-__kernel void kmap_bits_count(__global const uint *bits, const uint words,
-                              __global uint *counts) {
-    const uint w = get_global_id(0);
-    if (w < words) counts[w] = popcount(bits[w]);
+    if (i >= n) return;
+    const ulong w = skeys[i] >> 5;
+    if (i > 0 && (skeys[i - 1] >> 5) == w) return;
+    uint word = 0;
+    for (uint j = i; j < n && (skeys[j] >> 5) == w; ++j)
+        word |= 1u << (uint)(skeys[j] & 31ul);
+    occ[2 * w] = word;
+    occ[2 * w + 1] = i;
 }
 
 /* First position >= pos whose key is >= key, by galloping forward from pos (keys sorted). */
@@ -234,18 +239,15 @@ inline uint gallop(__global const ulong *skeys, const uint n, uint pos, const ul
     return lo;
 }
 
-/* kmap_query for a forward map whose queries are visited in (b, i, j, k) order: qorder[t] is
- * the t-th query in that order (or t itself when qorder_identity). For a fixed (dx, dy) the
- * input sites s*q + delta then increase with t, so one work-item walks a chunk of queries and
+/* kmap_query for a strided forward map, whose queries (the coarse sites) come sorted in
+ * (b, i, j, k) order. For a fixed (dx, dy) the input sites s*q + delta then increase with q, so one work-item walks a chunk of queries and
  * the sorted keys together (a merge join with galloping) instead of a binary search per query.
  * dense: the searched set's box is small enough for its occupancy bitmap (kmap_bits_fill),
  * read instead (a word, its rank and a popcount per lookup rather than a search).
  * Global (ceil(nq / chunk), ks * ks). */
-__kernel void kmap_query_sorted(__global const int *qcoords, __global const uint *qorder,
-                                const int qorder_identity, const uint nq, const uint chunk,
+__kernel void kmap_query_sorted(__global const int *qcoords, const uint nq, const uint chunk,
                                 __global const ulong *skeys, __global const uint *sperm,
-                                const uint ns, __global const uint *bits,
-                                __global const uint *rank, const int dense,
+                                const uint ns, __global const uint *occ, const int dense,
                                 const int4 lo, const int4 hi, const ulong s1,
                                 const ulong s2, const ulong s3, const int ks, const int stride,
                                 __global int *nbr, __global uint *counts) {
@@ -264,8 +266,7 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
     uint found_per_z[MAX_KS];
     for (int tz = 0; tz < ks; ++tz) found_per_z[tz] = 0;
     for (uint t = t0; t < t1; ++t) {
-        const uint q = qorder_identity ? t : qorder[t];
-        __global const int *c = qcoords + 4 * (size_t)q;
+        __global const int *c = qcoords + 4 * (size_t)t;
         const int b = c[0];
         const long x = (long)stride * c[1] + dx, y = (long)stride * c[2] + dy;
         const long z0 = (long)stride * c[3] - r;
@@ -289,15 +290,14 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
                 const ulong key = base + (ulong)(z - lo.s3);
                 if (dense) {
                     const size_t w = (size_t)(key >> 5);
-                    const uint word = bits[w], bit = (uint)(key & 31ul);
+                    const uint word = occ[2 * w], bit = (uint)(key & 31ul);
                     if ((word >> bit) & 1u)
-                        found = (int)sperm[rank[w] + popcount(word & ((1u << bit) - 1u))];
+                        found = (int)sperm[occ[2 * w + 1] + popcount(word & ((1u << bit) - 1u))];
                 } else {
                     while (p < ns && skeys[p] < key) ++p;
                     if (p < ns && skeys[p] == key) found = (int)sperm[p];
                 }
             }
-            /* by position t, not query q: sequential stores here and loads in the emit */
             nbr[plane + (size_t)tz * nq + t] = found;
             found_per_z[tz] += found >= 0 ? 1u : 0u;
         }
@@ -306,11 +306,176 @@ __kernel void kmap_query_sorted(__global const int *qcoords, __global const uint
         counts[(size_t)(dxy * ks + tz) * nparts + part] = found_per_z[tz];
 }
 
-/* Pairs of the merge-join map: each (part, dxy) work-item writes its found entries in query
- * order from its slot of the scanned counts (pairs of an offset are then in (b, i, j, k) order
- * of the outputs, which is row order when the coords are sorted). */
-__kernel void kmap_emit_sorted(__global const int *nbr, __global const uint *qorder,
-                               const int qorder_identity, const uint nq, const uint chunk,
+/* The submanifold map by key arithmetic. The searched set's keys are packed in its box widened
+ * by KEY_PAD sites on every side of i, j and k (the host's _KEY_PAD), so the site q + delta of a
+ * site q has the key key(q) + shift(delta) whenever every |delta| <= KEY_PAD: no range check and
+ * no coordinates to load, and the ks offsets along k of one (dx, dy) are ks consecutive keys.
+ * The queries are the searched set in key order (query t is the site of skeys[t], row
+ * sperm[t], or t itself when sperm_identity); a work-item takes a part of them and one (dx, dy).
+ * dense: the ks neighbours are ks consecutive bits of the occupancy bitmap (kmap_bits_sorted),
+ * read from two words per query, branch-free; else the shifted keys, which increase with t, are
+ * found by galloping along the sorted keys (a merge join of the set with itself shifted,
+ * shift_walk). Pairs are written in query order with no branch on a hit (a hit was a coin flip,
+ * 40 % of entries in the bench case, and mispredicted branches took most of the time): every
+ * entry stores at its offset's next free slot, where a miss is overwritten by the next hit. */
+
+/* The key shift of the offset (dx, dy, dz) = (kx, ky, kz) - r. */
+inline long key_shift(const uint kx, const uint ky, const uint kz, const int r, const ulong s2,
+                      const ulong s3) {
+    return (((long)kx - r) * (long)s2 + ((long)ky - r)) * (long)s3 + ((long)kz - r);
+}
+
+/* One offset k of a part by the merge join: returns its pairs; emit: writes its count pairs
+ * from slot on, stopping at the last hit so that no miss lands in a neighbour's range. Always
+ * inlined, so that each kernel's copy is specialised on emit. */
+__attribute__((always_inline))
+inline uint shift_walk(__global const ulong *skeys, __global const uint *sperm, const uint ns,
+                       const int sperm_identity, const uint chunk, const int ks, const ulong s2,
+                       const ulong s3, const uint part, const uint k, const bool emit,
+                       const uint slot, const uint count, __global int *pair_in,
+                       __global int *pair_out) {
+    const uint t0 = part * chunk, t1 = min(ns, t0 + chunk);
+    const uint kk = (uint)(ks * ks), kx = k / kk, kyz = k - kx * kk, ky = kyz / (uint)ks;
+    const long shift = key_shift(kx, ky, kyz - ky * (uint)ks, (ks - 1) / 2, s2, s3);
+    uint p = lower_bound(skeys, ns, (ulong)((long)skeys[t0] + shift));
+    uint found = 0;
+    for (uint t = t0; t < t1 && (!emit || found < count); ++t) {
+        const ulong target = (ulong)((long)skeys[t] + shift);
+        p = gallop(skeys, ns, p, target);
+        const uint hit = (p < ns && skeys[p] == target) ? 1u : 0u, pos = min(p, ns - 1);
+        if (emit) {
+            pair_in[slot + found] = (int)(sperm_identity ? pos : sperm[pos]);
+            pair_out[slot + found] = (int)(sperm_identity ? t : sperm[t]);
+        }
+        found += hit;
+    }
+    return found;
+}
+
+/* counts[k * nparts + part]: the pairs of offset k among the queries of part. Global (nparts,
+ * ks^2). */
+__kernel void kmap_shift_count(__global const ulong *skeys, __global const uint *sperm,
+                               const uint ns, const int sperm_identity,
+                               __global const uint *occ, const int dense, const uint chunk,
+                               const int ks, const ulong s2, const ulong s3,
+                               __global uint *counts) {
+    const uint part = get_global_id(0), dxy = get_global_id(1);
+    const uint nparts = (ns + chunk - 1) / chunk;
+    if (part >= nparts || dxy >= (uint)(ks * ks)) return;
+    uint found[MAX_KS];
+    UNROLL for (int tz = 0; tz < MAX_KS; ++tz) found[tz] = 0;
+    if (dense) {
+        const uint t0 = part * chunk, t1 = min(ns, t0 + chunk);
+        const uint kx = dxy / (uint)ks;
+        const long shift = key_shift(kx, dxy - kx * (uint)ks, 0, (ks - 1) / 2, s2, s3);
+        for (uint t = t0; t < t1; ++t) {
+            const ulong base = (ulong)((long)skeys[t] + shift);
+            const size_t w = (size_t)(base >> 5);
+            const ulong window = ((((ulong)occ[2 * w + 2]) << 32) | (ulong)occ[2 * w])
+                                 >> (uint)(base & 31ul);
+            UNROLL for (int tz = 0; tz < MAX_KS; ++tz)
+                if (tz < ks) found[tz] += (uint)(window >> tz) & 1u;
+        }
+    } else {
+        for (int tz = 0; tz < ks; ++tz)
+            found[tz] = shift_walk(skeys, sperm, ns, sperm_identity, chunk, ks, s2, s3, part,
+                                   dxy * (uint)ks + (uint)tz, false, 0, 0, 0, 0);
+    }
+    for (int tz = 0; tz < ks; ++tz) counts[(size_t)(dxy * ks + tz) * nparts + part] = found[tz];
+}
+
+/* The pairs of (part, k) from slots[k * nparts + part] (the scanned counts). Global (nparts,
+ * ks^3): one offset per work-item, so that it stops at its last hit and no miss lands in a
+ * neighbour's range. */
+__kernel void kmap_shift_emit(__global const ulong *skeys, __global const uint *sperm,
+                              const uint ns, const int sperm_identity,
+                              __global const uint *occ, const int dense, const uint chunk,
+                              const int ks, const ulong s2, const ulong s3,
+                              __global const uint *counts, __global const uint *slots,
+                              __global int *pair_in, __global int *pair_out) {
+    const uint part = get_global_id(0), k = get_global_id(1);
+    const uint nparts = (ns + chunk - 1) / chunk;
+    if (part >= nparts || k >= (uint)(ks * ks * ks)) return;
+    const size_t e = (size_t)k * nparts + part;
+    const uint slot = slots[e], count = counts[e];
+    if (!dense) {
+        shift_walk(skeys, sperm, ns, sperm_identity, chunk, ks, s2, s3, part, k, true, slot,
+                   count, pair_in, pair_out);
+        return;
+    }
+    const uint t0 = part * chunk, t1 = min(ns, t0 + chunk);
+    const uint kk = (uint)(ks * ks), kx = k / kk, kyz = k - kx * kk, ky = kyz / (uint)ks;
+    const long shift = key_shift(kx, ky, kyz - ky * (uint)ks, (ks - 1) / 2, s2, s3);
+    uint found = 0;
+    for (uint t = t0; t < t1 && found < count; ++t) {
+        const ulong target = (ulong)((long)skeys[t] + shift);
+        const size_t w = (size_t)(target >> 5);
+        const uint word = occ[2 * w], bit = (uint)(target & 31ul);
+        const uint pos = min(occ[2 * w + 1] + popcount(word & ((1u << bit) - 1u)), ns - 1);
+        pair_in[slot + found] = (int)(sperm_identity ? pos : sperm[pos]);
+        pair_out[slot + found] = (int)(sperm_identity ? t : sperm[t]);
+        found += (word >> bit) & 1u;
+    }
+}
+
+/* kmap_shift_emit for 3^3 kernels with the bitmap (every submanifold map of the model), 17 %
+ * faster in the bench case: a work-item takes one (dx, dy) and a part, its 3 offsets along k
+ * being 3 consecutive bits of one 64-bit window; an offset whose pairs are all written stores
+ * its misses in the work-item's own two ints of sink instead (a pointer select, not a branch).
+ * Global (nparts, 9). */
+__kernel void kmap_shift_emit3(__global const ulong *skeys, __global const uint *sperm,
+                               const uint ns, const int sperm_identity,
+                               __global const uint *occ, const uint chunk, const ulong s2,
+                               const ulong s3, __global const uint *counts,
+                               __global const uint *slots, __global int *sink,
+                               __global int *pair_in, __global int *pair_out) {
+    const uint part = get_global_id(0), dxy = get_global_id(1);
+    const uint nparts = (ns + chunk - 1) / chunk;
+    if (part >= nparts || dxy >= 9u) return;
+    const size_t e0 = (size_t)(dxy * 3) * nparts + part;
+    uint slot0 = slots[e0], slot1 = slots[e0 + nparts], slot2 = slots[e0 + 2 * nparts];
+    const uint end0 = slot0 + counts[e0], end1 = slot1 + counts[e0 + nparts],
+               end2 = slot2 + counts[e0 + 2 * nparts];
+    __global int *own_sink = sink + 2 * ((size_t)dxy * nparts + part);
+    const uint t0 = part * chunk, t1 = min(ns, t0 + chunk);
+    const uint kx = dxy / 3u;
+    const long shift = key_shift(kx, dxy - kx * 3u, 0, 1, s2, s3);
+    for (uint t = t0; t < t1; ++t) {
+        const ulong base = (ulong)((long)skeys[t] + shift);
+        const size_t w = (size_t)(base >> 5);
+        const uint bit0 = (uint)(base & 31ul);
+        const ulong word = ((ulong)occ[2 * w + 2] << 32) | (ulong)occ[2 * w];
+        const uint rank0 = occ[2 * w + 1], rank1 = occ[2 * w + 3];
+        const int dst = (int)(sperm_identity ? t : sperm[t]);
+        /* the position of the first site at or after bit0: word w's rank plus its sites below
+         * bit0 when w holds a site; else none lies below and it is word w + 1's rank */
+        const uint below = popcount((uint)word & ((1u << bit0) - 1u));
+        const uint pos0 = min(((uint)word ? rank0 : rank1) + below, ns - 1);
+        const uint h0 = (uint)(word >> bit0) & 1u, h1 = (uint)(word >> (bit0 + 1)) & 1u,
+                   h2 = (uint)(word >> (bit0 + 2)) & 1u;
+        const uint pos1 = min(pos0 + h0, ns - 1), pos2 = min(pos0 + h0 + h1, ns - 1);
+        __global int *i0 = slot0 < end0 ? pair_in + slot0 : own_sink;
+        __global int *o0 = slot0 < end0 ? pair_out + slot0 : own_sink + 1;
+        *i0 = (int)(sperm_identity ? pos0 : sperm[pos0]);
+        *o0 = dst;
+        __global int *i1 = slot1 < end1 ? pair_in + slot1 : own_sink;
+        __global int *o1 = slot1 < end1 ? pair_out + slot1 : own_sink + 1;
+        *i1 = (int)(sperm_identity ? pos1 : sperm[pos1]);
+        *o1 = dst;
+        __global int *i2 = slot2 < end2 ? pair_in + slot2 : own_sink;
+        __global int *o2 = slot2 < end2 ? pair_out + slot2 : own_sink + 1;
+        *i2 = (int)(sperm_identity ? pos2 : sperm[pos2]);
+        *o2 = dst;
+        slot0 += h0;
+        slot1 += h1;
+        slot2 += h2;
+    }
+}
+
+/* Pairs of the strided merge-join map: each (part, dxy) work-item writes its found entries in
+ * query order from its slot of the scanned counts (pairs of an offset are then in row order of
+ * the outputs). */
+__kernel void kmap_emit_sorted(__global const int *nbr, const uint nq, const uint chunk,
                                const int ks, __global const uint *slots, __global int *pair_in,
                                __global int *pair_out) {
     const uint part = get_global_id(0), dxy = get_global_id(1);
@@ -327,7 +492,7 @@ __kernel void kmap_emit_sorted(__global const int *nbr, __global const uint *qor
             const int src = row[t];
             if (src >= 0) {
                 pair_in[p] = src;
-                pair_out[p] = (int)(qorder_identity ? t : qorder[t]);
+                pair_out[p] = (int)t;
                 ++p;
             }
         }

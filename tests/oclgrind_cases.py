@@ -130,6 +130,16 @@ def case_sparse_conv():
                     out_coords=coords, backend=backend)[0],
                     [coarse.detach(), wt], tol)
 
+        # a shuffled 5^3 block: its box is small enough for the occupancy bitmap (the
+        # submanifold count and 3^3 emit kernels), and the sort's permutation is no identity
+        r = torch.arange(5)
+        block = torch.cat([torch.zeros(125, 1, dtype=torch.long), torch.cartesian_prod(r, r, r)], 1)
+        block = block[torch.randperm(125)].to(torch.int32)
+        feats = torch.randn(125, 3, dtype=dtype)
+        weight = torch.randn(27, 3, 4, dtype=dtype) * 0.3
+        _both_backends(lambda f, wt, backend: sparse_conv3d(
+            f, block, wt, None, kernel_size=3, stride=1, backend=backend)[0], [feats, weight], tol)
+
 
 def case_rasterize():
     for dtype in _dtypes():

@@ -173,12 +173,15 @@ def test_empty_input(backend):
 @requires_opencl
 @pytest.mark.parametrize("lookup", ["bitmap", "search"])
 @pytest.mark.parametrize("shuffle", [True, False], ids=["shuffled", "sorted"])
-@pytest.mark.parametrize("ks,stride,transposed", [(3, 1, False), (2, 2, False), (3, 2, False),
-                                                   (3, 2, True), (2, 2, True)])
+@pytest.mark.parametrize("ks,stride,transposed", [(3, 1, False), (1, 1, False), (2, 1, False),
+                                                   (5, 1, False), (8, 1, False), (2, 2, False),
+                                                   (3, 2, False), (3, 2, True), (2, 2, True)])
 def test_device_map_equals_reference_map(ks, stride, transposed, shuffle, lookup, monkeypatch):
     # sorted coords take the path that skips the device sort (its permutation is the identity);
     # forward maps read an occupancy bitmap of the box when it is small (its cells, about 15k
-    # here, end inside a 32-bit word), else search the sorted keys
+    # here, end inside a 32-bit word), else search the sorted keys. Submanifold maps of every
+    # size up to 8 (offsets -3..4, the keys' padding) find neighbours by their key shift; 3^3
+    # with the bitmap has its own emit kernel. 300 sites make three parts of 128 queries.
     monkeypatch.setattr(sc, "_DENSE_CELLS_PER_SITE", 10 ** 9 if lookup == "bitmap" else 0)
     fine = random_coords(300, extent=8, batches=3, seed=3, shuffle=shuffle)
     if transposed:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import numbers
 import os
 import pathlib
@@ -408,11 +409,11 @@ class DeviceArray:
 
     @property
     def numel(self) -> int:
-        return int(np.prod(self.shape, dtype=np.int64)) if self.shape else 1
+        return math.prod(self.shape)
 
     @property
     def nbytes(self) -> int:
-        return self.numel * torch.empty((), dtype=self.dtype).element_size()
+        return self.numel * self.dtype.itemsize
 
     def torch(self) -> torch.Tensor:
         """The contents as a torch tensor (waits for the queue)."""
@@ -448,6 +449,9 @@ _QUALIFIERS = {"__global", "global", "const", "__const", "restrict", "__restrict
 _SCALARS = {"char": np.int8, "uchar": np.uint8, "short": np.int16, "ushort": np.uint16,
             "int": np.int32, "uint": np.uint32, "long": np.int64, "ulong": np.uint64,
             "float": np.float32, "double": np.float64}
+# the range of each integer type, looked up on every launch (np.iinfo builds an object per call)
+_INT_RANGES = {c: (int(np.iinfo(t).min), int(np.iinfo(t).max)) for c, t in _SCALARS.items()
+               if np.issubdtype(t, np.integer)}
 # torch has no unsigned 32/64-bit type: uint and ulong buffers are int32 and int64 tensors
 _BUFFER_DTYPES = {"char": torch.int8, "uchar": torch.uint8, "short": torch.int16,
                   "int": torch.int32, "uint": torch.int32, "long": torch.int64,
@@ -554,15 +558,15 @@ def _scalar_dtype(cl, p: KernelParam):
 
 def _checked_scalar(where: str, ctype: str, value):
     """``value`` if it is a number that ``ctype`` holds exactly (integers) or at all (reals)."""
-    np_type = _SCALARS[ctype]
     if isinstance(value, np.ndarray) and value.ndim == 0:
         value = value.item()
-    if np.issubdtype(np_type, np.integer):
+    bounds = _INT_RANGES.get(ctype)
+    if bounds is not None:
         if not isinstance(value, numbers.Integral):  # bool included: flag arguments
             raise KernelArgumentError(f"{where}: expected an integer, got {value!r}")
-        info = np.iinfo(np_type)
-        if not info.min <= int(value) <= info.max:
-            raise KernelArgumentError(f"{where}: {int(value)} is outside [{info.min}, {info.max}]")
+        if not bounds[0] <= int(value) <= bounds[1]:
+            raise KernelArgumentError(f"{where}: {int(value)} is outside [{bounds[0]}, "
+                                      f"{bounds[1]}]")
         return int(value)
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise KernelArgumentError(f"{where}: expected a real number, got {value!r}")
@@ -616,8 +620,7 @@ class HostOutputPool:
         return _storage_use_count(block._cdata) == 1
 
     def empty(self, shape: Tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-        elem = torch.empty((), dtype=dtype).element_size()
-        nbytes = int(np.prod(shape, dtype=np.int64)) * elem
+        nbytes = math.prod(shape) * dtype.itemsize
         if nbytes < self.MIN_BYTES or _storage_use_count is None:
             return torch.empty(shape, dtype=dtype)
         size_class = int(np.ceil(4 * np.log2(nbytes)))
@@ -832,7 +835,7 @@ class Runtime:
 
     def empty(self, shape: Sequence[int], dtype: torch.dtype) -> DeviceArray:
         shape = tuple(int(s) for s in shape)
-        n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+        n = math.prod(shape)
         if n == 0:
             return DeviceArray(self, self._dummy(), shape, dtype, torch.empty(shape, dtype=dtype))
         if self.limits.host_unified_memory:
@@ -842,15 +845,13 @@ class Runtime:
                                  self.cl.mem_flags.READ_WRITE | self.cl.mem_flags.USE_HOST_PTR,
                                  hostbuf=_np_view(host))
             return DeviceArray(self, buf, shape, dtype, host)
-        elem = torch.empty((), dtype=dtype).element_size()
-        return DeviceArray(self, self._allocate(n * elem), shape, dtype, None)
+        return DeviceArray(self, self._allocate(n * dtype.itemsize), shape, dtype, None)
 
     def scratch(self, shape: Sequence[int], dtype: torch.dtype) -> DeviceArray:
         """A device-only temporary from the pool (never read back by the host)."""
         shape = tuple(int(s) for s in shape)
-        n = max(1, int(np.prod(shape, dtype=np.int64)) if shape else 1)
-        elem = torch.empty((), dtype=dtype).element_size()
-        return DeviceArray(self, self._allocate(n * elem), shape, dtype, None)
+        n = max(1, math.prod(shape))
+        return DeviceArray(self, self._allocate(n * dtype.itemsize), shape, dtype, None)
 
     def zeros(self, shape: Sequence[int], dtype: torch.dtype) -> DeviceArray:
         arr = self.empty(shape, dtype)

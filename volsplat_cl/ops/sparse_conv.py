@@ -47,6 +47,10 @@ _MAX_SORTED_KS = 8  # MAX_KS in cl/sparse_conv.cl
 # query's own stores, and at most _DENSE_MAX_CELLS (2 MiB of bits and 2 MiB of ranks).
 _DENSE_CELLS_PER_SITE = 64
 _DENSE_MAX_CELLS = 1 << 24
+# The searched set's keys are packed in its box widened by this many sites along i, j and k, so
+# that a submanifold map finds the neighbour at offset delta by adding delta's key shift
+# (kmap_shift_count / kmap_shift_emit): every offset of a kernel up to _MAX_SORTED_KS.
+_KEY_PAD = _MAX_SORTED_KS // 2
 _KEY_LIMIT = 2 ** 63
 _COORD_LIMIT = 2 ** 30
 
@@ -122,10 +126,12 @@ def kernel_offsets(kernel_size: int) -> torch.Tensor:
 
 def _box(coords: torch.Tensor, name: str = "coords") -> Tuple[List[int], List[int]]:
     """Per-column minima and maxima; refuses sites beyond +-2^30 (offsets must not overflow)."""
-    # numpy: torch's min over a dim would wake its OpenMP workers (see ops/voxel.py)
+    # numpy: torch's min over a dim would wake its OpenMP workers (see ops/voxel.py); column
+    # by column: numpy's min over axis 0 of [50k, 4] took 3 ms, four column minima 0.17
     c = coords.numpy()
-    lo = c.min(0).tolist() if c.shape[0] else [0] * c.shape[1]
-    hi = c.max(0).tolist() if c.shape[0] else [0] * c.shape[1]
+    cols = range(c.shape[1])
+    lo = [int(c[:, j].min()) for j in cols] if c.shape[0] else [0] * c.shape[1]
+    hi = [int(c[:, j].max()) for j in cols] if c.shape[0] else [0] * c.shape[1]
     if min(lo) <= -_COORD_LIMIT or max(hi) >= _COORD_LIMIT:
         raise ValueError(f"{name} must lie within +-2^30, got range [{min(lo)}, {max(hi)}]")
     return lo, hi
@@ -228,6 +234,7 @@ class _SortedIndex:
     perm: DeviceArray
     coords: DeviceArray
     duplicates: DeviceArray  # [1] int32, non-zero when coords has duplicate rows
+    perm_identity: bool = False  # coords arrived in key order: perm[i] = i
 
     def check_unique(self) -> None:
         if self.duplicates is not None:
@@ -244,10 +251,15 @@ def _launch(rt, kernel, global_size, *args) -> None:
     rt.launch(kernel, global_size, local, *args)
 
 
-def _sort_coords(rt, coords: torch.Tensor, div: int, dev_coords: DeviceArray = None):
-    """Sorted keys of (b, floor(c / div)) and their argsort, on the device."""
+def _sort_coords(rt, coords: torch.Tensor, div: int, dev_coords: DeviceArray = None,
+                 pad: int = 0):
+    """Sorted keys of (b, floor(c / div)) and their argsort, on the device, and whether the
+    keys arrived sorted (the argsort is then the identity); the keys' box is the sites' box
+    widened by ``pad`` along i, j and k."""
     src = _floor_coords(coords, div) if div > 1 else coords
     lo, hi = _box(src)
+    lo = lo[:1] + [int(x) - pad for x in lo[1:]]
+    hi = hi[:1] + [int(x) + pad for x in hi[1:]]
     spans = _spans(lo, hi)
     n = coords.shape[0]
     dev = dev_coords if dev_coords is not None else rt.upload(coords)
@@ -260,26 +272,26 @@ def _sort_coords(rt, coords: torch.Tensor, div: int, dev_coords: DeviceArray = N
     unsorted = rt.zeros((1,), torch.int32)
     _launch(rt, rt.kernel(_PROGRAM, "kmap_check_order"), (n,), keys, n, unsorted)
     if not int(unsorted.torch()[0]):  # already in key order: a stable sort is the identity
-        return lo, hi, spans, keys, rows, dev
+        return lo, hi, spans, keys, rows, dev, True
     key_bits = bits_needed(int(np.prod(spans, dtype=object)) - 1)
     skeys, perm = radix_sort_pairs(rt, keys, n, key_bits, rows)
-    return lo, hi, spans, skeys, perm, dev
+    return lo, hi, spans, skeys, perm, dev, False
 
 
 def _sorted_index_opencl(rt, coords: torch.Tensor) -> _SortedIndex:
-    lo, hi, spans, skeys, perm, dev = _sort_coords(rt, coords, 1)
+    lo, hi, spans, skeys, perm, dev, identity = _sort_coords(rt, coords, 1, pad=_KEY_PAD)
     n = coords.shape[0]
     err = rt.zeros((1,), torch.int32)
     _launch(rt, rt.kernel(_PROGRAM, "kmap_check_unique"), (n,), skeys, n,
             err)
     # read with the map's offsets (no extra synchronisation here); checked before any use
-    return _SortedIndex(lo, hi, spans, skeys, perm, dev, err)
+    return _SortedIndex(lo, hi, spans, skeys, perm, dev, err, identity)
 
 
 def _strided_out_coords_opencl(rt, coords: torch.Tensor, stride: int,
                                dev_coords: DeviceArray) -> torch.Tensor:
     """unique(floor(coords / stride)) sorted by (b, i, j, k), on the device."""
-    lo, _, spans, skeys, _, _ = _sort_coords(rt, coords, stride, dev_coords)
+    lo, _, spans, skeys, _, _, _ = _sort_coords(rt, coords, stride, dev_coords)
     n = coords.shape[0]
     heads = rt.scratch((n,), torch.int32)
     rank = rt.scratch((n,), torch.int32)
@@ -309,27 +321,23 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
         return KernelMap(kernel_size, stride, transposed, 0, out_coords.shape[0], out_coords,
                          empty, empty.clone(), [0] * (kvol + 1))
     index = index or _sorted_index_opencl(rt, coords)
-    # Queries visited in (b, i, j, k) order allow the merge-join query: the submanifold outputs
-    # are the inputs (their order is the sort's permutation), strided outputs come out sorted.
-    qorder = None
+    # Queries visited in (b, i, j, k) order allow the merge joins: the submanifold queries are
+    # the searched set itself, strided outputs come out sorted.
+    sorted_queries = False
     if out_coords is None:
         if stride > 1:
             out_coords = _strided_out_coords_opencl(rt, coords, stride, index.coords)
             dev_q = rt.upload(out_coords)
-            qorder = dev_q  # unused buffer argument: identity order
-            qorder_identity = 1
         else:
             out_coords = coords
             dev_q = index.coords
-            qorder = index.perm
-            qorder_identity = 0
+        sorted_queries = not transposed and kernel_size <= _MAX_SORTED_KS
     else:
         dev_q = rt.upload(out_coords)
     nq = out_coords.shape[0]
     total_entries = kvol * nq
     if total_entries >= 2 ** 32:
         raise ValueError(f"kernel map of {kvol} offsets x {nq} outputs exceeds 2^32 entries")
-    nbr = rt.scratch((total_entries,), torch.int32)
     box = (index.lo, index.hi, index.spans[1], index.spans[2],
            index.spans[3], kernel_size, stride)
     if nq == 0:
@@ -339,36 +347,56 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
                          empty.clone(), [0] * (kvol + 1))
     offsets = rt.empty((kvol + 1,), torch.int32)
     part_slots, nparts = None, 0
-    if qorder is not None and not transposed and kernel_size <= _MAX_SORTED_KS:
-        # merge join: per (offset, chunk of queries) counts -> scan -> pairs written in place
+    if sorted_queries:
         chunk = _QUERY_CHUNK
         nparts = -(-nq // chunk)
         counts = rt.scratch((kvol * nparts,), torch.int32)
         slots = rt.scratch((kvol * nparts,), torch.int32)
-        order = (dev_q, qorder, qorder_identity, nq, chunk)
         cells = int(np.prod(index.spans, dtype=object))
         dense = cells <= min(_DENSE_CELLS_PER_SITE * n_in, _DENSE_MAX_CELLS)
-        words = -(-cells // 32) if dense else 1
-        bits = rt.zeros((words,), torch.int32) if dense else rt.scratch((1,), torch.int32)
-        rank = rt.scratch((words,), torch.int32)
+        # a word past the box: the submanifold join reads two words from any site's
+        occ = rt.zeros((-(-cells // 32) + 1 if dense else 1, 2), torch.int32)
         if dense:
-            _launch(rt, rt.kernel(_PROGRAM, "kmap_bits_fill"), (n_in,), index.keys, n_in, bits)
-            _launch(rt, rt.kernel(_PROGRAM, "kmap_bits_count"), (words,), bits, words, rank)
-            exclusive_scan(rt, rank, words, read_total=False)
+            _launch(rt, rt.kernel(_PROGRAM, "kmap_bits_sorted"), (n_in,), index.keys, n_in, occ)
+        lookup = (occ, int(dense))
+    if sorted_queries and stride == 1:
+        # submanifold: the sorted keys joined with themselves shifted by each offset's key
+        # shift, per (offset, chunk of queries) counts -> scan -> pairs written in place
+        keys = (index.keys, index.perm, n_in, int(index.perm_identity))
+        spans = (index.spans[2], index.spans[3])
+        join = (*keys, *lookup, chunk, kernel_size, *spans)
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_shift_count"), (nparts, kernel_size ** 2),
+                *join, counts)
+        npairs = exclusive_scan(rt, counts, kvol * nparts, out=slots)
+        pair_in = rt.empty((npairs,), torch.int32)
+        pair_out = rt.empty((npairs,), torch.int32)
+        if kernel_size == 3 and dense:
+            sink = rt.scratch((nparts * 9, 2), torch.int32)
+            _launch(rt, rt.kernel(_PROGRAM, "kmap_shift_emit3"), (nparts, 9), *keys, occ,
+                    chunk, *spans, counts, slots, sink, pair_in, pair_out)
+        else:
+            _launch(rt, rt.kernel(_PROGRAM, "kmap_shift_emit"), (nparts, kvol), *join, counts,
+                    slots, pair_in, pair_out)
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), slots, counts,
+                nparts, kvol, offsets)
+        part_slots = slots
+    elif sorted_queries:
+        # strided: a merge join of the sorted coarse queries' input sites with the sorted keys,
+        # per (offset, chunk of queries) counts -> scan -> pairs written in place
+        nbr = rt.scratch((total_entries,), torch.int32)
         _launch(rt, rt.kernel(_PROGRAM, "kmap_query_sorted"), (nparts, kernel_size ** 2),
-                *order, index.keys, index.perm, n_in, bits, rank, int(dense), *box, nbr,
-                counts)
+                dev_q, nq, chunk, index.keys, index.perm, n_in, *lookup, *box, nbr, counts)
         npairs = exclusive_scan(rt, counts, kvol * nparts, out=slots)
         pair_in = rt.empty((npairs,), torch.int32)
         pair_out = rt.empty((npairs,), torch.int32)
         _launch(rt, rt.kernel(_PROGRAM, "kmap_emit_sorted"), (nparts, kernel_size ** 2),
-                nbr, *order[1:], kernel_size, slots, pair_in,
-                pair_out)
+                nbr, nq, chunk, kernel_size, slots, pair_in, pair_out)
         _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), slots, counts,
                 nparts, kvol, offsets)
         part_slots = slots
     else:
         # binary search per query, 0/1 flags -> scan -> compaction (pairs by output row)
+        nbr = rt.scratch((total_entries,), torch.int32)
         flags = rt.scratch((total_entries,), torch.int32)
         _launch(rt, rt.kernel(_PROGRAM, "kmap_query"), (nq, kernel_size * kernel_size),
                 dev_q, nq, index.keys, index.perm, n_in, *box,
