@@ -10,6 +10,7 @@ import os
 import pytest
 import torch
 
+from volsplat_cl.checkpoint import CheckpointError
 from volsplat_cl.cli import main
 from volsplat_cl.data import packaged_test_split
 from volsplat_cl.inference import (fly_through_cameras, load_model, load_posed_images,
@@ -262,6 +263,16 @@ def test_eval_command_writes_json_and_markdown(tmp_path, fresh_checkpoint, capsy
 def test_eval_missing_index_is_a_clear_error(tmp_path, fresh_checkpoint, capsys):
     rc = main(["eval", "--index", str(tmp_path / "none.json"), "--checkpoint", fresh_checkpoint])
     assert rc == 2 and "--index" in capsys.readouterr().err
+
+
+def test_model_overrides_change_the_config_not_the_weights():
+    # the NCC prior at full resolution: a config field the weights do not depend on
+    base, over = load_model(), load_model(model_overrides="depth.ncc_stride=1")
+    assert base.model.config.depth.ncc_stride == 2 and over.model.config.depth.ncc_stride == 1
+    a, b = base.model.state_dict(), over.model.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(CheckpointError, match="its model_config implies"):
+        load_model(model_overrides="depth.num_depths=32")
 
 
 def test_shipped_checkpoint_is_small_and_documented():

@@ -8,10 +8,11 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
+from volsplat_cl.config import apply_overrides
 from volsplat_cl.data import packaged_test_split, read_raw_chunk, write_index, write_re10k_chunk
 from volsplat_cl.model.geometry import unproject_depth
 from volsplat_cl.model.volsplat import VolSplatConfig
-from volsplat_cl.train import (StepExamples, TrainConfig, _collate, _RankSlots, apply_overrides,
+from volsplat_cl.train import (StepExamples, TrainConfig, _collate, _RankSlots,
                                build_model, candidate_cross_entropy, check_config, compute_loss,
                                flip_views, photometric_jitter, render_targets, train)
 

@@ -35,6 +35,9 @@ def main(argv=None) -> int:
                    help="nearest depth of the cost volume (default: each checkpoint's)")
     p.add_argument("--far", type=float, default=None,
                    help="farthest depth of the cost volume (default: each checkpoint's)")
+    p.add_argument("--model-overrides", default="",
+                   help="model config fields to change for every checkpoint where the weights "
+                   "keep their shapes, e.g. 'depth.ncc_stride=1'")
     args = p.parse_args(argv)
     retain_freed_host_memory()  # as the commands do (volsplat_cl/host_memory.py)
     data = args.data or str(packaged_test_split())
@@ -43,7 +46,7 @@ def main(argv=None) -> int:
         label, _, path = item.partition("=")
         if not path:
             p.error(f"expected LABEL=PATH, got {item!r}")
-        loaded = load_model(path)
+        loaded = load_model(path, args.model_overrides)
         for ctx in args.contexts:
             index = os.path.join(data, f"evaluation_index_ctx{ctx}.json")
             result = evaluate(loaded, data, index, image_size=args.size, near=args.near,

@@ -41,3 +41,11 @@ def short_repr(value) -> str:
 
 _SHORT = reprlib.Repr()
 _SHORT.maxlevel, _SHORT.maxstring, _SHORT.maxother = 3, 40, 40
+
+
+def model_overrides_option(p: argparse.ArgumentParser) -> None:
+    """``--model-overrides`` of the commands that load a checkpoint (volsplat_cl.config's
+    apply_overrides)."""
+    p.add_argument("--model-overrides", default="",
+                   help="model config fields to change where the weights keep their shapes, "
+                   "e.g. 'depth.ncc_stride=1' (as `train --model-overrides`)")

@@ -7,7 +7,7 @@ import sys
 from typing import List, Optional
 
 from . import runtime
-from .arguments import USER_ERRORS, ArgumentParser, image_size
+from .arguments import USER_ERRORS, ArgumentParser, image_size, model_overrides_option
 from .checkpoint import TRUSTED_FOR_CONVERSION
 from .host_memory import retain_freed_host_memory
 
@@ -144,6 +144,7 @@ def _checkpoint_option(p: argparse.ArgumentParser) -> None:
                    help="a checkpoint of `volsplat-cl train` (default: the shipped one)")
 
 
+
 def _video_frames(text: str) -> int:
     try:
         frames = int(text)
@@ -231,6 +232,7 @@ def _add_inference_commands(sub) -> None:
     p.add_argument("--lpips-net", choices=["vgg", "alex"], default="vgg",
                    help="LPIPS network of the metric (default vgg)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    model_overrides_option(p)
     p.set_defaults(func=_cmd_eval)
 
     from . import stereo_eval
@@ -365,7 +367,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     data = args.data or str(packaged_test_split())
     index = args.index or os.path.join(data, "evaluation_index_ctx2.json")
-    loaded = load_model(args.checkpoint)
+    loaded = load_model(args.checkpoint, args.model_overrides)
     result = evaluate(loaded, data, index, image_size=args.size, near=args.near, far=args.far,
                       lpips_net=args.lpips_net, backend=args.backend, progress=not args.quiet)
     print(metrics_markdown(result))

@@ -9,6 +9,9 @@
   list -> tuple and the elements of containers.
 
 Each dataclass is built through its constructor, so its ``__post_init__`` checks still run.
+
+:func:`apply_overrides` sets dotted fields from text (``--model-overrides`` of training, and of
+evaluation where the weights do not change shape).
 """
 from __future__ import annotations
 
@@ -120,3 +123,44 @@ def _type_name(tp: Any) -> str:
 
 
 __all__ = ["ConfigError", "LEGACY_KEYS", "restore"]
+
+
+def apply_overrides(config, text: str) -> None:
+    """Set dotted fields of a (nested) dataclass config from "a.b=value,c=value" (the ablation
+    switch); each value is parsed as the type of the field's current value."""
+    touched = []
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        path, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--model-overrides: expected field=value, got {item!r}")
+        *parents, name = path.strip().split(".")
+        node = config
+        for part in parents:
+            node = getattr(node, part, None)
+        if node is None or not dataclasses.is_dataclass(node) or not hasattr(node, name):
+            raise ValueError(f"--model-overrides: the model config has no field {path!r}")
+        current = getattr(node, name)
+        v = value.strip()
+        if isinstance(current, bool):
+            if v.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"--model-overrides: {path} takes true or false, got {v!r}")
+            parsed = v.lower() in ("true", "1")
+        elif isinstance(current, (int, float)):
+            try:
+                parsed = type(current)(v)
+            except ValueError:
+                raise ValueError(f"--model-overrides: {path} takes a {type(current).__name__}, "
+                                 f"got {v!r}") from None
+        elif isinstance(current, str):
+            parsed = v
+        else:
+            raise ValueError(f"--model-overrides: {path} is not a number, bool or string field")
+        setattr(node, name, parsed)
+        touched.append(node)
+    for node in touched:  # the combination must still be a valid config
+        check = getattr(node, "__post_init__", None)
+        if check is not None:
+            try:
+                check()
+            except ValueError as e:
+                raise ValueError(f"--model-overrides: {e}") from None

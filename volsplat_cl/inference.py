@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 from .arguments import short_repr
 from .checkpoint import CheckpointError, first_line, read_checkpoint
-from .config import restore
+from .config import apply_overrides, restore
 from .io import (image_size_of, interpolate_cameras, read_cameras_json, read_colmap_text,
                  read_image, save_image, save_video, write_json)
 from .metrics import depth_metrics
@@ -73,9 +73,13 @@ class LoadedModel:
     step: int
 
 
-def load_model(checkpoint: Optional[str] = None) -> LoadedModel:
+def load_model(checkpoint: Optional[str] = None, model_overrides: str = "") -> LoadedModel:
     """A checkpoint written by ``volsplat-cl train`` (or the shipped one when ``None``), in eval
     mode, with the near/far and image size of its training run as inference defaults.
+
+    ``model_overrides`` ("depth.ncc_stride=1", as ``train --model-overrides``) changes fields of
+    its model config that leave the weights' shapes alone; one that changes them is refused with
+    the checkpoint's weight mismatch.
 
     The file is read as plain data (:func:`volsplat_cl.checkpoint.read_checkpoint`); its weights
     are checked against its ``model_config`` on a model without storage before the model is
@@ -86,6 +90,7 @@ def load_model(checkpoint: Optional[str] = None) -> LoadedModel:
         raise CheckpointError(f"checkpoint {path} is not a volsplat-cl checkpoint "
                               "(needs 'model' and 'model_config')")
     config = restore(VolSplatConfig, state["model_config"], f"checkpoint {path}: model_config")
+    apply_overrides(config, model_overrides)
     weights = state["model"]
     if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
         raise CheckpointError(f"checkpoint {path}: 'model' must map parameter names to tensors")

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .arguments import image_size
+from .arguments import image_size, model_overrides_option
 from .io import atomic_output, write_json
 from .metrics import depth_metrics
 from .model.geometry import nearest_views
@@ -239,6 +239,7 @@ def build_parser(p: Optional[argparse.ArgumentParser] = None) -> argparse.Argume
                    help="farthest depth candidate, metres (default: the checkpoint's)")
     p.add_argument("--out", default=None,
                    help="directory for stereo_eval.json and depth.png (default: print only)")
+    model_overrides_option(p)
     return p
 
 
@@ -248,13 +249,14 @@ def run(args: argparse.Namespace, backend: Optional[str] = None) -> Dict[str, ob
     if min(size) < 16 or size[0] % 4 or size[1] % 4:
         raise ValueError(f"--size: expected HxW, multiples of 4 and at least 16, got "
                          f"{size[0]}x{size[1]}")
-    loaded = load_model(args.checkpoint)
+    loaded = load_model(args.checkpoint, args.model_overrides)
     near = loaded.near if args.near is None else float(args.near)
     far = loaded.far if args.far is None else float(args.far)
     if not 0 < near < far:
         raise ValueError(f"--near/--far: need 0 < near < far, got {near} and {far}")
     pair = load_middlebury(args.middlebury) if args.middlebury else motorcycle()
     result = evaluate_pair(loaded, pair, size, near, far, backend)
+    result["model_overrides"] = args.model_overrides
     if args.out:
         import cv2
         os.makedirs(args.out, exist_ok=True)

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from .arguments import ArgumentParser
+from .config import apply_overrides
 from .checkpoint import (CheckpointError, first_line, numpy_rng_state, read_checkpoint,
                          set_numpy_rng_state)
 from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig, read_index
@@ -222,47 +223,6 @@ def build_model(cfg: TrainConfig) -> VolSplat:
         mcfg.lift.voxel_size = float(cfg.voxel_size)
     apply_overrides(mcfg, cfg.model_overrides)
     return VolSplat(mcfg)
-
-
-def apply_overrides(config, text: str) -> None:
-    """Set dotted fields of a (nested) dataclass config from "a.b=value,c=value" (the ablation
-    switch); each value is parsed as the type of the field's current value."""
-    touched = []
-    for item in filter(None, (t.strip() for t in text.split(","))):
-        path, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--model-overrides: expected field=value, got {item!r}")
-        *parents, name = path.strip().split(".")
-        node = config
-        for part in parents:
-            node = getattr(node, part, None)
-        if node is None or not dataclasses.is_dataclass(node) or not hasattr(node, name):
-            raise ValueError(f"--model-overrides: the model config has no field {path!r}")
-        current = getattr(node, name)
-        v = value.strip()
-        if isinstance(current, bool):
-            if v.lower() not in ("true", "false", "1", "0"):
-                raise ValueError(f"--model-overrides: {path} takes true or false, got {v!r}")
-            parsed = v.lower() in ("true", "1")
-        elif isinstance(current, (int, float)):
-            try:
-                parsed = type(current)(v)
-            except ValueError:
-                raise ValueError(f"--model-overrides: {path} takes a {type(current).__name__}, "
-                                 f"got {v!r}") from None
-        elif isinstance(current, str):
-            parsed = v
-        else:
-            raise ValueError(f"--model-overrides: {path} is not a number, bool or string field")
-        setattr(node, name, parsed)
-        touched.append(node)
-    for node in touched:  # the combination must still be a valid config
-        check = getattr(node, "__post_init__", None)
-        if check is not None:
-            try:
-                check()
-            except ValueError as e:
-                raise ValueError(f"--model-overrides: {e}") from None
 
 
 def render_targets(model: VolSplat, batch: dict):
