@@ -167,7 +167,9 @@ def test_devices_check_reports_errors(tmp_path, monkeypatch):
     verdict = device_choice.cached_verdict(d, runtime.find_cl_dir())
     assert verdict["trusted"] is True and verdict["calibration_ms"] > 0
     assert verdict["reference_ms"] > 0
-    assert verdict["speedup"] == pytest.approx(verdict["reference_ms"] / verdict["calibration_ms"])
+    # the geometric mean of the two workloads' speedups over the torch reference
+    sc, cv = verdict["sparse_conv_speedup"], verdict["cost_volume_speedup"]
+    assert sc > 0 and cv > 0 and verdict["speedup"] == pytest.approx((sc * cv) ** 0.5)
     rows = [r for r in verdict["cases"] if "fwd_rel_err" in r]
     assert {r["family"] for r in rows} == {"cost_volume", "voxel", "sparse_conv", "rasterize"}
     for r in rows:

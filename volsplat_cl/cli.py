@@ -76,7 +76,9 @@ def _verdict_line(verdict, device) -> str:
                 "re-taken when it is quiet" if device_choice.calibrated_busy(verdict) else "")
         return (f"trustworthy ({verdict.get('reason')}; calibration "
                 f"{float(verdict.get('calibration_ms') or 0):.1f} ms, "
-                f"{float(verdict.get('speedup') or 0):.2f}x the torch reference{busy})")
+                f"{float(verdict.get('speedup') or 0):.2f}x the torch reference: sparse conv "
+                f"{float(verdict.get('sparse_conv_speedup') or 0):.2f}x, cost volume "
+                f"{float(verdict.get('cost_volume_speedup') or 0):.2f}x{busy})")
     return f"NOT trustworthy: {verdict.get('reason')}"
 
 

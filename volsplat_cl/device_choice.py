@@ -8,9 +8,10 @@ sources: a process start reads one small file per device, and the self-test runs
 when one of those changes. The self-test process sees the device as it is (no
 VOLSPLAT_CL_LIMITS), so one verdict serves every process on that device.
 
-Among trusted devices the default is the one with the largest calibration speedup (a
-sparse-convolution forward+backward, the hottest kernel in training, against the torch reference
-timed in the same rounds), whatever its type or place in the platform list.
+Among trusted devices the default is the one with the largest calibration speedup (the
+geometric mean of a sparse-convolution's and a plane sweep's forward+backward speedups, the
+U-Net's and the depth stage's hot kernels, against the torch reference timed in the same
+rounds), whatever its type or place in the platform list.
 
 Other work on the machine changes that ranking (two trainings running once made pip's PoCL 3.0
 outrank Debian's 3.1, which is 1.4x faster on a quiet machine), so a verdict records the load
@@ -170,7 +171,8 @@ def choose_default(candidates: Sequence, cl_dir: pathlib.Path) -> Tuple[Optional
                         f"({float(v.get('calibration_ms', math.nan)):.1f} ms)" for c, v in trusted)
     if len(trusted) > 1:
         why = (f"passed the self-test and is the fastest of {len(trusted)} that did "
-               f"(sparse-conv calibration, speedup over the torch reference: {timings})")
+               f"(calibration: the geometric mean of the sparse-conv and cost-volume speedups "
+               f"over the torch reference: {timings})")
     else:
         why = f"the only device that passed the self-test (calibration: {timings})"
     if refused:

@@ -9,9 +9,9 @@
 * each kernel family's small case, values and gradients in float32 against the float64 torch
   reference, with the cases' machinery and tolerances of :mod:`volsplat_cl.stress` (a relative
   max error per case);
-* on a device that passes, a calibration: a sparse-convolution forward+backward (the hottest
-  kernel in training) against the torch reference in the same rounds; the speedup ranks the
-  trusted devices.
+* on a device that passes, a calibration: a sparse-convolution and a plane-sweep
+  forward+backward (the U-Net's and the depth stage's hot kernels) against the torch reference
+  in the same rounds; the geometric mean of the two speedups ranks the trusted devices.
 
 ``python -m volsplat_cl.selftest`` prints the report of the device VOLSPLAT_CL_DEVICE names as
 one JSON line; :mod:`volsplat_cl.device_choice` runs it in a process of its own per device (a
@@ -91,17 +91,18 @@ def cases() -> List[StressCase]:
     ]
 
 
-# The calibration workload: 12k sites on surfaces in 64^3 (the bench's 50k-site case at a
-# quarter of the size, the same density), 64 -> 64 channels, 3^3 submanifold: GEMM-bound, not
-# launch-bound, on CPU drivers (about 25 ms forward+backward on PoCL 3.1, 2 cores).
+# The calibration workloads, each GEMM- or bandwidth-bound rather than launch-bound on CPU
+# drivers: the sparse convolution on 12k sites on surfaces in 64^3 (the bench's 50k-site case at
+# a quarter of the size, the same density), 64 -> 64 channels, 3^3 submanifold (about 25 ms
+# forward+backward on PoCL 3.1, 2 cores); and the depth stage's plane sweep of a 128^2 view
+# against 2 sources, 64 channels at stride 4, 64 candidates. A device is ranked by the geometric
+# mean of the two speedups: one fast on sparse convolution alone (Intel's CPU runtime, 4.2x there)
+# was 5x slower than PoCL on the cost volume, and 2.3x slower on 6 views at 256^2.
 CALIBRATION_SITES, CALIBRATION_GRID, CALIBRATION_CHANNELS = 12000, 64, 64
+CALIBRATION_SWEEP = dict(views=2, sources=2, channels=64, size=24, depths=32)
 
 
-def calibration(repeats: int = 5) -> Dict[str, float]:
-    """Sparse-conv forward+backward (the hottest kernel in training) on the device and, in the
-    same rounds, in the torch reference: the fastest of ``repeats`` of each (a busy machine only
-    adds time) and their ratio. Devices are ranked by the ratio, which a machine busy while one
-    device was calibrated, and idle while another was, changes far less than the times."""
+def _sparse_conv_step():
     from .ops import sparse_conv3d
     from .testing import surface_coords
     g = stress._gen(12)
@@ -113,7 +114,31 @@ def calibration(repeats: int = 5) -> Dict[str, float]:
     def step(backend):
         out, _ = sparse_conv3d(feats, coords, weight, None, 3, 1, backend=backend)
         out.sum().backward()
+    return step
 
+
+def _cost_volume_step():
+    from .ops import inverse_depth_candidates, plane_sweep_cost_volume
+    p = CALIBRATION_SWEEP
+    b, s, c, n, d = p["views"], p["sources"], p["channels"], p["size"], p["depths"]
+    g = stress._gen(13)
+    ref = torch.randn(b, c, n, n, generator=g).requires_grad_(True)
+    src = torch.randn(b, s, c, n, n, generator=g).requires_grad_(True)
+    K_ref, K_src, ref_to_src = (t.float() for t in stress._cv_cameras(n, n))
+    K_ref, K_src = K_ref.expand(b, 3, 3), K_src.expand(b, s, 3, 3)
+    ref_to_src = ref_to_src.expand(b, s, 4, 4)
+    depths = inverse_depth_candidates(torch.full((b,), 0.5), torch.full((b,), 10.0), d)
+
+    def step(backend):
+        cost = plane_sweep_cost_volume(ref, src, K_ref, K_src, ref_to_src, depths,
+                                       backend=backend)
+        cost.sum().backward()
+    return step
+
+
+def _timed(step, repeats: int) -> Dict[str, float]:
+    """The fastest of ``repeats`` of ``step`` on the device and, in the same rounds, in the
+    torch reference (a busy machine only adds time)."""
     times = {"opencl": [], "torch": []}
     for backend in times:  # builds, and the kernel map's cache entry
         step(backend)
@@ -122,9 +147,23 @@ def calibration(repeats: int = 5) -> Dict[str, float]:
             t0 = time.perf_counter()
             step(backend)
             got.append((time.perf_counter() - t0) * 1e3)
-    device_ms, reference_ms = min(times["opencl"]), min(times["torch"])
-    return {"calibration_ms": device_ms, "reference_ms": reference_ms,
-            "speedup": reference_ms / device_ms}
+    return {"device_ms": min(times["opencl"]), "reference_ms": min(times["torch"])}
+
+
+def calibration(repeats: int = 5) -> Dict[str, float]:
+    """Sparse-conv and plane-sweep forward+backward (the depth stage's and the U-Net's hot
+    kernels) on the device and in the torch reference, timed in the same rounds, and the
+    geometric mean of their ratios. Devices are ranked by that ``speedup``, which a machine busy
+    while one device was calibrated, and idle while another was, changes far less than the
+    times."""
+    sc = _timed(_sparse_conv_step(), repeats)
+    cv = _timed(_cost_volume_step(), repeats)
+    sc_speedup = sc["reference_ms"] / sc["device_ms"]
+    cv_speedup = cv["reference_ms"] / cv["device_ms"]
+    return {"calibration_ms": sc["device_ms"] + cv["device_ms"],
+            "reference_ms": sc["reference_ms"] + cv["reference_ms"],
+            "sparse_conv_speedup": sc_speedup, "cost_volume_speedup": cv_speedup,
+            "speedup": math.sqrt(sc_speedup * cv_speedup)}
 
 
 def check_current_device() -> Dict[str, object]:
