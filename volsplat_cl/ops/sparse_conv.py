@@ -354,7 +354,7 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
         slots = rt.scratch((kvol * nparts,), torch.int32)
         cells = int(np.prod(index.spans, dtype=object))
         dense = cells <= min(_DENSE_CELLS_PER_SITE * n_in, _DENSE_MAX_CELLS)
-        # a word past the box: the submanifold join reads two words from any site's
+        # one word past the box: the submanifold kernels read a site's word and the next
         occ = rt.zeros((-(-cells // 32) + 1 if dense else 1, 2), torch.int32)
         if dense:
             _launch(rt, rt.kernel(_PROGRAM, "kmap_bits_sorted"), (n_in,), index.keys, n_in, occ)
