@@ -240,10 +240,10 @@ inline uint gallop(__global const ulong *skeys, const uint n, uint pos, const ul
 }
 
 /* kmap_query for a strided forward map, whose queries (the coarse sites) come sorted in
- * (b, i, j, k) order. For a fixed (dx, dy) the input sites s*q + delta then increase with q, so one work-item walks a chunk of queries and
- * the sorted keys together (a merge join with galloping) instead of a binary search per query.
- * dense: the searched set's box is small enough for its occupancy bitmap (kmap_bits_fill),
- * read instead (a word, its rank and a popcount per lookup rather than a search).
+ * (b, i, j, k) order. For a fixed (dx, dy) the input sites s*q + delta then increase with q,
+ * so one work-item walks a chunk of queries and the sorted keys together (a merge join with
+ * galloping) instead of a binary search per query. dense: the searched set's box is small
+ * enough for its occupancy bitmap (kmap_bits_sorted), read instead (a word, its rank and a popcount per lookup rather than a search).
  * Global (ceil(nq / chunk), ks * ks). */
 __kernel void kmap_query_sorted(__global const int *qcoords, const uint nq, const uint chunk,
                                 __global const ulong *skeys, __global const uint *sperm,
@@ -325,6 +325,12 @@ inline long key_shift(const uint kx, const uint ky, const uint kz, const int r, 
     return (((long)kx - r) * (long)s2 + ((long)ky - r)) * (long)s3 + ((long)kz - r);
 }
 
+/* The key shift of offset k of a ks^3 kernel (k row-major over (kx, ky, kz)). */
+inline long offset_key_shift(const uint k, const int ks, const ulong s2, const ulong s3) {
+    const uint kk = (uint)(ks * ks), kx = k / kk, kyz = k - kx * kk, ky = kyz / (uint)ks;
+    return key_shift(kx, ky, kyz - ky * (uint)ks, (ks - 1) / 2, s2, s3);
+}
+
 /* One offset k of a part by the merge join: returns its pairs; emit: writes its count pairs
  * from slot on, stopping at the last hit so that no miss lands in a neighbour's range. Always
  * inlined, so that each kernel's copy is specialised on emit. */
@@ -335,8 +341,7 @@ inline uint shift_walk(__global const ulong *skeys, __global const uint *sperm, 
                        const uint slot, const uint count, __global int *pair_in,
                        __global int *pair_out) {
     const uint t0 = part * chunk, t1 = min(ns, t0 + chunk);
-    const uint kk = (uint)(ks * ks), kx = k / kk, kyz = k - kx * kk, ky = kyz / (uint)ks;
-    const long shift = key_shift(kx, ky, kyz - ky * (uint)ks, (ks - 1) / 2, s2, s3);
+    const long shift = offset_key_shift(k, ks, s2, s3);
     uint p = lower_bound(skeys, ns, (ulong)((long)skeys[t0] + shift));
     uint found = 0;
     for (uint t = t0; t < t1 && (!emit || found < count); ++t) {
@@ -404,8 +409,7 @@ __kernel void kmap_shift_emit(__global const ulong *skeys, __global const uint *
         return;
     }
     const uint t0 = part * chunk, t1 = min(ns, t0 + chunk);
-    const uint kk = (uint)(ks * ks), kx = k / kk, kyz = k - kx * kk, ky = kyz / (uint)ks;
-    const long shift = key_shift(kx, ky, kyz - ky * (uint)ks, (ks - 1) / 2, s2, s3);
+    const long shift = offset_key_shift(k, ks, s2, s3);
     uint found = 0;
     for (uint t = t0; t < t1 && found < count; ++t) {
         const ulong target = (ulong)((long)skeys[t] + shift);
