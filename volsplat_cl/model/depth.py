@@ -14,6 +14,7 @@ from torch import nn
 from ..ops.cost_volume import inverse_depth_candidates, soft_argmax_depth
 from .backbone import group_norm
 from .geometry import nearest_views
+from .layout import cat_channels_last, upsample_channels_last
 from .matching import ncc_cost_volume, sweep_neighbours
 
 
@@ -186,10 +187,8 @@ class DepthPredictor(nn.Module):
         inv_n = (inv - inv_far) / (inv_near - inv_far)
         inv_up = F.interpolate(inv_n[:, None], size=(H, W), mode="bilinear", align_corners=False)
         conf_up = F.interpolate(conf[:, None], size=(H, W), mode="bilinear", align_corners=False)
-        half_up = F.interpolate(half.flatten(0, 1), size=(H, W), mode="bilinear",
-                                align_corners=False)
-        res = self.refine(torch.cat([images.flatten(0, 1), inv_up, conf_up, half_up], 1)
-                          .contiguous(memory_format=torch.channels_last))
+        half_up = upsample_channels_last(half.flatten(0, 1), (H, W))
+        res = self.refine(cat_channels_last([images.flatten(0, 1), inv_up, conf_up, half_up]))
         inv_full = (inv_up + res).clamp(0.0, 1.0)[:, 0]
         depth_full = 1.0 / (inv_far + inv_full * (inv_near - inv_far))
         return {"depth": depth_full.view(b, v, H, W),

@@ -5,11 +5,11 @@ from __future__ import annotations
 import dataclasses
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ..ops.voxel import VoxelGrid, voxel_scatter_mean
 from .geometry import unproject_depth
+from .layout import cat_channels_last, upsample_channels_last
 
 
 @dataclasses.dataclass
@@ -28,8 +28,7 @@ class PixelFeatureRegressor(nn.Module):
                                  nn.GELU(), nn.Conv2d(cfg.hidden, cfg.channels, 3, 1, 1))
 
     def forward(self, rgb, inv_depth_n, conf, feats):
-        return self.net(torch.cat([rgb, inv_depth_n, conf, feats], 1)
-                        .contiguous(memory_format=torch.channels_last))
+        return self.net(cat_channels_last([rgb, inv_depth_n, conf, feats]))
 
 
 class Lifter(nn.Module):
@@ -43,18 +42,17 @@ class Lifter(nn.Module):
         return self.cfg.channels + 4
 
     def pixel_features(self, images, depth, confidence, fused, near, far):
-        """[B*V, C+4, H, W]: learned features, then RGB and confidence (kept verbatim so the
-        voxel mean carries the mean input colour the heads use)."""
+        """[B*V, C+4, H, W] channels-last: learned features, then RGB and confidence (kept
+        verbatim so the voxel mean carries the mean input colour the heads use)."""
         b, v, _, H, W = images.shape
         rgb = images.flatten(0, 1)
         inv_near = (1.0 / near).repeat_interleave(v)[:, None, None, None].to(depth.dtype)
         inv_far = (1.0 / far).repeat_interleave(v)[:, None, None, None].to(depth.dtype)
         inv_n = ((1.0 / depth.flatten(0, 1)[:, None]) - inv_far) / (inv_near - inv_far)
         conf = confidence.flatten(0, 1)[:, None]
-        feats = F.interpolate(fused.flatten(0, 1), size=(H, W), mode="bilinear",
-                              align_corners=False)
+        feats = upsample_channels_last(fused.flatten(0, 1), (H, W))
         learned = self.regressor(rgb, inv_n, conf, feats)
-        return torch.cat([learned, rgb, conf], 1)
+        return cat_channels_last([learned, rgb, conf])
 
     def forward(self, images, depth, confidence, fused, Ks, viewmats, near, far) -> VoxelGrid:
         """The voxel grid of every pixel's features; its ``mean_points`` (the voxels' centroids)
