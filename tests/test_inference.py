@@ -266,13 +266,33 @@ def test_eval_missing_index_is_a_clear_error(tmp_path, fresh_checkpoint, capsys)
 
 
 def test_model_overrides_change_the_config_not_the_weights():
-    # the NCC prior at full resolution: a config field the weights do not depend on
+    # the NCC prior at full resolution at every size (shipped: by input size): a config field
+    # the weights do not depend on
     base, over = load_model(), load_model(model_overrides="depth.ncc_stride=1")
-    assert base.model.config.depth.ncc_stride == 2 and over.model.config.depth.ncc_stride == 1
+    assert base.model.config.depth.ncc_stride == 0 and over.model.config.depth.ncc_stride == 1
     a, b = base.model.state_dict(), over.model.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     with pytest.raises(CheckpointError, match="its model_config implies"):
         load_model(model_overrides="depth.num_depths=32")
+
+
+def test_export_checkpoint_records_inference_overrides(tmp_path):
+    from volsplat_cl.train import export_checkpoint
+
+    src = str(shipped_checkpoint())
+    export_checkpoint(src, str(tmp_path / "slim.pt"), command="train ...",
+                      model_overrides="depth.ncc_stride=1")
+    loaded, shipped = load_model(str(tmp_path / "slim.pt")), load_model()
+    assert loaded.model.config.depth.ncc_stride == 1
+    a, b = loaded.model.state_dict(), shipped.model.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    card = json.loads((tmp_path / "slim.json").read_text())
+    assert card["model_overrides"] == "depth.ncc_stride=1"
+    assert card["model_config"]["depth"]["ncc_stride"] == 1
+    # an override that changes a weight's shape is refused, and nothing is written
+    with pytest.raises(CheckpointError, match="its model_config implies"):
+        export_checkpoint(src, str(tmp_path / "bad.pt"), model_overrides="depth.num_depths=32")
+    assert not (tmp_path / "bad.pt").exists() and not (tmp_path / "bad.json").exists()
 
 
 def test_shipped_checkpoint_is_small_and_documented():
@@ -321,6 +341,7 @@ def test_export_checkpoint_keeps_what_inference_needs(tmp_path):
     record = export_checkpoint(str(tmp_path / "train.pt"), str(tmp_path / "slim.pt"),
                                command="volsplat-cl train --steps 10")
     assert (tmp_path / "slim.pt").stat().st_size < 0.5 * (tmp_path / "train.pt").stat().st_size
+    assert (record["step"], record["model_overrides"]) == (7, "")
     loaded = load_model(str(tmp_path / "slim.pt"))
     assert (loaded.step, loaded.near, loaded.far, loaded.image_size) == (7, 0.7, 8.0, (32, 32))
     for k, v in model.state_dict().items():

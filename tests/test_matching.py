@@ -77,6 +77,43 @@ def test_ncc_cost_volume_peaks_at_the_true_depth(backend):
     assert float(inner.max(0).values.min()) > 0.98  # a perfect match up to resampling: NCC 1
 
 
+def test_ncc_stride_by_input_size():
+    from volsplat_cl.model.depth import DepthConfig, ncc_stride_for
+
+    auto = DepthConfig(ncc_prior=True, ncc_stride=0)  # ncc_min_side 128
+    # the coarsest of 1, 2, 4 leaving the short side >= 128, with both edges of each step
+    expected = {(64, 64): 1, (128, 128): 1, (128, 192): 1, (255, 400): 1, (256, 256): 2,
+                (384, 256): 2, (511, 600): 2, (512, 512): 4, (1024, 2048): 4}
+    assert {size: ncc_stride_for(auto, *size) for size in expected} == expected
+    assert ncc_stride_for(DepthConfig(ncc_prior=True, ncc_min_side=32, ncc_stride=0), 64, 64) == 2
+    assert ncc_stride_for(DepthConfig(ncc_prior=True, ncc_stride=2), 1024, 1024) == 2
+    for bad in (dict(ncc_stride=-1), dict(ncc_stride=0, ncc_min_side=0)):
+        with pytest.raises(ValueError, match="ncc_stride must be"):
+            DepthConfig(ncc_prior=True, **bad)
+
+
+def test_depth_uses_the_stride_picked_by_input_size():
+    # stride 0 must run the very computation of the stride it picks (same weights, same bits)
+    from volsplat_cl.model.volsplat import VolSplat, VolSplatConfig
+
+    torch.manual_seed(0)
+    models = {}
+    for stride in (0, 1, 2):
+        cfg = VolSplatConfig.preset("cpu-small", "sh38")
+        cfg.depth.ncc_min_side, cfg.depth.ncc_stride = 16, stride  # 32²: 0 picks 2
+        models[stride] = VolSplat(cfg).eval()
+        models[stride].load_state_dict(models[0].state_dict())
+    images = torch.rand(1, 2, 3, 32, 32)
+    Ks = torch.tensor([[30.0, 0, 16], [0, 30.0, 16], [0, 0, 1]]).repeat(1, 2, 1, 1)
+    viewmats = torch.eye(4).repeat(1, 2, 1, 1)
+    viewmats[0, 1, 0, 3] = -0.2
+    near, far = torch.tensor([0.5]), torch.tensor([10.0])
+    with torch.no_grad():
+        depth = {s: m.predict_depth(images, Ks, viewmats, near, far)["depth"]
+                 for s, m in models.items()}
+    assert torch.equal(depth[0], depth[2]) and not torch.equal(depth[0], depth[1])
+
+
 def _write_pfm(path, a):
     with open(path, "wb") as f:
         f.write(b"Pf\n%d %d\n-1.0\n" % (a.shape[1], a.shape[0]))

@@ -18,8 +18,16 @@ def main(argv=None) -> int:
     p.add_argument("src", help="checkpoint.pt of `volsplat-cl train`")
     p.add_argument("dst", help="output .pt (a .json with the same stem is written beside it)")
     p.add_argument("--command", default=None, help="the commands that made the run, verbatim")
+    p.add_argument("--model-overrides", default="",
+                   help="model config fields to change for inference, keeping the weights' "
+                        "shapes, e.g. 'depth.ncc_stride=0'")
     args = p.parse_args(argv)
-    record = export_checkpoint(args.src, args.dst, command=args.command)
+    try:
+        record = export_checkpoint(args.src, args.dst, command=args.command,
+                                   model_overrides=args.model_overrides)
+    except ValueError as e:  # a bad checkpoint or override: one line, exit status 2
+        print(f"export_checkpoint: error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps({k: record[k] for k in ("checkpoint", "step", "parameters")}))
     return 0
 

@@ -94,7 +94,7 @@ def load_model(checkpoint: Optional[str] = None, model_overrides: str = "") -> L
     weights = state["model"]
     if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
         raise CheckpointError(f"checkpoint {path}: 'model' must map parameter names to tensors")
-    _check_weights(path, config, weights)
+    check_weights(path, config, weights)
     model = VolSplat(config)
     model.load_state_dict(weights)
     model.eval()
@@ -105,7 +105,7 @@ def load_model(checkpoint: Optional[str] = None, model_overrides: str = "") -> L
     return LoadedModel(model=model, path=path, near=near, far=far, image_size=size, step=step)
 
 
-def _check_weights(path: str, config: VolSplatConfig, weights: Dict[str, torch.Tensor]) -> None:
+def check_weights(path: str, config: VolSplatConfig, weights: Dict[str, torch.Tensor]) -> None:
     """The checkpoint's tensors against the names and shapes its config implies. The model is
     built without storage, and the build stops once it has made more parameters than the
     checkpoint holds tensors (a config claiming 10^8 layers would otherwise take hours)."""

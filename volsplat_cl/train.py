@@ -24,11 +24,12 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from .arguments import ArgumentParser
-from .config import apply_overrides
+from .config import apply_overrides, restore
 from .checkpoint import (CheckpointError, first_line, numpy_rng_state, read_checkpoint,
                          set_numpy_rng_state)
 from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig, read_index
 from .data.dataset import ChunkCache, make_example
+from .inference import check_weights
 from .io import atomic_output, write_json
 from .model.volsplat import VolSplat, VolSplatConfig
 from .runtime import BACKENDS, backend_scope
@@ -348,23 +349,35 @@ def save_checkpoint(path: str, model, opt, sched, step: int, cfg: TrainConfig) -
         torch.save(state, tmp)
 
 
-def export_checkpoint(src: str, dst: str, command: Optional[str] = None) -> Dict[str, object]:
+def export_checkpoint(src: str, dst: str, command: Optional[str] = None,
+                      model_overrides: str = "") -> Dict[str, object]:
     """The inference part of a training checkpoint: weights, model and train configs, step (no
     optimizer, scheduler or RNG state), at ``dst``; beside it ``<dst stem>.json`` records the
-    configs, the parameter count and ``command`` (how the run was made). Both written
-    atomically. Returns the JSON record."""
+    configs, the parameter count, ``command`` (how the run was made) and ``model_overrides``.
+    Both written atomically. Returns the JSON record.
+
+    ``model_overrides`` ("depth.ncc_stride=0", as ``train --model-overrides``) changes model
+    config fields that leave the weights' shapes alone, for inference: the JSON keeps them, so
+    the card says how the shipped config differs from the trained one."""
     state = read_checkpoint(src)
     missing = {"model", "model_config", "train_config", "step"} - set(state)
     if missing:
         raise CheckpointError(f"{src}: not a volsplat-cl training checkpoint (missing "
                               f"{sorted(missing)})")
-    slim = {k: state[k] for k in ("model", "model_config", "train_config", "step")}
+    model_config = state["model_config"]
+    if model_overrides:
+        config = restore(VolSplatConfig, model_config, f"{src}: model_config")
+        apply_overrides(config, model_overrides)
+        check_weights(src, config, state["model"])
+        model_config = dataclasses.asdict(config)
+    slim = {k: state[k] for k in ("model", "train_config", "step")}
+    slim["model_config"] = model_config
     with atomic_output(dst, ".pt") as tmp:
         torch.save(slim, tmp)
     record = {"checkpoint": os.path.basename(dst), "step": int(state["step"]),
               "parameters": int(sum(v.numel() for v in state["model"].values())),
-              "command": command, "train_config": state["train_config"],
-              "model_config": state["model_config"]}
+              "command": command, "model_overrides": model_overrides,
+              "train_config": state["train_config"], "model_config": model_config}
     write_json(os.path.splitext(dst)[0] + ".json", record)
     return record
 

@@ -32,8 +32,11 @@ class DepthConfig:
     # The NCC of raw grey patches (model/matching.py) as a second, fixed cost beside the learned
     # one: a matching signal that holds on photographs, where the learned features do not.
     ncc_prior: bool = False
-    ncc_patch: int = 7               # patch side in pixels of the stride-``ncc_stride`` image
-    ncc_stride: int = 2              # computed at this stride
+    ncc_patch: int = 7               # patch side in pixels of the NCC's image
+    # The NCC's image is the input at this stride; 0 picks it per input size: the coarsest of
+    # 1, 2 and 4 that leaves the short side at least ncc_min_side pixels (see ncc_stride_for).
+    ncc_stride: int = 2
+    ncc_min_side: int = 128
     # Where the first scale regresses depth when the NCC prior is on: "features" averages the
     # NCC volume down to the features' stride 4; "ncc" regresses at the NCC's own stride, with
     # the learned cost and features upsampled to it (finer depth, 4x the regressor's work).
@@ -44,6 +47,9 @@ class DepthConfig:
     regressor_features: bool = True
 
     def __post_init__(self):
+        if self.ncc_stride < 0 or self.ncc_min_side < 1:
+            raise ValueError(f"ncc_stride must be 0 (by input size) or positive and ncc_min_side "
+                             f"positive, got {self.ncc_stride} and {self.ncc_min_side}")
         if self.ncc_resolution not in ("features", "ncc"):
             raise ValueError("ncc_resolution must be 'features' or 'ncc', got "
                              f"{self.ncc_resolution!r}")
@@ -54,6 +60,22 @@ class DepthConfig:
         if self.ncc_resolution == "ncc" and self.second_scale:
             raise ValueError("ncc_resolution='ncc' already regresses at stride ncc_stride; "
                              "second_scale must be False")
+
+
+def ncc_stride_for(cfg: DepthConfig, height: int, width: int) -> int:
+    """The NCC's stride for an input of height x width: ``cfg.ncc_stride``, or for 0 the
+    coarsest of 1, 2 and 4 that keeps min(height, width) / stride >= ``cfg.ncc_min_side``.
+
+    Why by size: 7x7 patches on a 64-pixel-high image (stride 2 at 128²) span a ninth of it and
+    blur depth edges; at stride 1 the same weights gained on every validation measure at 128²
+    and on the motorcycle pair at 128x192, while at 256x384 stride 1 and 2 gave the same depth
+    for 4x the sweep's work. 4 is the features' stride, the coarsest the regressor reads."""
+    if cfg.ncc_stride:
+        return cfg.ncc_stride
+    stride = 1
+    while stride < 4 and min(height, width) // (2 * stride) >= cfg.ncc_min_side:
+        stride *= 2
+    return stride
 
 
 class _ResBlock(nn.Module):
@@ -136,7 +158,7 @@ class DepthPredictor(nn.Module):
         prior = None
         if cfg.ncc_prior:
             prior = ncc_cost_volume(images, neighbours, Ks, viewmats, depths, cfg.ncc_patch,
-                                    cfg.ncc_stride)
+                                    ncc_stride_for(cfg, H, W))
             if cfg.ncc_resolution == "ncc":
                 h, w = prior.shape[-2:]
                 up = lambda x: F.interpolate(x, size=(h, w), mode="bilinear", align_corners=False)
