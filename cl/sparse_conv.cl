@@ -426,7 +426,8 @@ __kernel void kmap_shift_emit(__global const ulong *skeys, __global const uint *
  * faster in the bench case: a work-item takes one (dx, dy) and a part, its 3 offsets along k
  * being 3 consecutive bits of one 64-bit window; an offset whose pairs are all written stores
  * its misses in the work-item's own two ints of sink instead (a pointer select, not a branch).
- * Global (nparts, 9). */
+ * Global (nparts, 5): (dx, dy) up to the centre column, offsets 0..14; kmap_mirror_pairs
+ * writes 15..26 from 11..0. */
 __kernel void kmap_shift_emit3(__global const ulong *skeys, __global const uint *sperm,
                                const uint ns, const int sperm_identity,
                                __global const uint *occ, const uint chunk, const ulong s2,
@@ -435,7 +436,7 @@ __kernel void kmap_shift_emit3(__global const ulong *skeys, __global const uint 
                                __global int *pair_in, __global int *pair_out) {
     const uint part = get_global_id(0), dxy = get_global_id(1);
     const uint nparts = (ns + chunk - 1) / chunk;
-    if (part >= nparts || dxy >= 9u) return;
+    if (part >= nparts || dxy >= 5u) return;
     const size_t e0 = (size_t)(dxy * 3) * nparts + part;
     uint slot0 = slots[e0], slot1 = slots[e0 + nparts], slot2 = slots[e0 + 2 * nparts];
     const uint end0 = slot0 + counts[e0], end1 = slot1 + counts[e0 + nparts],
@@ -473,6 +474,27 @@ __kernel void kmap_shift_emit3(__global const ulong *skeys, __global const uint 
         slot0 += h0;
         slot1 += h1;
         slot2 += h2;
+    }
+}
+
+/* The second half of a symmetric submanifold map (odd kernel) from its first: offset
+ * kvol - 1 - k (delta -> -delta) holds the pairs of offset k with input and output exchanged,
+ * in the same order. k's pairs run in sorted-position order of their outputs, and their
+ * inputs, whose keys are the outputs' plus a constant shift, in sorted-position order too, so
+ * the exchanged list is the one kmap_shift_emit would write for -delta, and its slots, scanned
+ * from -delta's own counts, split it by the same parts. Offsets < half are the source (half =
+ * (kvol - 1) / 2, the centre maps onto itself); `per_item` pairs per work-item, 1D. */
+__kernel void kmap_mirror_pairs(__global const uint *offsets, const uint kvol, const uint per_item,
+                                __global int *pair_in, __global int *pair_out) {
+    const uint centre = (kvol - 1u) / 2u;
+    const uint j0 = get_global_id(0) * per_item;
+    const uint j1 = min(offsets[centre], j0 + per_item);
+    uint k = 0;
+    for (uint j = j0; j < j1; ++j) {
+        while (j >= offsets[k + 1]) ++k;
+        const uint dst = offsets[kvol - 1u - k] + (j - offsets[k]);
+        pair_in[dst] = pair_out[j];
+        pair_out[dst] = pair_in[j];
     }
 }
 

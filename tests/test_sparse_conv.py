@@ -202,6 +202,36 @@ def test_device_map_equals_reference_map(ks, stride, transposed, shuffle, lookup
 
 
 @requires_opencl
+@pytest.mark.parametrize("shuffle", [True, False], ids=["shuffled", "sorted"])
+def test_submanifold_map_parts_and_mirror_halves(shuffle, monkeypatch):
+    # The 3^3 bitmap map searches offsets 0..14 and writes 15..26 as mirror images of 11..0.
+    # The per-part GEMM reads the pairs of (offset k, part p) from part_slots, so every offset's
+    # pairs must run in sorted order of their outputs, each part's slice holding exactly the
+    # outputs of its 128 sorted positions; and offset 26 - k must be offset k exchanged.
+    monkeypatch.setattr(sc, "_DENSE_CELLS_PER_SITE", 10 ** 9)
+    coords = random_coords(700, extent=6, batches=2, seed=5, shuffle=shuffle)
+    kmap = build_kernel_map_opencl(coords, 3, 1)
+    key = ((coords[:, 0].long() * 64 + coords[:, 1] + 20) * 64 + coords[:, 2] + 20) * 64 \
+        + coords[:, 3] + 20
+    position = torch.empty_like(key)
+    position[torch.argsort(key)] = torch.arange(len(key))
+    chunk, nparts = sc._QUERY_CHUNK, kmap.nparts
+    assert nparts == -(-len(coords) // chunk)
+    slots = kmap.part_slots.torch()[:27 * nparts].long()
+    for k in range(27):
+        lo, hi = kmap.offsets[k], kmap.offsets[k + 1]
+        out_pos = position[kmap.pair_out[lo:hi].long()]
+        assert bool((out_pos[1:] > out_pos[:-1]).all())
+        bounds = slots[k * nparts:(k + 1) * nparts].tolist() + [hi]
+        for p in range(nparts):
+            part = position[kmap.pair_out[bounds[p]:bounds[p + 1]].long()]
+            assert bool(((part >= p * chunk) & (part < (p + 1) * chunk)).all())
+        mlo, mhi = kmap.offsets[26 - k], kmap.offsets[27 - k]
+        assert torch.equal(kmap.pair_in[lo:hi], kmap.pair_out[mlo:mhi])
+        assert torch.equal(kmap.pair_out[lo:hi], kmap.pair_in[mlo:mhi])
+
+
+@requires_opencl
 def test_device_map_of_sorted_coords_is_in_row_order():
     coords = random_coords(300, extent=8, batches=2, seed=3, shuffle=False)
     a = build_kernel_map_reference(coords, 3, 1)

@@ -35,7 +35,7 @@ import torch
 
 from ..runtime import DeviceArray, get_runtime, resolve_backend
 from .checks import FLOAT_DTYPES, check_tensor
-from .primitives import bits_needed, exclusive_scan, radix_sort_pairs
+from .primitives import bits_needed, exclusive_scan, launch_chunks, radix_sort_pairs
 
 _PROGRAM = "sparse_conv"
 # Queries per work-item of the merge-join map query (one binary search, then galloping).
@@ -370,15 +370,20 @@ def build_kernel_map_opencl(coords: torch.Tensor, kernel_size: int = 3, stride: 
         npairs = exclusive_scan(rt, counts, kvol * nparts, out=slots)
         pair_in = rt.empty((npairs,), torch.int32)
         pair_out = rt.empty((npairs,), torch.int32)
+        _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), slots, counts,
+                nparts, kvol, offsets)
         if kernel_size == 3 and dense:
-            sink = rt.scratch((nparts * 9, 2), torch.int32)
-            _launch(rt, rt.kernel(_PROGRAM, "kmap_shift_emit3"), (nparts, 9), *keys, occ,
+            # the offsets up to the centre, then the rest as their mirror images (delta ->
+            # -delta: the same pairs exchanged): 5 of the 9 (dx, dy) columns searched
+            sink = rt.scratch((nparts * 5, 2), torch.int32)
+            _launch(rt, rt.kernel(_PROGRAM, "kmap_shift_emit3"), (nparts, 5), *keys, occ,
                     chunk, *spans, counts, slots, sink, pair_in, pair_out)
+            items, per_item, local = launch_chunks(rt, (npairs - n_in) // 2)
+            rt.launch(rt.kernel(_PROGRAM, "kmap_mirror_pairs"), (items,), (local,), offsets,
+                      kvol, per_item, pair_in, pair_out)
         else:
             _launch(rt, rt.kernel(_PROGRAM, "kmap_shift_emit"), (nparts, kvol), *join, counts,
                     slots, pair_in, pair_out)
-        _launch(rt, rt.kernel(_PROGRAM, "kmap_offsets"), (kvol + 1,), slots, counts,
-                nparts, kvol, offsets)
         part_slots = slots
     elif sorted_queries:
         # strided: a merge join of the sorted coarse queries' input sites with the sorted keys,
