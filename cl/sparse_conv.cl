@@ -5,8 +5,9 @@
  * (b, i, j, k) order; the searched set is sorted once (radix_sort_pairs in scan_sort.cl).
  * Submanifold maps query the searched set itself in that order: the neighbour at offset delta
  * has the key key + shift(delta), so each offset is a merge join of the sorted keys with
- * themselves shifted (kmap_shift_count, then kmap_shift_emit from the scanned counts), read in
- * an occupancy bitmap of the box when it is small. Strided forward maps visit their coarse
+ * themselves shifted (kmap_shift_count, then kmap_shift_emit from the scanned counts; for 3^3,
+ * the offsets up to the centre, the rest mirrored by kmap_mirror_pairs), read in an occupancy
+ * bitmap of the box when it is small. Strided forward maps visit their coarse
  * queries in sorted order (kmap_query_sorted): for a fixed (dx, dy) the input sites then
  * increase along the queries, so a work-item walks a chunk of queries and the sorted keys
  * together (galloping, or the bitmap), and the z of one run are consecutive keys. It writes a
