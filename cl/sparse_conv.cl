@@ -480,11 +480,11 @@ __kernel void kmap_shift_emit3(__global const ulong *skeys, __global const uint 
 
 /* The second half of a symmetric submanifold map (odd kernel) from its first: offset
  * kvol - 1 - k (delta -> -delta) holds the pairs of offset k with input and output exchanged,
- * in the same order. k's pairs run in sorted-position order of their outputs, and their
- * inputs, whose keys are the outputs' plus a constant shift, in sorted-position order too, so
- * the exchanged list is the one kmap_shift_emit would write for -delta, and its slots, scanned
- * from -delta's own counts, split it by the same parts. Offsets < half are the source (half =
- * (kvol - 1) / 2, the centre maps onto itself); `per_item` pairs per work-item, 1D. */
+ * in the same order. k's pairs run in sorted-position order of their outputs, and so do their
+ * inputs, whose keys are the outputs' plus a constant shift: the exchanged list is the one
+ * kmap_shift_emit would write for -delta, and its slots, scanned from -delta's own counts,
+ * split it by the same parts. The offsets before the centre ((kvol - 1) / 2, which maps onto
+ * itself) are the source; `per_item` pairs per work-item, 1D. */
 __kernel void kmap_mirror_pairs(__global const uint *offsets, const uint kvol, const uint per_item,
                                 __global int *pair_in, __global int *pair_out) {
     const uint centre = (kvol - 1u) / 2u;

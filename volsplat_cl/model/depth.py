@@ -67,9 +67,11 @@ def ncc_stride_for(cfg: DepthConfig, height: int, width: int) -> int:
     coarsest of 1, 2 and 4 that keeps min(height, width) / stride >= ``cfg.ncc_min_side``.
 
     Why by size: 7x7 patches on a 64-pixel-high image (stride 2 at 128²) span a ninth of it and
-    blur depth edges; at stride 1 the same weights gained on every validation measure at 128²
-    and on the motorcycle pair at 128x192, while at 256x384 stride 1 and 2 gave the same depth
-    for 4x the sweep's work. 4 is the features' stride, the coarsest the regressor reads."""
+    blur depth edges; at stride 1 the shipped weights (trained at 2) gained on every validation
+    measure at 128² and on the motorcycle pair at 128x192. At 256² and up the sweep's 4x work
+    doubles the depth stage for a smaller gain (none on the motorcycle pair at 256x384, 0.2-0.3
+    dB on synthetic validation rooms), so the trained stride 2 stays there. 4 is the features'
+    stride, the coarsest the regressor reads."""
     if cfg.ncc_stride:
         return cfg.ncc_stride
     stride = 1
