@@ -199,6 +199,7 @@ def _add_inference_commands(sub) -> None:
                    "checkpoint's training size)")
     p.add_argument("--native-size", action="store_true",
                    help="keep the images' own size (H and W multiples of 4)")
+    model_overrides_option(p)
     p.set_defaults(func=_cmd_reconstruct)
 
     p = sub.add_parser("render", help="render a 3DGS PLY into cameras: PNGs and an optional video")
@@ -282,7 +283,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
 
     timer = StageTimer()
     with timer("load checkpoint"):
-        loaded = load_model(args.checkpoint)
+        loaded = load_model(args.checkpoint, args.model_overrides)
     estimated = None
     if args.cameras is None:
         with timer("estimate poses"):
