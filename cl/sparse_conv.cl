@@ -244,7 +244,8 @@ inline uint gallop(__global const ulong *skeys, const uint n, uint pos, const ul
  * (b, i, j, k) order. For a fixed (dx, dy) the input sites s*q + delta then increase with q,
  * so one work-item walks a chunk of queries and the sorted keys together (a merge join with
  * galloping) instead of a binary search per query. dense: the searched set's box is small
- * enough for its occupancy bitmap (kmap_bits_sorted), read instead (a word, its rank and a popcount per lookup rather than a search).
+ * enough for its occupancy bitmap (kmap_bits_sorted), read instead (a word, its rank and a
+ * popcount per lookup rather than a search).
  * Global (ceil(nq / chunk), ks * ks). */
 __kernel void kmap_query_sorted(__global const int *qcoords, const uint nq, const uint chunk,
                                 __global const ulong *skeys, __global const uint *sperm,
@@ -320,16 +321,13 @@ __kernel void kmap_query_sorted(__global const int *qcoords, const uint nq, cons
  * 40 % of entries in the bench case, and mispredicted branches took most of the time): every
  * entry stores at its offset's next free slot, where a miss is overwritten by the next hit. */
 
-/* The key shift of the offset (dx, dy, dz) = (kx, ky, kz) - r. */
-inline long key_shift(const uint kx, const uint ky, const uint kz, const int r, const ulong s2,
-                      const ulong s3) {
-    return (((long)kx - r) * (long)s2 + ((long)ky - r)) * (long)s3 + ((long)kz - r);
-}
-
-/* The key shift of offset k of a ks^3 kernel (k row-major over (kx, ky, kz)). */
+/* The key shift of offset k of a ks^3 kernel: k is row-major over (kx, ky, kz), the offset
+ * (dx, dy, dz) = (kx, ky, kz) - r with r = (ks - 1) / 2. */
 inline long offset_key_shift(const uint k, const int ks, const ulong s2, const ulong s3) {
     const uint kk = (uint)(ks * ks), kx = k / kk, kyz = k - kx * kk, ky = kyz / (uint)ks;
-    return key_shift(kx, ky, kyz - ky * (uint)ks, (ks - 1) / 2, s2, s3);
+    const long r = (ks - 1) / 2;
+    const long kz = (long)(kyz - ky * (uint)ks);
+    return (((long)kx - r) * (long)s2 + ((long)ky - r)) * (long)s3 + (kz - r);
 }
 
 /* One offset k of a part by the merge join: returns its pairs; emit: writes its count pairs
@@ -372,8 +370,8 @@ __kernel void kmap_shift_count(__global const ulong *skeys, __global const uint 
     UNROLL for (int tz = 0; tz < MAX_KS; ++tz) found[tz] = 0;
     if (dense) {
         const uint t0 = part * chunk, t1 = min(ns, t0 + chunk);
-        const uint kx = dxy / (uint)ks;
-        const long shift = key_shift(kx, dxy - kx * (uint)ks, 0, (ks - 1) / 2, s2, s3);
+        /* the column's first offset (dz = -r); the window holds its ks offsets along k */
+        const long shift = offset_key_shift(dxy * (uint)ks, ks, s2, s3);
         for (uint t = t0; t < t1; ++t) {
             const ulong base = (ulong)((long)skeys[t] + shift);
             const size_t w = (size_t)(base >> 5);
@@ -444,8 +442,7 @@ __kernel void kmap_shift_emit3(__global const ulong *skeys, __global const uint 
                end2 = slot2 + counts[e0 + 2 * nparts];
     __global int *own_sink = sink + 2 * ((size_t)dxy * nparts + part);
     const uint t0 = part * chunk, t1 = min(ns, t0 + chunk);
-    const uint kx = dxy / 3u;
-    const long shift = key_shift(kx, dxy - kx * 3u, 0, 1, s2, s3);
+    const long shift = offset_key_shift(dxy * 3u, 3, s2, s3); /* the column's dz = -1 */
     for (uint t = t0; t < t1; ++t) {
         const ulong base = (ulong)((long)skeys[t] + shift);
         const size_t w = (size_t)(base >> 5);

@@ -146,7 +146,6 @@ def _checkpoint_option(p: argparse.ArgumentParser) -> None:
                    help="a checkpoint of `volsplat-cl train` (default: the shipped one)")
 
 
-
 def _video_frames(text: str) -> int:
     try:
         frames = int(text)

@@ -89,14 +89,9 @@ def load_model(checkpoint: Optional[str] = None, model_overrides: str = "") -> L
     if "model" not in state or "model_config" not in state:
         raise CheckpointError(f"checkpoint {path} is not a volsplat-cl checkpoint "
                               "(needs 'model' and 'model_config')")
-    config = restore(VolSplatConfig, state["model_config"], f"checkpoint {path}: model_config")
-    apply_overrides(config, model_overrides)
-    weights = state["model"]
-    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
-        raise CheckpointError(f"checkpoint {path}: 'model' must map parameter names to tensors")
-    check_weights(path, config, weights)
+    config = checkpoint_config(path, state, model_overrides)
     model = VolSplat(config)
-    model.load_state_dict(weights)
+    model.load_state_dict(state["model"])
     model.eval()
     near, far, size = _training_defaults(path, state.get("train_config", {}))
     step = state.get("step", 0)
@@ -105,7 +100,21 @@ def load_model(checkpoint: Optional[str] = None, model_overrides: str = "") -> L
     return LoadedModel(model=model, path=path, near=near, far=far, image_size=size, step=step)
 
 
-def check_weights(path: str, config: VolSplatConfig, weights: Dict[str, torch.Tensor]) -> None:
+def checkpoint_config(path: str, state: Dict[str, object], model_overrides: str = ""
+                      ) -> VolSplatConfig:
+    """The model config of a read checkpoint with ``model_overrides`` applied, checked against
+    its weights (names and shapes, on a model without storage): an override that would change a
+    weight's shape is refused."""
+    config = restore(VolSplatConfig, state["model_config"], f"checkpoint {path}: model_config")
+    apply_overrides(config, model_overrides)
+    weights = state["model"]
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        raise CheckpointError(f"checkpoint {path}: 'model' must map parameter names to tensors")
+    _check_weights(path, config, weights)
+    return config
+
+
+def _check_weights(path: str, config: VolSplatConfig, weights: Dict[str, torch.Tensor]) -> None:
     """The checkpoint's tensors against the names and shapes its config implies. The model is
     built without storage, and the build stops once it has made more parameters than the
     checkpoint holds tensors (a config claiming 10^8 layers would otherwise take hours)."""

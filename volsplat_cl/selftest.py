@@ -94,10 +94,11 @@ def cases() -> List[StressCase]:
 # The calibration workloads, each GEMM- or bandwidth-bound rather than launch-bound on CPU
 # drivers: the sparse convolution on 12k sites on surfaces in 64^3 (the bench's 50k-site case at
 # a quarter of the size, the same density), 64 -> 64 channels, 3^3 submanifold (about 25 ms
-# forward+backward on PoCL 3.1, 2 cores); and the depth stage's plane sweep of a 128^2 view
-# against 2 sources, 64 channels at stride 4, 64 candidates. A device is ranked by the geometric
-# mean of the two speedups: one fast on sparse convolution alone (Intel's CPU runtime, 4.2x there)
-# was 5x slower than PoCL on the cost volume, and 2.3x slower on 6 views at 256^2.
+# forward+backward on PoCL 3.1, 2 cores); and a plane sweep shaped as the depth stage's (64
+# channels, 2 sources) at a calibration's size: 2 views of 24^2 features, 32 candidates
+# (CALIBRATION_SWEEP). A device is ranked by the geometric mean of the two speedups: one fast on
+# sparse convolution alone (Intel's CPU runtime, 4.2x there) was 5x slower than PoCL on the cost
+# volume, and 2.3x slower on 6 views at 256^2.
 CALIBRATION_SITES, CALIBRATION_GRID, CALIBRATION_CHANNELS = 12000, 64, 64
 CALIBRATION_SWEEP = dict(views=2, sources=2, channels=64, size=24, depths=32)
 

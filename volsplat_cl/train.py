@@ -24,12 +24,12 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from .arguments import ArgumentParser
-from .config import apply_overrides, restore
+from .config import apply_overrides
 from .checkpoint import (CheckpointError, first_line, numpy_rng_state, read_checkpoint,
                          set_numpy_rng_state)
 from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig, read_index
 from .data.dataset import ChunkCache, make_example
-from .inference import check_weights
+from .inference import checkpoint_config
 from .io import atomic_output, write_json
 from .model.volsplat import VolSplat, VolSplatConfig
 from .runtime import BACKENDS, backend_scope
@@ -366,10 +366,7 @@ def export_checkpoint(src: str, dst: str, command: Optional[str] = None,
                               f"{sorted(missing)})")
     model_config = state["model_config"]
     if model_overrides:
-        config = restore(VolSplatConfig, model_config, f"{src}: model_config")
-        apply_overrides(config, model_overrides)
-        check_weights(src, config, state["model"])
-        model_config = dataclasses.asdict(config)
+        model_config = dataclasses.asdict(checkpoint_config(src, state, model_overrides))
     slim = {k: state[k] for k in ("model", "train_config", "step")}
     slim["model_config"] = model_config
     with atomic_output(dst, ".pt") as tmp:
