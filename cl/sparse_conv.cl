@@ -862,6 +862,14 @@ __kernel void sconv_weight_grad_chunked(__global const real_t *x, __global const
     }
 }
 
+/* Start of offset k's pairs of part p in a query-ordered map: [k * nparts + p] of the scanned
+ * counts, npairs past the last slot. */
+inline uint parts_slot(__global const uint *slots, const uint k, const uint p, const uint nparts,
+                       const uint kvol, const uint npairs) {
+    const size_t slot = (size_t)k * nparts + p;
+    return slot < (size_t)kvol * nparts ? slots[slot] : npairs;
+}
+
 /* Weight gradient for CPU drivers over a map built in query order (its parts, as in
  * sconv_gemm_parts): work-item `item` takes the parts [item * per_item, + per_item) and, part by
  * part, walks every offset's pairs of that part, adding x[in] (x) g[out] into its own partial
@@ -870,38 +878,65 @@ __kernel void sconv_weight_grad_chunked(__global const real_t *x, __global const
  * split) instead gathers every pair's two rows afresh (539k pairs x 512 B for 64->64 at 50k
  * sites), and that gather, not the arithmetic, bounded it. The sums of offset k run over items,
  * then parts, then pairs in order (sconv_reduce_splits adds the items in order).
+ * An item's first pairs of an offset start its sums from zero (no separate zeroing pass over
+ * the partial sums); offsets it has no pairs of are zeroed at its end.
+ * has_bias: the bias gradient comes in the same pass, from the offset `first` that covers
+ * every output row once (a submanifold map's centre): bias_part[item] = the sum of its parts'
+ * gradient rows (read there for the weights anyway), instead of another pass over them.
  * Global (nitems), local (1). */
 __kernel void sconv_weight_grad_parts(__global const real_t *x, __global const real_t *g,
                                       __global const int *pair_in, __global const int *pair_out,
                                       __global const uint *slots, const uint nparts,
                                       const uint kvol, const uint npairs, const uint per_item,
-                                      const uint nitems, __global real_t *part) {
+                                      const uint nitems, __global real_t *part, const int first,
+                                      __global real_t *bias_part, const int has_bias) {
     const uint item = get_global_id(0);
     if (item >= nitems) return;
     const size_t per = (size_t)CIN * COUT;
-    for (uint k = 0; k < kvol; ++k) {
-        __global real_t *dst = part + ((size_t)k * nitems + item) * per;
-        for (size_t e = 0; e < per; ++e) dst[e] = REAL_C(0.0);
-    }
-    const uint p1 = min(nparts, (item + 1) * per_item);
-    for (uint p = item * per_item; p < p1; ++p) {
+    const uint p0 = min(nparts, item * per_item), p1 = min(nparts, p0 + per_item);
+    for (uint p = p0; p < p1; ++p) {
         for (uint k = 0; k < kvol; ++k) {
-            const size_t slot = (size_t)k * nparts + p;
-            const uint pbeg = slots[slot];
-            const uint pend = slot + 1 < (size_t)kvol * nparts ? slots[slot + 1] : npairs;
+            const uint pbeg = parts_slot(slots, k, p, nparts, kvol, npairs);
+            const uint pend = parts_slot(slots, k, p + 1, nparts, kvol, npairs);
             if (pbeg == pend) continue;
+            /* no earlier part of this item had pairs of offset k */
+            const bool fresh = parts_slot(slots, k, p0, nparts, kvol, npairs) == pbeg;
+            const bool bias_here = has_bias && (int)k == first;
             __global real_t *dst = part + ((size_t)k * nitems + item) * per;
             for (uint ci0 = 0; ci0 < CIN; ci0 += RI) {
                 for (uint ct0 = 0; ct0 < COUT; ct0 += CT) {
                     vec_t acc[RI][CTV];
-                    wgrad_load_partial(acc, ci0, ct0, dst);
+                    if (fresh) {
+                        UNROLL for (int i = 0; i < RI; ++i)
+                            UNROLL for (int v = 0; v < CTV; ++v) acc[i][v] = (vec_t)(0);
+                    } else {
+                        wgrad_load_partial(acc, ci0, ct0, dst);
+                    }
                     for (uint pp = pbeg; pp < pend; ++pp)
                         WGRAD_ADD_PAIR(acc, x + (size_t)pair_in[pp] * CIN + ci0,
                                        g + (size_t)pair_out[pp] * COUT + ct0, ci0, ct0);
                     wgrad_store_partial(acc, ci0, ct0, dst);
+                    if (bias_here && ci0 == 0) {
+                        __global real_t *bd = bias_part + (size_t)item * COUT + ct0;
+                        UNROLL for (int v = 0; v < CTV; ++v) {
+                            if (ct0 + v * VW >= COUT) break;
+                            vec_t s = fresh ? (vec_t)(0) : VLOAD(v, bd);
+                            for (uint pp = pbeg; pp < pend; ++pp)
+                                s += VLOAD(v, g + (size_t)pair_out[pp] * COUT + ct0);
+                            VSTORE(s, v, bd);
+                        }
+                    }
                 }
             }
         }
+    }
+    for (uint k = 0; k < kvol; ++k) {
+        if (parts_slot(slots, k, p0, nparts, kvol, npairs) !=
+            parts_slot(slots, k, p1, nparts, kvol, npairs)) continue;
+        __global real_t *dst = part + ((size_t)k * nitems + item) * per;
+        for (size_t e = 0; e < per; ++e) dst[e] = REAL_C(0.0);
+        if (has_bias && (int)k == first)
+            for (uint c = 0; c < COUT; ++c) bias_part[(size_t)item * COUT + c] = REAL_C(0.0);
     }
 }
 

@@ -138,6 +138,31 @@ def test_forward_shapes_and_render(head):
     assert bool(torch.isfinite(imgs).all())
 
 
+def test_voxel_size_by_input_size():
+    """``lift.voxel_size_side`` (0: fixed): the voxel edge is voxel_size * side / short side, so
+    a view at twice the pixels gets half the edge (as many pixel footprints per voxel); the
+    grid the model builds and the head's units follow it; negative sides are refused."""
+    from volsplat_cl.model.lifting import LiftConfig
+    assert LiftConfig(voxel_size=0.02).voxel_size_for(256, 256) == 0.02
+    cfg = LiftConfig(voxel_size=0.02, voxel_size_side=128)
+    assert cfg.voxel_size_for(128, 192) == pytest.approx(0.02)
+    assert cfg.voxel_size_for(256, 384) == pytest.approx(0.01)
+    assert cfg.voxel_size_for(64, 64) == pytest.approx(0.04)
+    with pytest.raises(ValueError, match="voxel_size_side"):
+        LiftConfig(voxel_size_side=-1)
+    torch.manual_seed(0)
+    model = _small_model("sh38", voxel_size=0.2).eval()
+    model.config.lift.voxel_size_side = 32
+    for size, edge in ((32, 0.2), (64, 0.1)):
+        images, Ks, viewmats, near, far = _scene(h=size, w=size)
+        with torch.no_grad(), use_backend("torch"):
+            g, aux = model(images, Ks, viewmats, near, far, return_aux=True)
+        assert aux["voxels"].voxel_size == pytest.approx(edge)
+        # the head's offsets stay within r = 3 edges of their anchors at this input size's edge
+        r = model.config.head.offset_range * edge
+        assert bool(((g.means - aux["voxels"].mean_points).abs() <= r / 2 + 1e-5).all())
+
+
 def test_centroid_anchor_places_gaussians_at_the_points_mean_and_reaches_the_depth():
     """``head.mean_anchor="centroid"`` (the preset's): with a zero offset the Gaussian sits at the mean of its
     voxel's unprojected points (recomputed here from the depth), not at the voxel centre, and the

@@ -98,8 +98,8 @@ def test_sfm_poses_match_the_synthetic_truth(synthetic_views, sfm_estimate):
 
 def _reconstruct(loaded, images, Ks, viewmats):
     """What `reconstruct` does: units from the views, the model at its training size."""
-    units = choose_scene_units(loaded, images, Ks, viewmats)
     small, Ks_small = resize_views(images, Ks.float(), loaded.image_size)
+    units = choose_scene_units(loaded, images, Ks, viewmats, model_size=small.shape[-2:])
     return reconstruct_in_units(loaded.model, small, Ks_small, viewmats, units,
                                 backend="torch"), units
 

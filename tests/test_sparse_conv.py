@@ -290,8 +290,8 @@ def test_gemm_launch_shapes(cfg, parts):
     w = weight.clone().requires_grad_()
     (sparse_conv3d_reference(feats, kmap, w) * grad_out).sum().backward()
     # sums over up to ~300 pairs of O(1) products
-    torch.testing.assert_close(sc._weight_grad_opencl(feats, grad_out, kmap, cfg=cfg), w.grad,
-                               atol=5e-4, rtol=1e-4)
+    torch.testing.assert_close(sc._weight_grad_opencl(feats, grad_out, kmap, cfg=cfg)[0],
+                               w.grad, atol=5e-4, rtol=1e-4)
 
 
 @requires_opencl
@@ -314,13 +314,47 @@ def test_weight_grad_over_parts_in_several_work_items(monkeypatch, per_item, max
         (sparse_conv3d_reference(feats, kmap, w) * grad_out).sum().backward()
         monkeypatch.setattr(sc, "WGRAD_PARTS_PER_ITEM", per_item)
         monkeypatch.setattr(sc, "WGRAD_MAX_ITEMS", max_items)
-        got = sc._weight_grad_opencl(feats, grad_out, kmap)
+        got, got_bias = sc._weight_grad_opencl(feats, grad_out, kmap, with_bias=True)
         # sums of ~900 O(1) products: fp32 rounding ~1e-5 relative
         torch.testing.assert_close(got, w.grad, atol=tol, rtol=tol)
+        # the bias gradient from the same pass (the map's centre offset)
+        torch.testing.assert_close(got_bias, grad_out.sum(0), atol=tol, rtol=tol)
         with monkeypatch.context() as m:  # the per-(offset, split) kernel (the map is cached)
             m.setattr(kmap, "part_slots", None)
-            torch.testing.assert_close(got, sc._weight_grad_opencl(feats, grad_out, kmap),
+            torch.testing.assert_close(got, sc._weight_grad_opencl(feats, grad_out, kmap)[0],
                                        atol=tol, rtol=tol)
+
+
+@requires_opencl
+@pytest.mark.parametrize("per_item", [1, 2])
+def test_weight_grad_over_parts_with_empty_offsets(monkeypatch, per_item):
+    """Sparse sites, where most (part, offset) pairs are empty: a work-item's sums of an offset
+    start at its first pairs of it and are zero where it has none; the partial sums' buffers
+    come back from the pool holding the previous call's numbers, and no stale number survives
+    (two calls on different data, each against the reference); the strided map (no centre
+    offset) gives no fused bias gradient."""
+    if not get_runtime().limits.is_cpu:
+        pytest.skip("the parts kernel is the CPU drivers' path")
+    monkeypatch.setattr(sc, "WGRAD_PARTS_PER_ITEM", per_item)
+    coords = random_coords(500, extent=40, seed=11)  # ~0.8 % of cells: few pairs per offset
+    kmap = build_kernel_map(coords, 3, 1, backend="opencl")
+    assert kmap.part_slots is not None and kmap.nparts >= 3
+    counts = torch.tensor(kmap.pairs_per_offset())
+    assert int((counts < kmap.nparts).sum()) > 0  # some offset misses some parts
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        feats, weight, _ = _data(coords, cin=5, cout=8, ks=3)
+        grad_out = torch.randn(coords.shape[0], 8) * (seed + 1) * 100
+        w = weight.clone().requires_grad_()
+        (sparse_conv3d_reference(feats, kmap, w) * grad_out).sum().backward()
+        got, got_bias = sc._weight_grad_opencl(feats, grad_out, kmap, with_bias=True)
+        # sums of a few O(100) products: fp32 rounding well under 1e-3 absolute
+        torch.testing.assert_close(got, w.grad, atol=1e-3, rtol=1e-5)
+        torch.testing.assert_close(got_bias, grad_out.sum(0), atol=1e-2, rtol=1e-5)
+    strided = build_kernel_map(coords, 2, 2, backend="opencl")
+    feats, weight, _ = _data(coords, cin=5, cout=8, ks=2)
+    grad_out = torch.randn(strided.n_out, 8)
+    assert sc._weight_grad_opencl(feats, grad_out, strided, with_bias=True)[1] is None
 
 
 @requires_opencl

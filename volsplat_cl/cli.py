@@ -301,13 +301,14 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         with timer("load images"):
             images, Ks, viewmats = load_posed_images(args.images, args.cameras)
     h0, w0 = images.shape[-2:]
+    size = None if args.native_size else (args.size or loaded.image_size)
+    images_in, Ks_in = resize_views(images, Ks.float(), size)
     with timer("scene units"):
         units = choose_scene_units(loaded, images, Ks, viewmats,
                                    None if estimated is None else estimated.points.numpy(),
-                                   near=args.near, far=args.far, voxel_size=args.voxel_size)
+                                   near=args.near, far=args.far, voxel_size=args.voxel_size,
+                                   model_size=images_in.shape[-2:])
     print(units.describe())
-    size = None if args.native_size else (args.size or loaded.image_size)
-    images_in, Ks_in = resize_views(images, Ks.float(), size)
     g = reconstruct_in_units(loaded.model, images_in, Ks_in, viewmats, units, timer=timer,
                              backend=args.backend)
     with timer("export PLY"):

@@ -260,11 +260,13 @@ def reconstruct(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor, viewmat
 
 def choose_scene_units(loaded: LoadedModel, images: torch.Tensor, Ks: torch.Tensor,
                        viewmats: torch.Tensor, points=None, near: Optional[float] = None,
-                       far: Optional[float] = None, voxel_size: Optional[float] = None):
+                       far: Optional[float] = None, voxel_size: Optional[float] = None,
+                       model_size: Optional[Sequence[int]] = None):
     """The :class:`volsplat_cl.units.SceneUnits` of a posed scene (images [V,3,H,W] at the
     size Ks are for): from the depths of ``points`` [N,3] (world; e.g. an SfM's) where given,
     else of SIFT matches triangulated with the cameras; ``near``/``far``/``voxel_size`` in the
-    scene's units override."""
+    scene's units override. ``model_size`` (h, w; default the images') is the size the model
+    will see, which sets its voxel edge (``LiftConfig.voxel_size_for``)."""
     from .poses import scene_depths, triangulate_posed_views
     from .units import choose_units
 
@@ -274,7 +276,9 @@ def choose_scene_units(loaded: LoadedModel, images: torch.Tensor, Ks: torch.Tens
     depths = scene_depths(points, Ks.double().numpy(), viewmats.double().numpy(), w, h)
     centres = camera_centers(viewmats.double())
     baseline = float(torch.cdist(centres, centres).max()) if len(centres) > 1 else None
-    return choose_units(depths, loaded.near, loaded.far, loaded.model.lifter.cfg.voxel_size,
+    mh, mw = model_size if model_size is not None else (h, w)
+    return choose_units(depths, loaded.near, loaded.far,
+                        loaded.model.lifter.cfg.voxel_size_for(mh, mw),
                         near=near, far=far, voxel_size=voxel_size, baseline=baseline)
 
 
@@ -288,13 +292,14 @@ def reconstruct_in_units(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor
 
     s = float(units.scale)
     lift = model.lifter.cfg
-    trained_voxel_size = lift.voxel_size
-    lift.voxel_size = float(units.voxel_size) / s
+    trained = lift.voxel_size, lift.voxel_size_side
+    # units.voxel_size is this input size's edge already (choose_scene_units): no rescaling
+    lift.voxel_size, lift.voxel_size_side = float(units.voxel_size) / s, 0
     try:
         g = reconstruct(model, images, Ks, scale_viewmats(viewmats.double(), 1.0 / s).float(),
                         units.near / s, units.far / s, timer=timer, backend=backend)
     finally:
-        lift.voxel_size = trained_voxel_size
+        lift.voxel_size, lift.voxel_size_side = trained
     return scale_gaussians(g, s)
 
 

@@ -82,16 +82,22 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
         fr = feats.clone().requires_grad_()
         wr = weight.clone().requires_grad_()
         br = bias.clone().requires_grad_()
+        # one upstream gradient for every call, and the leaves' gradients dropped before each
+        # backward, as a training step's zero_grad(set_to_none=True) does: the timing is the
+        # op's, not an allocation of ones and an accumulation into .grad per call
+        upstream = torch.randn(kmap.n_out, cout, generator=torch.Generator().manual_seed(1))
+
+        def fb(conv):
+            fr.grad = wr.grad = br.grad = None
+            out = conv()
+            out.backward(upstream)
+            return out
 
         def fb_cl():
-            out = sparse_conv3d(fr, coords, wr, br, ks, stride, backend="opencl")[0]
-            out.backward(torch.ones_like(out))
-            return out
+            return fb(lambda: sparse_conv3d(fr, coords, wr, br, ks, stride, backend="opencl")[0])
 
         def fb_ref():
-            out = sparse_conv3d_reference(fr, kmap, wr, br)
-            out.backward(torch.ones_like(out))
-            return out
+            return fb(lambda: sparse_conv3d_reference(fr, kmap, wr, br))
 
         ms, cpu = _interleaved_medians({
             "fwd": fwd_cl,
@@ -117,10 +123,8 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
         ref = fwd_ref()
         abs_err, rel_err = max_errors([out_cl], [ref])
         # gradient errors
-        fr.grad = wr.grad = br.grad = None
         fb_cl()
         g_cl = (fr.grad.clone(), wr.grad.clone(), br.grad.clone())
-        fr.grad = wr.grad = br.grad = None
         fb_ref()
         g_err = max(max_errors([a], [b])[1] for a, b in zip(g_cl, (fr.grad, wr.grad, br.grad)))
         rows.append({
@@ -128,7 +132,7 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
             "fwd_ms": ms_cl, "unfused_fwd_ms": ms["unfused"], "ref_fwd_ms": ms["ref"],
             "fwd_speedup": ms["ref"] / ms_cl, "gemm_only_ms": ms["gemm"],
             "fwdbwd_ms": ms_fb_cl, "ref_fwdbwd_ms": ms["fb_ref"],
-            "fwdbwd_speedup": ms["fb_ref"] / ms_fb_cl,
+            "fwdbwd_speedup": ms["fb_ref"] / ms_fb_cl, "bwd_over_fwd": (ms_fb_cl - ms_cl) / ms_cl,
             "dense_fwd_ms": dense_ms, "vs_dense": dense_ms / ms_cl,
             "fwd_gflops": flops / (ms_cl * 1e6), "fwdbwd_gflops": 3 * flops / (ms_fb_cl * 1e6),
             "matmul_gflops": peak, "fwd_peak_frac": flops / (ms_cl * 1e6) / peak,
@@ -143,8 +147,8 @@ def run(quick: bool = False) -> List[Dict[str, object]]:
 
 
 WALL_COLUMNS = ["case", "pairs", "fwd_ms", "unfused_fwd_ms", "ref_fwd_ms", "fwd_speedup",
-                "gemm_only_ms", "fwdbwd_ms", "ref_fwdbwd_ms", "fwdbwd_speedup", "dense_fwd_ms",
-                "vs_dense", "map_build_ms", "ref_map_build_ms"]
+                "gemm_only_ms", "fwdbwd_ms", "ref_fwdbwd_ms", "fwdbwd_speedup", "bwd_over_fwd",
+                "dense_fwd_ms", "vs_dense", "map_build_ms", "ref_map_build_ms"]
 RATE_COLUMNS = ["case", "fwd_gflops", "fwdbwd_gflops", "matmul_gflops", "fwd_peak_frac",
                 "max_rel_err", "grad_max_rel_err", "fwd_cpu_ms", "ref_fwd_cpu_ms",
                 "fwdbwd_cpu_ms", "ref_fwdbwd_cpu_ms", "map_build_cpu_ms"]

@@ -17,6 +17,22 @@ class LiftConfig:
     channels: int = 32         # learned per-pixel feature width (RGB and confidence are appended)
     hidden: int = 32
     voxel_size: float = 0.1    # world units
+    # 0: voxel_size at every input size. Else the short side (pixels) at which voxel_size
+    # holds: an input whose short side is s gets voxel_size * voxel_size_side / s, so that a
+    # voxel spans as many pixel footprints (depth / focal) as in training when the same view
+    # comes at another resolution (the shipped sh38 trained 0.02 at 128²: 0.01 at 256²).
+    voxel_size_side: int = 0
+
+    def __post_init__(self):
+        if not self.voxel_size > 0 or self.voxel_size_side < 0:
+            raise ValueError(f"lift voxel_size must be positive and voxel_size_side 0 (fixed) or "
+                             f"positive, got {self.voxel_size} and {self.voxel_size_side}")
+
+    def voxel_size_for(self, height: int, width: int) -> float:
+        """The voxel edge (world units) for an input of height x width."""
+        if not self.voxel_size_side:
+            return self.voxel_size
+        return self.voxel_size * self.voxel_size_side / min(height, width)
 
 
 class PixelFeatureRegressor(nn.Module):
@@ -63,4 +79,4 @@ class Lifter(nn.Module):
         points = unproject_depth(depth, Ks, viewmats).reshape(-1, 3)
         feats = pix.view(b, v, c, H, W).permute(0, 1, 3, 4, 2).reshape(-1, c)
         batch = torch.arange(b).repeat_interleave(v * H * W)
-        return voxel_scatter_mean(points, feats, self.cfg.voxel_size, batch_index=batch)
+        return voxel_scatter_mean(points, feats, self.cfg.voxel_size_for(H, W), batch_index=batch)

@@ -567,10 +567,12 @@ WGRAD_SPLIT_PAIRS = 8192
 # Bytes of input and gradient rows one chunk of that kernel gathers: within any CPU's L1.
 WGRAD_CHUNK_BYTES = 32768
 # Parts of a query-ordered map per work-item of sconv_weight_grad_parts, and at most this many
-# work-items (each holds kvol x Cin x Cout partial sums): enough items for the cores to share
-# evenly; fixed numbers, so the sums' order does not depend on the thread count.
+# work-items (each holds kvol x Cin x Cout partial sums, which the reduction then reads): enough
+# items for the cores to share evenly, few sums to reduce (64->64 at 50k sites, 2 Xeon cores,
+# weight and bias gradient: 16 items 20.1 ms, 32 items 21.4 ms, 8 items 20.2 ms, the 25th
+# percentile of 40 calls); fixed numbers, so the sums' order does not depend on the thread count.
 WGRAD_PARTS_PER_ITEM = 16
-WGRAD_MAX_ITEMS = 32
+WGRAD_MAX_ITEMS = 16
 # Rows per partial sum of the bias gradient (the partial sums are added in order).
 BIAS_GRAD_ROWS = 1024
 
@@ -695,19 +697,31 @@ def conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tens
     return out.torch()
 
 
+def _centre_offset(kmap: KernelMap) -> Optional[int]:
+    """An offset whose pairs cover every output row once (a submanifold map's centre; an output
+    has at most one pair per offset, so a count of n_out is that), else None."""
+    return next((k for k, c in enumerate(kmap.pairs_per_offset()) if c == kmap.n_out), None)
+
+
 def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap,
-                        cfg: Optional[GemmConfig] = None) -> torch.Tensor:
+                        cfg: Optional[GemmConfig] = None, with_bias: bool = False
+                        ) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """(grad_w [kvol, Cin, Cout], grad_b [Cout] or None). With ``with_bias``, CPU drivers give
+    the bias gradient from the same pass over the gradient rows where the map has a centre
+    offset (:func:`_centre_offset`); None otherwise (:func:`_bias_grad_opencl` then)."""
     rt = get_runtime()
     dtype = x.dtype
     cin, cout = x.shape[1], grad_out.shape[1]
     padded = _padded_channels(rt, cout, dtype) if cfg is None else cout
     if padded != cout:
         grad_out = torch.nn.functional.pad(grad_out, (0, padded - cout))
-        return _weight_grad_opencl(x, grad_out, kmap)[:, :, :cout].contiguous()
+        grad_w, grad_b = _weight_grad_opencl(x, grad_out, kmap, with_bias=with_bias)
+        return (grad_w[:, :, :cout].contiguous(),
+                None if grad_b is None else grad_b[:cout].contiguous())
     kvol = kmap.kernel_volume
     grad_w = rt.empty((kvol, cin, cout), dtype)
     if kmap.num_pairs == 0 or cin == 0 or cout == 0:
-        return grad_w.torch().zero_()
+        return grad_w.torch().zero_(), None
     cfg = cfg or gemm_config(rt, cin, cout, dtype)
     defines = _defines(rt, dtype, cin, cout, cfg)
     d_in, d_out, d_offs = kmap.device_arrays(rt)
@@ -716,13 +730,23 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
         per_item = -(-kmap.nparts // nitems)
         nitems = -(-kmap.nparts // per_item)
         part = grad_w if nitems == 1 else rt.scratch((kvol * nitems, cin, cout), dtype)
+        first = _centre_offset(kmap) if with_bias else None
+        grad_b = None if first is None else rt.empty((cout,), dtype)
+        bias_part = (grad_b if nitems == 1 or grad_b is None
+                     else rt.scratch((nitems, cout), dtype))
         rt.launch(rt.kernel(_PROGRAM, "sconv_weight_grad_parts", defines), (nitems,), (1,),
                   rt.upload(x), rt.upload(grad_out), d_in, d_out, kmap.part_slots, kmap.nparts,
-                  kvol, kmap.num_pairs, per_item, nitems, part)
+                  kvol, kmap.num_pairs, per_item, nitems, part,
+                  -1 if first is None else first, part if bias_part is None else bias_part,
+                  first is not None)
         if nitems > 1:
             _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits", defines),
                     (kvol * cin * cout,), part, kvol, nitems, grad_w)
-        return grad_w.torch()
+            if grad_b is not None:
+                _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits",
+                                      _defines(rt, dtype, 1, cout, gemm_config(rt, 1, cout, dtype))),
+                        (cout,), bias_part, 1, nitems, grad_b)
+        return grad_w.torch(), None if grad_b is None else grad_b.torch()
     per_offset = max(1, max(kmap.pairs_per_offset()))
     # The partial sums of the splits of each offset are reduced in a fixed order, so the result
     # does not depend on the split.
@@ -745,7 +769,7 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
     if nsplit > 1:
         _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits", defines), (kvol * cin * cout,),
                   part, kvol, nsplit, grad_w)
-    return grad_w.torch()
+    return grad_w.torch(), None
 
 
 def _bias_grad_opencl(grad_out: torch.Tensor) -> torch.Tensor:
@@ -790,9 +814,11 @@ class _SparseConv3dOpenCL(torch.autograd.Function):
             else:
                 grad_feats = conv_opencl(grad_out, weight.transpose(1, 2).contiguous(), None,
                                           kmap.swapped())
+        want_bias = ctx.has_bias and ctx.needs_input_grad[2]
         if ctx.needs_input_grad[1]:
-            grad_weight = _weight_grad_opencl(feats.contiguous(), grad_out, kmap)
-        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_weight, grad_bias = _weight_grad_opencl(feats.contiguous(), grad_out, kmap,
+                                                         with_bias=want_bias)
+        if want_bias and grad_bias is None:
             grad_bias = _bias_grad_opencl(grad_out)
         return grad_feats, grad_weight, grad_bias, None
 
