@@ -630,6 +630,12 @@ def _padded_channels(rt, channels: int, dtype: torch.dtype) -> int:
     return 1 << (channels - 1).bit_length()
 
 
+def _centre_offset(kmap: KernelMap) -> Optional[int]:
+    """An offset whose pairs cover every output row once (a submanifold map's centre; an output
+    has at most one pair per offset, so a count of n_out is that), else None."""
+    return next((k for k, c in enumerate(kmap.pairs_per_offset()) if c == kmap.n_out), None)
+
+
 def conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],
                 kmap: KernelMap, fused: Optional[bool] = None,
                 cfg: Optional[GemmConfig] = None, parts: Optional[bool] = None) -> torch.Tensor:
@@ -659,7 +665,7 @@ def conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tens
     counts = kmap.pairs_per_offset()
     # An offset that covers every output row exactly once (the centre of a submanifold map) is
     # processed first and stores (with the bias) instead of accumulating: no fill pass needed.
-    first = next((k for k, c in enumerate(counts) if c == n_out), None)
+    first = _centre_offset(kmap)
     if first is None or cin == 0:
         fill = rt.kernel(_PROGRAM, "sconv_fill_bias", _defines(rt, dtype, cin, cout, cfg))
         _launch(rt, fill, (n_out * cout,), out, n_out, dbias, has_bias)
@@ -695,12 +701,6 @@ def conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tens
                   k * cin * cout, d_in, d_out, p0, np_k, blocks,
                   out, k != first, dbias, has_bias)
     return out.torch()
-
-
-def _centre_offset(kmap: KernelMap) -> Optional[int]:
-    """An offset whose pairs cover every output row once (a submanifold map's centre; an output
-    has at most one pair per offset, so a count of n_out is that), else None."""
-    return next((k for k, c in enumerate(kmap.pairs_per_offset()) if c == kmap.n_out), None)
 
 
 def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap,
@@ -743,9 +743,9 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
             _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits", defines),
                     (kvol * cin * cout,), part, kvol, nitems, grad_w)
             if grad_b is not None:
-                _launch(rt, rt.kernel(_PROGRAM, "sconv_reduce_splits",
-                                      _defines(rt, dtype, 1, cout, gemm_config(rt, 1, cout, dtype))),
-                        (cout,), bias_part, 1, nitems, grad_b)
+                reduce_bias = rt.kernel(_PROGRAM, "sconv_reduce_splits",
+                                        _bias_defines(rt, cout, dtype))
+                _launch(rt, reduce_bias, (cout,), bias_part, 1, nitems, grad_b)
         return grad_w.torch(), None if grad_b is None else grad_b.torch()
     per_offset = max(1, max(kmap.pairs_per_offset()))
     # The partial sums of the splits of each offset are reduced in a fixed order, so the result
@@ -772,6 +772,12 @@ def _weight_grad_opencl(x: torch.Tensor, grad_out: torch.Tensor, kmap: KernelMap
     return grad_w.torch(), None
 
 
+def _bias_defines(rt, cout: int, dtype: torch.dtype) -> Dict[str, object]:
+    """The program of the bias-gradient kernels: one input channel (their reduction adds rows
+    of COUT)."""
+    return _defines(rt, dtype, 1, cout, gemm_config(rt, 1, cout, dtype))
+
+
 def _bias_grad_opencl(grad_out: torch.Tensor) -> torch.Tensor:
     rt = get_runtime()
     m, cout = grad_out.shape
@@ -779,7 +785,7 @@ def _bias_grad_opencl(grad_out: torch.Tensor) -> torch.Tensor:
     if m == 0 or cout == 0:
         return out.torch().zero_()
     cfg = gemm_config(rt, 1, cout, grad_out.dtype)
-    defines = _defines(rt, grad_out.dtype, 1, cout, cfg)
+    defines = _bias_defines(rt, cout, grad_out.dtype)
     chunks = -(-m // BIAS_GRAD_ROWS)
     part = out if chunks == 1 else rt.scratch((chunks, cout), grad_out.dtype)
     _launch(rt, rt.kernel(_PROGRAM, "sconv_bias_grad", defines), (-(-cout // cfg.vw), chunks),
