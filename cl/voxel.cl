@@ -213,7 +213,13 @@ __kernel void voxel_scatter_mean_backward(__global const real_t *grad_out,
             __global const real_t *src = grad_out + (size_t)v * c_total + c0;
             __global real_t *dst = grad_feats + (size_t)p * c_total + c0;
             if (c0 + CHANNEL_VEC <= c_total) {
-                for (int q = 0; q < CHANNEL_VEC; ++q) dst[q] = src[q] * inv;
+#if CHANNEL_VEC > 1
+                /* one vector of CHANNEL_VEC lanes: the element loop compiled to scalar moves */
+                VEC_STORE(REAL_VEC, CHANNEL_VEC, VEC_LOAD(REAL_VEC, CHANNEL_VEC, 0, src) * inv,
+                          0, dst);
+#else
+                dst[0] = src[0] * inv;
+#endif
             } else {
                 for (uint q = 0; q < c_total - c0; ++q) dst[q] = src[q] * inv;
             }
