@@ -641,6 +641,14 @@ __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, con
     }
 }
 
+/* Start of offset k's pairs of part p in a query-ordered map: [k * nparts + p] of the scanned
+ * counts, npairs past the last slot. */
+inline uint parts_slot(__global const uint *slots, const uint k, const uint p, const uint nparts,
+                       const uint kvol, const uint npairs) {
+    const size_t slot = (size_t)k * nparts + p;
+    return slot < (size_t)kvol * nparts ? slots[slot] : npairs;
+}
+
 #if TK >= CIN
 /* All offsets in one launch (CPU drivers): work-item = one part of the map, i.e. a chunk of
  * outputs in the order the map's queries were visited; its pairs of offset k are
@@ -672,9 +680,8 @@ __kernel void sconv_gemm_parts(__global const real_t *x, __global const real_t *
         }
         barrier(CLK_LOCAL_MEM_FENCE);
         if (part >= nparts) continue;
-        const size_t slot = (size_t)k * nparts + part;
-        const uint pbeg = slots[slot];
-        const uint pend = slot + 1 < (size_t)kvol * nparts ? slots[slot + 1] : npairs;
+        const uint pbeg = parts_slot(slots, k, part, nparts, kvol, npairs);
+        const uint pend = parts_slot(slots, k, part + 1, nparts, kvol, npairs);
         for (uint pb = pbeg; pb < pend; pb += R) {
             vec_t acc[R][CTV];
             UNROLL for (int r = 0; r < R; ++r)
@@ -860,14 +867,6 @@ __kernel void sconv_weight_grad_chunked(__global const real_t *x, __global const
             }
         }
     }
-}
-
-/* Start of offset k's pairs of part p in a query-ordered map: [k * nparts + p] of the scanned
- * counts, npairs past the last slot. */
-inline uint parts_slot(__global const uint *slots, const uint k, const uint p, const uint nparts,
-                       const uint kvol, const uint npairs) {
-    const size_t slot = (size_t)k * nparts + p;
-    return slot < (size_t)kvol * nparts ? slots[slot] : npairs;
 }
 
 /* Weight gradient for CPU drivers over a map built in query order (its parts, as in
