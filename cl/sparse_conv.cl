@@ -566,7 +566,8 @@ __kernel void kmap_offsets(__global const uint *scan, __global const uint *flags
  * Each work-item takes `blocks` consecutive blocks of R pairs: CPU drivers amortise the local
  * weight tile over many rows per work-item, GPUs use blocks = 1 and many work-items.
  * accumulate = 0 stores instead of adding: allowed when this offset covers every output row
- * exactly once (the centre offset of a submanifold map); the bias is added then. */
+ * exactly once (the centre offset of a submanifold map), or when no other offset has pairs for
+ * its rows (a transposed map whose kernel equals its stride); the bias is added then. */
 __kernel void sconv_gemm(__global const real_t *x, __global const real_t *w, const uint w_off,
                          __global const int *pair_in, __global const int *pair_out,
                          const uint p0, const uint np, const uint blocks, __global real_t *out,

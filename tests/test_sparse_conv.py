@@ -155,6 +155,62 @@ def test_transposed_onto_unrelated_fine_sites(backend):
     torch.testing.assert_close(out, ref, atol=ATOL, rtol=RTOL)
 
 
+@requires_opencl
+def test_transposed_map_onto_children_stores_each_row_once():
+    """Kernel 2, stride 2, transposed onto the sites whose parents are the coarse sites: every
+    fine row has one pair in all (outputs_once), so every offset's launch stores its rows with
+    the bias and nothing fills the output first. The output buffer comes from the pool holding
+    the previous call's numbers (two calls, the first with large values): a row left unwritten
+    would keep them. Onto sites that include rows without a parent, the map is not
+    outputs_once and those rows get the bias alone."""
+    fine = random_coords(400, extent=9, seed=12)
+    coarse = fine.long().clone()
+    coarse[:, 1:] = torch.div(coarse[:, 1:], 2, rounding_mode="floor")
+    coarse = torch.unique(coarse, dim=0).int()
+    kmap = build_kernel_map(coarse, 2, 2, True, fine, backend="opencl")
+    assert kmap.outputs_once and kmap.num_pairs == fine.shape[0]
+    for scale in (1e6, 1.0):
+        feats, weight, bias = _data(coarse, ks=2)
+        out, _ = sparse_conv3d(feats * scale, coarse, weight, bias, 2, 2, True, fine,
+                               backend="opencl")
+        ref = sparse_conv3d_reference(feats * scale, kmap, weight, bias)
+        torch.testing.assert_close(out, ref, atol=ATOL * scale, rtol=RTOL)
+        del out  # back to the pool for the next call
+    orphans = torch.cat([fine, torch.tensor([[0, 40, 40, 40], [1, -40, 3, 3]],
+                                            dtype=torch.int32)])
+    kmap = build_kernel_map(coarse, 2, 2, True, orphans, backend="opencl")
+    assert not kmap.outputs_once
+    out, _ = sparse_conv3d(feats, coarse, weight, bias, 2, 2, True, orphans, backend="opencl")
+    torch.testing.assert_close(out[-2:], bias.expand(2, -1), atol=0, rtol=0)
+    torch.testing.assert_close(out, sparse_conv3d_reference(feats, kmap, weight, bias),
+                               atol=ATOL, rtol=RTOL)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_one_by_one_conv_is_a_dense_linear_layer(backend):
+    """A 1x1x1 submanifold convolution pairs each row with itself: sparse_conv3d computes it as
+    one matrix product on the input's row order, with no map, returning the coords object;
+    values and gradients equal the kernel-map reference's (shuffled sites; fp64, or fp32 where
+    the device has no fp64: sums of 5 products, 1e-5 covers their rounding)."""
+    coords = random_coords(300, seed=13)
+    fp64 = backend == "torch" or get_runtime().limits.fp64
+    tol = 1e-12 if fp64 else 1e-5
+    feats, weight, bias = _data(coords, ks=1, dtype=torch.float64 if fp64 else torch.float32)
+    misses = kernel_map_cache.misses
+    x, w, b = (t.clone().requires_grad_() for t in (feats, weight, bias))
+    out, oc = sparse_conv3d(x, coords, w, b, 1, 1, backend=backend)
+    assert oc is coords and kernel_map_cache.misses == misses
+    kmap = build_kernel_map_reference(coords, 1, 1)
+    xr, wr, br = (t.clone().requires_grad_() for t in (feats, weight, bias))
+    ref = sparse_conv3d_reference(xr, kmap, wr, br)
+    torch.testing.assert_close(out, ref, atol=tol, rtol=tol)
+    probe = torch.randn(out.shape, dtype=out.dtype)
+    (out * probe).sum().backward()
+    (ref * probe).sum().backward()
+    for got, want in ((x, xr), (w, wr), (b, br)):
+        torch.testing.assert_close(got.grad, want.grad, atol=tol * 100, rtol=tol)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_empty_input(backend):
     coords = torch.zeros(0, 4, dtype=torch.int32)
@@ -262,6 +318,21 @@ def test_opencl_forward_backward_match_reference(ks, stride, transposed):
     for a, b in zip(*grads):
         torch.testing.assert_close(a, b, atol=2e-4, rtol=2e-4)
     assert kmap.num_pairs > 0
+
+
+@requires_opencl
+def test_gemm_tiles_cover_channels_without_empty_columns():
+    """The output-channel tile: as few tiles as the widest (the device's, as a very wide
+    layer gets it) gives, and no wider than needed: 96 channels are two tiles of 48 on a
+    16-wide CPU, not 64 and a half-empty 64; each width is a whole number of vectors."""
+    rt = get_runtime()
+    widest = sc.gemm_config(rt, 32, 4096, torch.float32).ct
+    for cout in (16, 48, 64, 96, 128, 176, 256):
+        cfg = sc.gemm_config(rt, 32, cout, torch.float32)
+        tiles = -(-cout // cfg.ct)
+        assert tiles == -(-cout // min(widest, cout)), (cout, cfg.ct)
+        assert tiles * cfg.ct <= tiles * min(widest, cout) and cfg.ct % cfg.vw == 0
+        assert tiles * cfg.ct - cout < cfg.vw * tiles or cout % cfg.vw, (cout, cfg.ct)
 
 
 @requires_opencl

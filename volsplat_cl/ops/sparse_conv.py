@@ -43,10 +43,13 @@ _QUERY_CHUNK = 128
 _MAX_SORTED_KS = 8  # MAX_KS in cl/sparse_conv.cl
 # The merge-join query reads an occupancy bitmap of the searched set's box (with a rank per
 # 32-bit word) instead of searching its sorted keys when the box has at most this many cells per
-# site (50k surface sites in 128^3: 42), so that building the bitmap costs no more than the
-# query's own stores, and at most _DENSE_MAX_CELLS (2 MiB of bits and 2 MiB of ranks).
-_DENSE_CELLS_PER_SITE = 64
-_DENSE_MAX_CELLS = 1 << 24
+# site, and at most _DENSE_MAX_CELLS (32 MiB of bits and 32 MiB of ranks, within OpenCL's
+# smallest guaranteed allocation of 128 MiB). The bitmap costs its zero fill, a bit per cell;
+# the search a gallop per site and offset. On 100k surface sites (2-core Xeon, PoCL 3.1) the
+# bitmap took half the search's time up to 500 cells per site and broke even near 4,000; 6
+# views of 256² at 0.01 voxels have 417 and 70 at the U-Net's two finest levels.
+_DENSE_CELLS_PER_SITE = 2048
+_DENSE_MAX_CELLS = 1 << 28
 # The searched set's keys are packed in its box widened by this many sites along i, j and k, so
 # that a submanifold map finds the neighbour at offset delta by adding delta's key shift
 # (kmap_shift_count / kmap_shift_emit): every offset of a kernel up to _MAX_SORTED_KS.
@@ -102,6 +105,13 @@ class KernelMap:
         return KernelMap(self.kernel_size, self.stride, not self.transposed, self.n_out,
                          self.n_in, self.out_coords, self.pair_out, self.pair_in, self.offsets,
                          self.dev_out, self.dev_in, self.dev_offsets)
+
+    @property
+    def outputs_once(self) -> bool:
+        """Every output row has exactly one pair: a transposed map whose kernel equals its stride
+        (an output's one input is its parent site) that covers all its outputs."""
+        return (self.transposed and self.kernel_size == self.stride
+                and self.num_pairs == self.n_out)
 
     @property
     def symmetric(self) -> bool:
@@ -594,7 +604,12 @@ def gemm_config(rt, cin: int, cout: int, dtype: torch.dtype, fused: Optional[boo
         blocks, local = 16, 8
     else:
         ct_max, vw_max, rows, blocks, local, ri = 32, 4, 4, 1, 64, 4
-    ct = min(ct_max, cout)
+    # as few tiles as the widest allows (each tile gathers the input rows again), and of
+    # those the narrowest that covers cout (96 channels: two tiles of 48, not 64 and a
+    # half-empty 64)
+    step = min(vw_max, ct_max)
+    widths = [t for t in range(step, ct_max + 1, step) if t < cout] + [min(ct_max, cout)]
+    ct = min(widths, key=lambda t: (-(-cout // t), -(-cout // t) * t))
     vw = 1
     while vw * 2 <= vw_max and ct % (vw * 2) == 0 and cout % (vw * 2) == 0:
         vw *= 2
@@ -663,17 +678,20 @@ def conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tens
     has_bias = bias is not None
     dbias = rt.upload(bias) if bias is not None else None
     counts = kmap.pairs_per_offset()
+    if parts is None:
+        parts = rt.limits.is_cpu and cfg.fused
+    parts = parts and kmap.part_slots is not None and cfg.tk >= cin
     # An offset that covers every output row exactly once (the centre of a submanifold map) is
     # processed first and stores (with the bias) instead of accumulating: no fill pass needed.
+    # Where every output row has one pair in all (outputs_once), every offset stores.
     first = _centre_offset(kmap)
-    if first is None or cin == 0:
+    store_all = kmap.outputs_once and not parts
+    if (first is None and not store_all) or cin == 0:
         fill = rt.kernel(_PROGRAM, "sconv_fill_bias", _defines(rt, dtype, cin, cout, cfg))
         _launch(rt, fill, (n_out * cout,), out, n_out, dbias, has_bias)
     if cin == 0:
         return out.torch()
-    if parts is None:
-        parts = rt.limits.is_cpu and cfg.fused
-    if parts and kmap.part_slots is not None and cfg.tk >= cin:
+    if parts:
         # one launch for all offsets (CPU drivers: saves a launch and a wake-up per offset)
         kern = rt.kernel(_PROGRAM, "sconv_gemm_parts", _defines(rt, dtype, cin, cout, cfg))
         local = rt.local_size(kern, cfg.local, cfg.local)
@@ -699,7 +717,7 @@ def conv_opencl(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tens
             src = xg
         rt.launch(gemm, (-(-np_k // (cfg.rows * blocks)), tiles), (local, 1), src, dw,
                   k * cin * cout, d_in, d_out, p0, np_k, blocks,
-                  out, k != first, dbias, has_bias)
+                  out, k != first and not store_all, dbias, has_bias)
     return out.torch()
 
 
@@ -852,6 +870,12 @@ def sparse_conv3d(feats: torch.Tensor, coords: torch.Tensor, weight: torch.Tenso
         check_tensor("out_coords", out_coords, (None, 4), (torch.int32,))
     tensors = [t for t in (feats, coords, weight, bias, out_coords) if t is not None]
     which = resolve_backend(backend, dtype=feats.dtype, tensors=tensors)
+    if kernel_size == 1 and stride == 1 and not transposed and out_coords is None \
+            and kernel_map is None:
+        # a 1x1x1 submanifold map pairs every row with itself: a dense linear layer, with no
+        # map to build and nothing to gather (the U-Net's head: 18 -> 3 ms at 374k x 32 -> 36)
+        out = feats @ weight[0] if bias is None else torch.addmm(bias, feats, weight[0])
+        return out, coords
     if kernel_map is None:
         kernel_map = build_kernel_map(coords, kernel_size, stride, transposed, out_coords,
                                       backend=which)
