@@ -136,3 +136,18 @@ def test_group_norm_of_one_scene_holds_with_a_large_offset():
     rows = y.reshape(-1, 2, 4)
     torch.testing.assert_close(rows.mean((0, 2)), torch.zeros(2), atol=1e-3, rtol=0)
     torch.testing.assert_close(rows.var((0, 2), unbiased=False), torch.ones(2), atol=1e-2, rtol=0)
+
+
+def test_group_norm_in_inference_equals_the_autograd_form():
+    """Without autograd the one-scene norm squares its centred features in place: the same
+    numbers as with autograd recording (bit for bit: the same operations, one buffer fewer),
+    and its input is left as it was."""
+    feats, coords = _scene(channels=8)
+    one_scene = torch.cat([torch.zeros_like(coords[:, :1]), coords[:, 1:]], 1)
+    norm = SparseGroupNorm(8, 2)
+    before = feats.clone()
+    with torch.no_grad():
+        inferred = norm(feats, one_scene)
+    recorded = norm(feats.clone().requires_grad_(), one_scene)
+    assert torch.equal(feats, before)
+    assert torch.equal(inferred, recorded.detach())
