@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from volsplat_cl.metrics import depth_metrics
-from volsplat_cl.model.matching import ncc_cost_volume, normalized_patches
+from volsplat_cl.model.matching import (ncc_cost_volume, normalized_patches, vgg_cost_volume,
+                                        vgg_features)
 from volsplat_cl.model.geometry import nearest_views
 from volsplat_cl.ops.cost_volume import inverse_depth_candidates
 from volsplat_cl.runtime import opencl_available, use_backend
@@ -75,6 +76,36 @@ def test_ncc_cost_volume_peaks_at_the_true_depth(backend):
     nearest = depths[0][(1 / depths[0] - 1 / depth).abs().argmin()]
     assert bool((best == nearest).float().mean() > 0.99)
     assert float(inner.max(0).values.min()) > 0.98  # a perfect match up to resampling: NCC 1
+
+
+def test_vgg_features_are_unit_vectors_at_stride_4():
+    images = torch.stack([_texture(64, 96, seed=s) for s in (1, 2)])
+    f = vgg_features(images)
+    assert f.shape == (2, 256, 16, 24)
+    norms = f.square().sum(1).sqrt()
+    torch.testing.assert_close(norms, torch.ones_like(norms), atol=1e-5, rtol=0)
+    assert not f.requires_grad
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_vgg_cost_volume_peaks_near_the_true_depth(backend):
+    """ImageNet features of a textured plane, correlated per candidate: cosines in [-1, 1], and
+    in the interior the best candidate is within two steps (0.03 in inverse depth) of the
+    plane's depth: stride-4 features of the 64x96 pair resolve a quarter of the NCC's pixels."""
+    left, right, K, depth, baseline = _plane_pair()
+    images = torch.stack([left, right])[None]
+    Ks_low = K.repeat(1, 2, 1, 1).clone()
+    Ks_low[..., :2, :] /= 4
+    viewmats = torch.eye(4).repeat(1, 2, 1, 1)
+    viewmats[0, 1, 0, 3] = -baseline
+    depths = inverse_depth_candidates(torch.tensor([0.5]), torch.tensor([10.0]), 128).repeat(2, 1)
+    with use_backend(backend):
+        cost = vgg_cost_volume(images, nearest_views(viewmats, 1), Ks_low, viewmats, depths)
+    assert cost.shape == (2, 128, 16, 24)
+    assert float(cost.max()) <= 1.0 + 1e-4 and float(cost.min()) >= -1.0 - 1e-4
+    inner = cost[0, :, 2:-2, 3:-4]  # the NCC test's interior, at stride 4
+    steps = (inner.argmax(0) - (1 / depths[0] - 1 / depth).abs().argmin()).abs()
+    assert bool((steps <= 2).float().mean() > 0.9)
 
 
 def test_ncc_stride_by_input_size():

@@ -198,11 +198,13 @@ def test_centroid_anchor_places_gaussians_at_the_points_mean_and_reaches_the_dep
     dict(ncc_resolution="ncc"),
     dict(ncc_resolution="ncc", learned_cost=False),
     dict(ncc_resolution="ncc", learned_cost=False, regressor_features=False),
-    dict(second_scale=True)])
+    dict(second_scale=True),
+    dict(vgg_prior=True)])
 def test_depth_variants_shapes_and_gradients(overrides):
     """Regressing at the NCC's stride 2, without the learned cost, without image features in
-    the regressor, a second scale with per-pixel candidates (and the NCC prior there too): the
-    coarse outputs at the regressor's stride, and every depth parameter gets a gradient."""
+    the regressor, a second scale with per-pixel candidates (and the NCC prior there too), the
+    VGG16 prior beside the others: the coarse outputs at the regressor's stride, and every
+    depth parameter gets a gradient."""
     torch.manual_seed(0)
     model = _small_model("sh38")
     for k, val in overrides.items():
@@ -212,7 +214,7 @@ def test_depth_variants_shapes_and_gradients(overrides):
     images, Ks, viewmats, near, far = _scene()
     with use_backend("torch"):
         d = model.predict_depth(images, Ks, viewmats, near, far)
-    side = 8 if overrides.get("second_scale") else 16  # stride 4 or the NCC's 2
+    side = 16 if overrides.get("ncc_resolution") == "ncc" else 8  # the NCC's stride 2, or 4
     assert d["coarse_depth"].shape == (1, 2, side, side)
     assert d["coarse_logits"].shape == (1, 2, 8, side, side)
     assert d["candidates"].shape == (1, 2, 8)
@@ -231,9 +233,40 @@ def test_depth_config_refuses_inconsistent_options():
                       (dict(learned_cost=False), "needs a matching cost"),
                       (dict(ncc_resolution="ncc"), "needs ncc_prior"),
                       (dict(ncc_prior=True, ncc_resolution="ncc", second_scale=True),
-                       "second_scale must be False")):
+                       "second_scale must be False"),
+                      (dict(vgg_prior=True, second_scale=True), "vgg_prior is a stride-4"),
+                      (dict(ncc_prior=True, vgg_prior=True, ncc_resolution="ncc"),
+                       "vgg_prior is a stride-4")):
         with pytest.raises(ValueError, match=match):
             DepthConfig(**kw)
+
+
+def test_adding_the_vgg_prior_to_trained_weights_keeps_the_depth():
+    """add_vgg_prior: zero input weights for the VGG cost and a zero scale, so the model with
+    the prior on computes the depth of the weights without it (fp32; the convolution's sums
+    gain zero terms, a change of summation order at most: 1e-5), and training can move them
+    (both get a gradient)."""
+    from volsplat_cl.model.depth import add_vgg_prior
+    torch.manual_seed(0)
+    model = _small_model("sh38")
+    images, Ks, viewmats, near, far = _scene()
+    with use_backend("torch"), torch.no_grad():
+        before = model.predict_depth(images, Ks, viewmats, near, far)
+    cfg = model.config
+    cfg.depth.vgg_prior = True
+    grown = VolSplat(cfg)
+    grown.load_state_dict(add_vgg_prior(model.state_dict()))
+    with use_backend("torch"):
+        after = grown.predict_depth(images, Ks, viewmats, near, far)
+        torch.testing.assert_close(after["depth"], before["depth"], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(after["coarse_logits"], before["coarse_logits"], atol=1e-4,
+                                   rtol=1e-5)
+        after["coarse_logits"].square().mean().backward()
+    reg = grown.depth.regressor
+    assert bool(reg.vgg_scale.grad.abs() > 0)
+    assert bool(reg.inp.weight.grad[:, -8:].abs().sum() > 0)  # the 8 candidates' VGG columns
+    with pytest.raises(ValueError, match="already"):
+        add_vgg_prior(grown.state_dict())
 
 
 def _param_groups(model):
@@ -324,3 +357,40 @@ def test_bad_inputs():
     for kwargs, msg in cases:
         with pytest.raises(ValueError, match=msg):
             model(**kwargs)
+
+
+def test_add_vgg_prior_tool(tmp_path, capsys):
+    """tools/add_vgg_prior.py: a checkpoint in, one with depth.vgg_prior on out, whose weights
+    `train --init-from` takes into a model with the prior and whose depth is the original's;
+    bad input gives one line and exit status 2."""
+    import dataclasses
+    import importlib.util
+    import pathlib
+
+    from volsplat_cl.train import init_weights
+    spec = importlib.util.spec_from_file_location(
+        "add_vgg_prior", pathlib.Path(__file__).resolve().parents[1] / "tools" / "add_vgg_prior.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    torch.manual_seed(0)
+    model = _small_model("sh38")
+    src, dst = tmp_path / "src.pt", tmp_path / "dst.pt"
+    torch.save({"model": model.state_dict(), "model_config": dataclasses.asdict(model.config),
+                "step": 7}, src)
+    assert tool.main([str(src), str(dst)]) == 0
+    cfg = model.config
+    cfg.depth.vgg_prior = True
+    grown = VolSplat(cfg)
+    assert init_weights(grown, str(dst)) == []
+    images, Ks, viewmats, near, far = _scene()
+    with use_backend("torch"), torch.no_grad():
+        a = model.predict_depth(images, Ks, viewmats, near, far)["depth"]
+        b = grown.predict_depth(images, Ks, viewmats, near, far)["depth"]
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    capsys.readouterr()
+    assert tool.main([str(dst), str(tmp_path / "again.pt")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "vgg_prior is on already" in err[0]
+    torch.save({"weights": {}}, tmp_path / "bad.pt")
+    assert tool.main([str(tmp_path / "bad.pt"), str(tmp_path / "x.pt")]) == 2
+    assert not (tmp_path / "x.pt").exists() and not (tmp_path / "again.pt").exists()

@@ -195,7 +195,9 @@ _NETWORKS: Dict[Tuple[str, torch.device, torch.dtype], LPIPSNetwork] = {}
 _NETWORKS_LOCK = threading.Lock()
 
 
-def _network(net: str, device: torch.device, dtype: torch.dtype) -> LPIPSNetwork:
+def lpips_network(net: str, device: torch.device, dtype: torch.dtype) -> LPIPSNetwork:
+    """The LPIPS network ``net`` with its installed weights, frozen, one per device and dtype
+    (shared: the loss, the metric and the depth's VGG prior use the same one)."""
     key = (net, device, dtype)
     with _NETWORKS_LOCK:
         if key not in _NETWORKS:
@@ -217,7 +219,7 @@ def lpips(pred: torch.Tensor, gt: torch.Tensor, net: str = "vgg") -> torch.Tenso
     pred, gt = _check_pair(pred, gt, min_size=LPIPS_MIN_SIZE[net])
     batch_shape = pred.shape[:-3]
     h, w = pred.shape[-3:-1]
-    module = _network(net, pred.device, pred.dtype)
+    module = lpips_network(net, pred.device, pred.dtype)
     x0 = pred.reshape(-1, h, w, 3).permute(0, 3, 1, 2) * 2 - 1
     x1 = gt.reshape(-1, h, w, 3).permute(0, 3, 1, 2) * 2 - 1
     if x0.shape[0] == 0:

@@ -15,7 +15,7 @@ from ..ops.cost_volume import inverse_depth_candidates, soft_argmax_depth
 from .backbone import group_norm
 from .geometry import nearest_views
 from .layout import cat_channels_last, upsample_channels_last
-from .matching import ncc_cost_volume, sweep_neighbours
+from .matching import ncc_cost_volume, sweep_neighbours, vgg_cost_volume
 
 
 @dataclasses.dataclass
@@ -42,6 +42,10 @@ class DepthConfig:
     # the learned cost and features upsampled to it (finer depth, 4x the regressor's work).
     ncc_resolution: str = "features"
     learned_cost: bool = True        # False: the NCC prior is the only matching cost
+    # ImageNet VGG16's relu3_3 features (stride 4; the LPIPS backbone's weights, installed with
+    # the package, frozen) correlated by the plane sweep: a third, fixed cost beside the
+    # learned one and the NCC, from features trained on photographs rather than on the rooms.
+    vgg_prior: bool = False
     # False: the cost regressor sees the cost volumes alone, not the image features, so it can
     # filter matching costs but not learn the training rooms' appearance as a depth cue.
     regressor_features: bool = True
@@ -53,10 +57,13 @@ class DepthConfig:
         if self.ncc_resolution not in ("features", "ncc"):
             raise ValueError("ncc_resolution must be 'features' or 'ncc', got "
                              f"{self.ncc_resolution!r}")
-        if not (self.learned_cost or self.ncc_prior):
-            raise ValueError("depth needs a matching cost: learned_cost or ncc_prior")
+        if not (self.learned_cost or self.ncc_prior or self.vgg_prior):
+            raise ValueError("depth needs a matching cost: learned_cost, ncc_prior or vgg_prior")
         if self.ncc_resolution == "ncc" and not self.ncc_prior:
             raise ValueError("ncc_resolution='ncc' needs ncc_prior=True")
+        if self.vgg_prior and (self.ncc_resolution == "ncc" or self.second_scale):
+            raise ValueError("vgg_prior is a stride-4 cost: it needs ncc_resolution='features' "
+                             "and second_scale=False")
         if self.ncc_resolution == "ncc" and self.second_scale:
             raise ValueError("ncc_resolution='ncc' already regresses at stride ncc_stride; "
                              "second_scale must be False")
@@ -91,31 +98,57 @@ class _ResBlock(nn.Module):
 
 
 class CostRegressor(nn.Module):
-    """[learned cost volume, NCC prior, image features] -> per-candidate logits: the costs
-    themselves plus a learned residual."""
+    """[learned cost volume, NCC prior, image features, VGG prior] -> per-candidate logits: the
+    costs themselves plus a learned residual."""
 
     def __init__(self, num_depths: int, feat_channels: int, cfg: DepthConfig,
-                 prior: bool = False, learned: bool = True):
+                 prior: bool = False, learned: bool = True, vgg: bool = False):
         super().__init__()
         c = cfg.cnn_channels
         self.learned = learned
         self.with_features = feat_channels > 0
-        self.inp = nn.Conv2d(num_depths * (int(prior) + int(learned)) + feat_channels, c, 3, 1, 1)
+        costs = int(prior) + int(learned) + int(vgg)
+        self.inp = nn.Conv2d(num_depths * costs + feat_channels, c, 3, 1, 1)
         self.blocks = nn.Sequential(*[_ResBlock(c, cfg.norm_groups) for _ in range(cfg.cnn_blocks)])
         self.out = nn.Conv2d(c, num_depths, 3, 1, 1)
         # NCC is in [-1, 1]; a temperature of 10 makes its softmax about as peaked as a
         # winner-take-all matcher at the start, and training sets the balance.
         self.prior_scale = nn.Parameter(torch.tensor(10.0)) if prior else None
+        # the VGG cost is a cosine in [-1, 1] too: the same start
+        self.vgg_scale = nn.Parameter(torch.tensor(10.0)) if vgg else None
 
-    def forward(self, cost, feats, prior=None):
+    def forward(self, cost, feats, prior=None, vgg=None):
         costs = ([cost] if self.learned else []) + ([prior] if self.prior_scale is not None else [])
-        x = F.gelu(self.inp(torch.cat(costs + ([feats] if self.with_features else []), 1)))
+        # the VGG cost last: a trained regressor's input weights extend by zero columns
+        x = torch.cat(costs + ([feats] if self.with_features else [])
+                      + ([vgg] if self.vgg_scale is not None else []), 1)
+        x = F.gelu(self.inp(x))
         logits = self.out(self.blocks(x))  # a residual on the matching costs themselves
         if self.learned:
             logits = logits + cost
         if self.prior_scale is not None:
             logits = logits + self.prior_scale * prior
+        if self.vgg_scale is not None:
+            logits = logits + self.vgg_scale * vgg
         return logits
+
+
+def add_vgg_prior(weights: Dict[str, torch.Tensor], prefix: str = "depth.") -> Dict[str, torch.Tensor]:
+    """A trained model's weights (``state_dict``) for the same model with ``vgg_prior`` on: the
+    first-scale regressor's input convolution gains zero weights for the VGG cost's channels
+    (the last ones it reads) and the VGG cost's scale starts at 0, so the model computes what
+    it computed before until training moves them."""
+    inp, scale = f"{prefix}regressor.inp.weight", f"{prefix}regressor.vgg_scale"
+    if inp not in weights:
+        raise ValueError(f"no {inp} in these weights: not a volsplat-cl depth predictor")
+    if scale in weights:
+        raise ValueError("these weights have a VGG prior already")
+    w = weights[inp]
+    d = weights[f"{prefix}regressor.out.weight"].shape[0]  # the candidates, one channel each
+    out = dict(weights)
+    out[inp] = torch.cat([w, w.new_zeros(w.shape[0], d, *w.shape[2:])], 1)
+    out[scale] = w.new_zeros(())
+    return out
 
 
 class DepthPredictor(nn.Module):
@@ -126,7 +159,7 @@ class DepthPredictor(nn.Module):
         # at the NCC's resolution the regressor also sees the stride-2 features
         seen = feat_channels + (half_channels if fine else 0) if cfg.regressor_features else 0
         self.regressor = CostRegressor(cfg.num_depths, seen, cfg, prior=cfg.ncc_prior,
-                                       learned=cfg.learned_cost)
+                                       learned=cfg.learned_cost, vgg=cfg.vgg_prior)
         if cfg.second_scale:
             self.half_proj = nn.Conv2d(half_channels + feat_channels, feat_channels, 1)
             # with the NCC prior on, the second scale gets it too, at its own stride 2
@@ -172,7 +205,9 @@ class DepthPredictor(nn.Module):
                 # same means as adaptive_avg_pool2d, 3x faster on CPU at 6 x 64 x 128²
                 prior = (F.avg_pool2d(prior, (ph // h, pw // w)) if ph % h == 0 and pw % w == 0
                          else F.adaptive_avg_pool2d(prior, (h, w)))
-        logits = self.regressor(cost, feats, prior)
+        vgg = (vgg_cost_volume(images, neighbours, Ks_low, viewmats, depths)
+               if cfg.vgg_prior else None)
+        logits = self.regressor(cost, feats, prior, vgg)
         depth = soft_argmax_depth(logits, depths)
         prob = torch.softmax(logits, 1)
         conf = prob.max(1).values

@@ -77,3 +77,33 @@ def ncc_cost_volume(images: torch.Tensor, neighbours: torch.Tensor, Ks: torch.Te
                                 neighbours)
     # the op scales the dot product by 1/sqrt(C); undo it so the values are NCC
     return cost * math.sqrt(c)
+
+
+# relu3_3 of torchvision's VGG16 ``features``: the last layer at stride 4, the cost volume's
+_VGG_STRIDE4_LAYERS = 16
+
+
+def vgg_features(images: torch.Tensor) -> torch.Tensor:
+    """[N, 3, H, W] RGB in [0, 1] -> [N, 256, H/4, W/4]: ImageNet VGG16's relu3_3 features (the
+    LPIPS backbone and its weights, see :mod:`volsplat_cl.lpips_weights`), each pixel's vector
+    divided by its norm (all-zero vectors stay 0). No gradient: fixed features."""
+    from ..metrics import lpips_network
+
+    net = lpips_network("vgg", images.device, images.dtype)
+    with torch.no_grad():
+        x = (images * 2 - 1 - net.shift) / net.scale
+        f = net.features[:_VGG_STRIDE4_LAYERS](x.contiguous(memory_format=torch.channels_last))
+        return (f / torch.square(f).sum(1, keepdim=True).sqrt().clamp_min(1e-6)).contiguous()
+
+
+def vgg_cost_volume(images: torch.Tensor, neighbours: torch.Tensor, Ks_low: torch.Tensor,
+                    viewmats: torch.Tensor, depths: torch.Tensor) -> torch.Tensor:
+    """The cosine of :func:`vgg_features` per candidate, [B*V, D, H/4, W/4], each view against
+    its neighbours (mean over sources, 0 where a source does not see it). Ks_low are in pixels
+    of the stride-4 maps; images [B, V, 3, H, W] with H, W multiples of 4."""
+    b, v = images.shape[:2]
+    with torch.no_grad():
+        f = vgg_features(images.flatten(0, 1))
+        cost = sweep_neighbours(f.view(b, v, *f.shape[1:]), Ks_low, viewmats, depths,
+                                neighbours)
+    return cost * math.sqrt(f.shape[1])  # the op's 1/sqrt(C) undone: cosines
