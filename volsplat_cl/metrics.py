@@ -14,7 +14,7 @@ Images are (..., H, W, 3) float tensors in [0, 1]; a batch gives one value per i
 from __future__ import annotations
 
 import threading
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -156,14 +156,17 @@ class LPIPSNetwork(torch.nn.Module):
                 getattr(self, f"lin{k}").copy_(state[f"lin{k}.weight"])
         return self
 
-    def tap_features(self, x: torch.Tensor):
+    def tap_features(self, x: torch.Tensor, taps: Optional[int] = None):
+        """The outputs of the first ``taps`` taps (default all) of inputs in [-1, 1]; the
+        layers past the last of them do not run."""
+        want = len(self.taps) if taps is None else taps
         x = (x - self.shift) / self.scale
         out = []
         for i, layer in enumerate(self.features):
             x = layer(x)
             if i in self.taps:
                 out.append(x)
-                if len(out) == len(self.taps):
+                if len(out) == want:
                     break
         return out
 
@@ -181,12 +184,12 @@ class LPIPSNetwork(torch.nn.Module):
             pairs = [(f[:n], f[n:]) for f in self.tap_features(torch.cat([x0, x1], dim=0))]
         total = 0
         for k, (f0, f1) in enumerate(pairs):
-            d = (_unit_channels(f0) - _unit_channels(f1)).square()
+            d = (unit_channels(f0) - unit_channels(f1)).square()
             total = total + F.conv2d(d, getattr(self, f"lin{k}")).mean(dim=(1, 2, 3))
         return total
 
 
-def _unit_channels(f: torch.Tensor) -> torch.Tensor:
+def unit_channels(f: torch.Tensor) -> torch.Tensor:
     """Features divided by their norm over channels (LPIPS's normalisation)."""
     return f / (torch.sqrt(f.square().sum(dim=1, keepdim=True)) + 1e-10)
 

@@ -71,29 +71,33 @@ def ncc_cost_volume(images: torch.Tensor, neighbours: torch.Tensor, Ks: torch.Te
     b, v = images.shape[:2]
     with torch.no_grad():
         desc = normalized_patches(images.flatten(0, 1), patch, stride)
-        c = desc.shape[1]
         k = scale_intrinsics(Ks, 1.0 / stride) if stride > 1 else Ks
-        cost = sweep_neighbours(desc.view(b, v, *desc.shape[1:]), k, viewmats, depths,
-                                neighbours)
-    # the op scales the dot product by 1/sqrt(C); undo it so the values are NCC
-    return cost * math.sqrt(c)
+        return _cosine_sweep(desc.view(b, v, *desc.shape[1:]), k, viewmats, depths, neighbours)
 
 
-# relu3_3 of torchvision's VGG16 ``features``: the last layer at stride 4, the cost volume's
-_VGG_STRIDE4_LAYERS = 16
+def _cosine_sweep(desc: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor,
+                  depths: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    """:func:`sweep_neighbours` of unit descriptors [B, V, C, h, w] as their cosines: the op
+    scales the dot product by 1/sqrt(C), undone here (for normalised patches, the NCC)."""
+    return sweep_neighbours(desc, Ks, viewmats, depths, neighbours) * math.sqrt(desc.shape[2])
+
+
+# relu3_3, LPIPS's third VGG16 tap: the last at stride 4, the cost volume's
+_VGG_STRIDE4_TAPS = 3
 
 
 def vgg_features(images: torch.Tensor) -> torch.Tensor:
     """[N, 3, H, W] RGB in [0, 1] -> [N, 256, H/4, W/4]: ImageNet VGG16's relu3_3 features (the
     LPIPS backbone and its weights, see :mod:`volsplat_cl.lpips_weights`), each pixel's vector
-    divided by its norm (all-zero vectors stay 0). No gradient: fixed features."""
-    from ..metrics import lpips_network
+    divided by its norm as LPIPS divides them (all-zero vectors stay 0). No gradient: fixed
+    features."""
+    from ..metrics import lpips_network, unit_channels
 
     net = lpips_network("vgg", images.device, images.dtype)
     with torch.no_grad():
-        x = (images * 2 - 1 - net.shift) / net.scale
-        f = net.features[:_VGG_STRIDE4_LAYERS](x.contiguous(memory_format=torch.channels_last))
-        return (f / torch.square(f).sum(1, keepdim=True).sqrt().clamp_min(1e-6)).contiguous()
+        x = (images * 2 - 1).contiguous(memory_format=torch.channels_last)
+        f = net.tap_features(x, taps=_VGG_STRIDE4_TAPS)[-1]
+        return unit_channels(f).contiguous()
 
 
 def vgg_cost_volume(images: torch.Tensor, neighbours: torch.Tensor, Ks_low: torch.Tensor,
@@ -104,6 +108,4 @@ def vgg_cost_volume(images: torch.Tensor, neighbours: torch.Tensor, Ks_low: torc
     b, v = images.shape[:2]
     with torch.no_grad():
         f = vgg_features(images.flatten(0, 1))
-        cost = sweep_neighbours(f.view(b, v, *f.shape[1:]), Ks_low, viewmats, depths,
-                                neighbours)
-    return cost * math.sqrt(f.shape[1])  # the op's 1/sqrt(C) undone: cosines
+        return _cosine_sweep(f.view(b, v, *f.shape[1:]), Ks_low, viewmats, depths, neighbours)
