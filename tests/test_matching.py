@@ -88,24 +88,27 @@ def test_vgg_features_are_unit_vectors_at_stride_4():
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_vgg_cost_volume_peaks_near_the_true_depth(backend):
+@pytest.mark.parametrize("stride, steps", [(1, 2), (2, 4)])
+def test_vgg_cost_volume_peaks_near_the_true_depth(backend, stride, steps):
     """ImageNet features of a textured plane, correlated per candidate: cosines in [-1, 1], and
     in the interior the best candidate is within two steps (0.03 in inverse depth) of the
-    plane's depth: stride-4 features of the 64x96 pair resolve a quarter of the NCC's pixels."""
-    left, right, K, depth, baseline = _plane_pair()
+    plane's depth: stride-4 features of the 128x192 pair resolve a quarter of the NCC's pixels.
+    From the image at stride 2 the features are at stride 8 (a disparity of 8 px is one of
+    their pixels), swept there and upsampled to stride 4: within four steps, half the
+    resolution."""
+    left, right, K, depth, baseline = _plane_pair(128, 192, disparity=8, f=160.0)
     images = torch.stack([left, right])[None]
-    Ks_low = K.repeat(1, 2, 1, 1).clone()
-    Ks_low[..., :2, :] /= 4
     viewmats = torch.eye(4).repeat(1, 2, 1, 1)
     viewmats[0, 1, 0, 3] = -baseline
     depths = inverse_depth_candidates(torch.tensor([0.5]), torch.tensor([10.0]), 128).repeat(2, 1)
     with use_backend(backend):
-        cost = vgg_cost_volume(images, nearest_views(viewmats, 1), Ks_low, viewmats, depths)
-    assert cost.shape == (2, 128, 16, 24)
+        cost = vgg_cost_volume(images, nearest_views(viewmats, 1), K.repeat(1, 2, 1, 1),
+                               viewmats, depths, (32, 48), stride)
+    assert cost.shape == (2, 128, 32, 48)
     assert float(cost.max()) <= 1.0 + 1e-4 and float(cost.min()) >= -1.0 - 1e-4
-    inner = cost[0, :, 2:-2, 3:-4]  # the NCC test's interior, at stride 4
-    steps = (inner.argmax(0) - (1 / depths[0] - 1 / depth).abs().argmin()).abs()
-    assert bool((steps <= 2).float().mean() > 0.9)
+    inner = cost[0, :, 4:-4, 6:-8]  # the NCC test's interior, at stride 4
+    off = (inner.argmax(0) - (1 / depths[0] - 1 / depth).abs().argmin()).abs()
+    assert bool((off <= steps).float().mean() > 0.9)
 
 
 def test_ncc_stride_by_input_size():
@@ -123,7 +126,21 @@ def test_ncc_stride_by_input_size():
             DepthConfig(ncc_prior=True, **bad)
 
 
-def test_depth_uses_the_stride_picked_by_input_size():
+def test_vgg_stride_by_input_size():
+    from volsplat_cl.model.depth import DepthConfig, vgg_stride_for
+
+    auto = DepthConfig(vgg_prior=True, vgg_stride=0)  # vgg_min_side 128
+    expected = {(64, 64): 1, (128, 128): 1, (128, 192): 1, (255, 400): 1, (256, 256): 2,
+                (256, 384): 2, (512, 512): 2, (1024, 2048): 2}
+    assert {size: vgg_stride_for(auto, *size) for size in expected} == expected
+    assert vgg_stride_for(DepthConfig(vgg_prior=True), 1024, 1024) == 1
+    for bad in (dict(vgg_stride=-1), dict(vgg_stride=4), dict(vgg_stride=0, vgg_min_side=0)):
+        with pytest.raises(ValueError, match="vgg_stride must be"):
+            DepthConfig(vgg_prior=True, **bad)
+
+
+@pytest.mark.parametrize("prior", ["ncc", "vgg"])
+def test_depth_uses_the_stride_picked_by_input_size(prior):
     # stride 0 must run the very computation of the stride it picks (same weights, same bits)
     from volsplat_cl.model.volsplat import VolSplat, VolSplatConfig
 
@@ -131,7 +148,10 @@ def test_depth_uses_the_stride_picked_by_input_size():
     models = {}
     for stride in (0, 1, 2):
         cfg = VolSplatConfig.preset("cpu-small", "sh38")
-        cfg.depth.ncc_min_side, cfg.depth.ncc_stride = 16, stride  # 32²: 0 picks 2
+        cfg.depth.vgg_prior = prior == "vgg"
+        # 32²: 0 picks 2
+        setattr(cfg.depth, f"{prior}_min_side", 16)
+        setattr(cfg.depth, f"{prior}_stride", stride)
         models[stride] = VolSplat(cfg).eval()
         models[stride].load_state_dict(models[0].state_dict())
     images = torch.rand(1, 2, 3, 32, 32)

@@ -46,6 +46,11 @@ class DepthConfig:
     # the package, frozen) correlated by the plane sweep: a third, fixed cost beside the
     # learned one and the NCC, from features trained on photographs rather than on the rooms.
     vgg_prior: bool = False
+    # The VGG's image is the input at this stride (avg-pooled; its relu3_3 map then at 4x it,
+    # the cost volume upsampled to the features' stride 4); 0 picks 1 or 2 per input size as
+    # ncc_stride does, keeping the short side at least vgg_min_side pixels (see vgg_stride_for).
+    vgg_stride: int = 1
+    vgg_min_side: int = 128
     # False: the cost regressor sees the cost volumes alone, not the image features, so it can
     # filter matching costs but not learn the training rooms' appearance as a depth cue.
     regressor_features: bool = True
@@ -54,6 +59,9 @@ class DepthConfig:
         if self.ncc_stride < 0 or self.ncc_min_side < 1:
             raise ValueError(f"ncc_stride must be 0 (by input size) or positive and ncc_min_side "
                              f"positive, got {self.ncc_stride} and {self.ncc_min_side}")
+        if self.vgg_stride not in (0, 1, 2) or self.vgg_min_side < 1:
+            raise ValueError(f"vgg_stride must be 0 (by input size), 1 or 2 and vgg_min_side "
+                             f"positive, got {self.vgg_stride} and {self.vgg_min_side}")
         if self.ncc_resolution not in ("features", "ncc"):
             raise ValueError("ncc_resolution must be 'features' or 'ncc', got "
                              f"{self.ncc_resolution!r}")
@@ -69,6 +77,17 @@ class DepthConfig:
                              "second_scale must be False")
 
 
+def _stride_by_size(stride: int, min_side: int, coarsest: int, height: int, width: int) -> int:
+    """``stride``, or for 0 the coarsest power of 2 up to ``coarsest`` that keeps
+    min(height, width) / stride >= ``min_side``."""
+    if stride:
+        return stride
+    stride = 1
+    while stride < coarsest and min(height, width) // (2 * stride) >= min_side:
+        stride *= 2
+    return stride
+
+
 def ncc_stride_for(cfg: DepthConfig, height: int, width: int) -> int:
     """The NCC's stride for an input of height x width: ``cfg.ncc_stride``, or for 0 the
     coarsest of 1, 2 and 4 that keeps min(height, width) / stride >= ``cfg.ncc_min_side``.
@@ -79,12 +98,17 @@ def ncc_stride_for(cfg: DepthConfig, height: int, width: int) -> int:
     doubles the depth stage for a smaller gain (none on the motorcycle pair at 256x384, 0.2-0.3
     dB on synthetic validation rooms), so the trained stride 2 stays there. 4 is the features'
     stride, the coarsest the regressor reads."""
-    if cfg.ncc_stride:
-        return cfg.ncc_stride
-    stride = 1
-    while stride < 4 and min(height, width) // (2 * stride) >= cfg.ncc_min_side:
-        stride *= 2
-    return stride
+    return _stride_by_size(cfg.ncc_stride, cfg.ncc_min_side, 4, height, width)
+
+
+def vgg_stride_for(cfg: DepthConfig, height: int, width: int) -> int:
+    """The VGG prior's image stride for an input of height x width: ``cfg.vgg_stride``, or for
+    0 the coarsest of 1 and 2 that keeps min(height, width) / stride >= ``cfg.vgg_min_side``.
+
+    Why by size: VGG16 to relu3_3 costs about 24 GFLOP per 256² image, about 0.5 s for 6 views
+    on a 2-core CPU; at stride 2 it is a quarter of that, and its features see the scene at
+    the scale the prior was trained on at 128²."""
+    return _stride_by_size(cfg.vgg_stride, cfg.vgg_min_side, 2, height, width)
 
 
 class _ResBlock(nn.Module):
@@ -205,7 +229,8 @@ class DepthPredictor(nn.Module):
                 # same means as adaptive_avg_pool2d, 3x faster on CPU at 6 x 64 x 128²
                 prior = (F.avg_pool2d(prior, (ph // h, pw // w)) if ph % h == 0 and pw % w == 0
                          else F.adaptive_avg_pool2d(prior, (h, w)))
-        vgg = (vgg_cost_volume(images, neighbours, Ks_low, viewmats, depths)
+        vgg = (vgg_cost_volume(images, neighbours, Ks, viewmats, depths, (h, w),
+                               vgg_stride_for(cfg, H, W))
                if cfg.vgg_prior else None)
         logits = self.regressor(cost, feats, prior, vgg)
         depth = soft_argmax_depth(logits, depths)

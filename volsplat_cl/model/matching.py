@@ -8,6 +8,7 @@ winner-take-all, as the no-learning baseline."""
 from __future__ import annotations
 
 import math
+from typing import Tuple
 
 import torch
 import torch.nn.functional as F
@@ -100,12 +101,23 @@ def vgg_features(images: torch.Tensor) -> torch.Tensor:
         return unit_channels(f).contiguous()
 
 
-def vgg_cost_volume(images: torch.Tensor, neighbours: torch.Tensor, Ks_low: torch.Tensor,
-                    viewmats: torch.Tensor, depths: torch.Tensor) -> torch.Tensor:
-    """The cosine of :func:`vgg_features` per candidate, [B*V, D, H/4, W/4], each view against
-    its neighbours (mean over sources, 0 where a source does not see it). Ks_low are in pixels
-    of the stride-4 maps; images [B, V, 3, H, W] with H, W multiples of 4."""
-    b, v = images.shape[:2]
+def vgg_cost_volume(images: torch.Tensor, neighbours: torch.Tensor, Ks: torch.Tensor,
+                    viewmats: torch.Tensor, depths: torch.Tensor, size: Tuple[int, int],
+                    stride: int = 1) -> torch.Tensor:
+    """The cosine of :func:`vgg_features` per candidate, [B*V, D, *size], each view against its
+    neighbours (mean over sources, 0 where a source does not see it). images [B, V, 3, H, W];
+    Ks [B, V, 3, 3] in full-resolution pixels; size the features' (h, w), H/4 x W/4. With
+    ``stride`` > 1 the features are of the image average-pooled by it, swept at their own
+    resolution and the cost volume upsampled (bilinear) to ``size``."""
+    b, v, _, H, W = images.shape
     with torch.no_grad():
-        f = vgg_features(images.flatten(0, 1))
-        return _cosine_sweep(f.view(b, v, *f.shape[1:]), Ks_low, viewmats, depths, neighbours)
+        x = images.flatten(0, 1)
+        f = vgg_features(F.avg_pool2d(x, stride) if stride > 1 else x)
+        fh, fw = f.shape[-2:]
+        k = Ks.clone()
+        k[..., 0, :] *= fw / W
+        k[..., 1, :] *= fh / H
+        cost = _cosine_sweep(f.view(b, v, *f.shape[1:]), k, viewmats, depths, neighbours)
+        if (fh, fw) != tuple(size):
+            cost = F.interpolate(cost, size=tuple(size), mode="bilinear", align_corners=False)
+        return cost
