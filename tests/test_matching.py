@@ -87,6 +87,32 @@ def test_vgg_features_are_unit_vectors_at_stride_4():
     assert not f.requires_grad
 
 
+def test_vgg_features_in_bf16_match_fp32():
+    """bfloat16 keeps 8 mantissa bits (0.4 % per value). On these textures every pixel's
+    feature direction stays within a cosine of 0.998 of fp32's (0.99993 seen). Weak features
+    move more after normalisation: on the motorcycle photograph the mean cosine is 0.9996, 0.1 %
+    of the pixels fall below 0.99 (all among the weakest 15 % by norm), and the model's depth
+    is the same to three digits (README, the VGG prior's precision)."""
+    images = torch.stack([_texture(64, 96, seed=s) for s in (1, 2)])
+    f32, f16 = vgg_features(images), vgg_features(images, bf16=True)
+    assert f16.dtype == torch.float32 and f16.shape == f32.shape
+    cos = (f32 * f16).sum(1)
+    assert float(cos.min()) > 0.998 and float(cos.mean()) > 0.9995
+    assert not torch.equal(f32, f16)  # it did run in bf16
+
+
+def test_vgg_precision_choice():
+    from volsplat_cl.model.depth import DepthConfig, vgg_in_bf16
+    from volsplat_cl.model.matching import cpu_multiplies_bf16
+
+    x32, x64 = torch.zeros(1, 3, 8, 8), torch.zeros(1, 3, 8, 8, dtype=torch.float64)
+    pick = lambda precision, x: vgg_in_bf16(DepthConfig(vgg_prior=True, vgg_precision=precision), x)
+    assert not pick("fp32", x32) and pick("bf16", x32)
+    assert pick("auto", x32) == cpu_multiplies_bf16() and not pick("auto", x64)
+    with pytest.raises(ValueError, match="vgg_precision must be"):
+        DepthConfig(vgg_prior=True, vgg_precision="fp16")
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("stride, steps", [(1, 2), (2, 4)])
 def test_vgg_cost_volume_peaks_near_the_true_depth(backend, stride, steps):

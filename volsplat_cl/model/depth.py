@@ -15,7 +15,8 @@ from ..ops.cost_volume import inverse_depth_candidates, soft_argmax_depth
 from .backbone import group_norm
 from .geometry import nearest_views
 from .layout import cat_channels_last, upsample_channels_last
-from .matching import ncc_cost_volume, sweep_neighbours, vgg_cost_volume
+from .matching import (cpu_multiplies_bf16, ncc_cost_volume, sweep_neighbours,
+                       vgg_cost_volume)
 
 
 @dataclasses.dataclass
@@ -51,6 +52,10 @@ class DepthConfig:
     # ncc_stride does, keeping the short side at least vgg_min_side pixels (see vgg_stride_for).
     vgg_stride: int = 1
     vgg_min_side: int = 128
+    # The VGG network's arithmetic: "fp32", "bf16", or "auto": bf16 for fp32 inputs on a CPU
+    # with bf16 dot products (AMX, AVX-512 BF16; 3.5x faster, feature cosines 0.9996 to fp32's
+    # on average), fp32 elsewhere.
+    vgg_precision: str = "fp32"
     # False: the cost regressor sees the cost volumes alone, not the image features, so it can
     # filter matching costs but not learn the training rooms' appearance as a depth cue.
     regressor_features: bool = True
@@ -62,6 +67,9 @@ class DepthConfig:
         if self.vgg_stride not in (0, 1, 2) or self.vgg_min_side < 1:
             raise ValueError(f"vgg_stride must be 0 (by input size), 1 or 2 and vgg_min_side "
                              f"positive, got {self.vgg_stride} and {self.vgg_min_side}")
+        if self.vgg_precision not in ("fp32", "bf16", "auto"):
+            raise ValueError("vgg_precision must be 'fp32', 'bf16' or 'auto', got "
+                             f"{self.vgg_precision!r}")
         if self.ncc_resolution not in ("features", "ncc"):
             raise ValueError("ncc_resolution must be 'features' or 'ncc', got "
                              f"{self.ncc_resolution!r}")
@@ -99,6 +107,14 @@ def ncc_stride_for(cfg: DepthConfig, height: int, width: int) -> int:
     dB on synthetic validation rooms), so the trained stride 2 stays there. 4 is the features'
     stride, the coarsest the regressor reads."""
     return _stride_by_size(cfg.ncc_stride, cfg.ncc_min_side, 4, height, width)
+
+
+def vgg_in_bf16(cfg: DepthConfig, images: torch.Tensor) -> bool:
+    """Whether the VGG prior runs in bfloat16 for these images (``cfg.vgg_precision``)."""
+    if cfg.vgg_precision == "auto":
+        return (images.device.type == "cpu" and images.dtype == torch.float32
+                and cpu_multiplies_bf16())
+    return cfg.vgg_precision == "bf16"
 
 
 def vgg_stride_for(cfg: DepthConfig, height: int, width: int) -> int:
@@ -230,7 +246,7 @@ class DepthPredictor(nn.Module):
                 prior = (F.avg_pool2d(prior, (ph // h, pw // w)) if ph % h == 0 and pw % w == 0
                          else F.adaptive_avg_pool2d(prior, (h, w)))
         vgg = (vgg_cost_volume(images, neighbours, Ks, viewmats, depths, (h, w),
-                               vgg_stride_for(cfg, H, W))
+                               vgg_stride_for(cfg, H, W), vgg_in_bf16(cfg, images))
                if cfg.vgg_prior else None)
         logits = self.regressor(cost, feats, prior, vgg)
         depth = soft_argmax_depth(logits, depths)

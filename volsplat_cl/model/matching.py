@@ -87,32 +87,43 @@ def _cosine_sweep(desc: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor,
 _VGG_STRIDE4_TAPS = 3
 
 
-def vgg_features(images: torch.Tensor) -> torch.Tensor:
+def cpu_multiplies_bf16() -> bool:
+    """Whether this CPU has bfloat16 dot-product instructions (AMX or AVX-512 BF16), with which
+    oneDNN's bf16 convolutions run 2-4x faster than fp32 (3.5x for VGG16 to relu3_3 on a Xeon
+    with AMX); elsewhere bf16 is emulated and slower than fp32."""
+    return any(getattr(torch.cpu, name, lambda: False)()
+               for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+
+
+def vgg_features(images: torch.Tensor, bf16: bool = False) -> torch.Tensor:
     """[N, 3, H, W] RGB in [0, 1] -> [N, 256, H/4, W/4]: ImageNet VGG16's relu3_3 features (the
     LPIPS backbone and its weights, see :mod:`volsplat_cl.lpips_weights`), each pixel's vector
-    divided by its norm as LPIPS divides them (all-zero vectors stay 0). No gradient: fixed
-    features."""
+    divided by its norm as LPIPS divides them (all-zero vectors stay 0). ``bf16``: the network
+    runs in bfloat16 (weights and activations; oneDNN accumulates in fp32) and the features
+    are normalised in the images' dtype. No gradient: fixed features."""
     from ..metrics import lpips_network, unit_channels
 
-    net = lpips_network("vgg", images.device, images.dtype)
+    dtype = torch.bfloat16 if bf16 else images.dtype
+    net = lpips_network("vgg", images.device, dtype)
     with torch.no_grad():
-        x = (images * 2 - 1).contiguous(memory_format=torch.channels_last)
+        x = (images * 2 - 1).to(dtype).contiguous(memory_format=torch.channels_last)
         f = net.tap_features(x, taps=_VGG_STRIDE4_TAPS)[-1]
-        return unit_channels(f).contiguous()
+        return unit_channels(f.to(images.dtype)).contiguous()
 
 
 def vgg_cost_volume(images: torch.Tensor, neighbours: torch.Tensor, Ks: torch.Tensor,
                     viewmats: torch.Tensor, depths: torch.Tensor, size: Tuple[int, int],
-                    stride: int = 1) -> torch.Tensor:
-    """The cosine of :func:`vgg_features` per candidate, [B*V, D, *size], each view against its
-    neighbours (mean over sources, 0 where a source does not see it). images [B, V, 3, H, W];
-    Ks [B, V, 3, 3] in full-resolution pixels; size the features' (h, w), H/4 x W/4. With
-    ``stride`` > 1 the features are of the image average-pooled by it, swept at their own
-    resolution and the cost volume upsampled (bilinear) to ``size``."""
+                    stride: int = 1, bf16: bool = False) -> torch.Tensor:
+    """The cosine of :func:`vgg_features` (in bfloat16 with ``bf16``) per candidate,
+    [B*V, D, *size], each view against its neighbours (mean over sources, 0 where a source does
+    not see it). images [B, V, 3, H, W]; Ks [B, V, 3, 3] in full-resolution pixels; size the
+    features' (h, w), H/4 x W/4. With ``stride`` > 1 the features are of the image
+    average-pooled by it, swept at their own resolution and the cost volume upsampled
+    (bilinear) to ``size``."""
     b, v, _, H, W = images.shape
     with torch.no_grad():
         x = images.flatten(0, 1)
-        f = vgg_features(F.avg_pool2d(x, stride) if stride > 1 else x)
+        f = vgg_features(F.avg_pool2d(x, stride) if stride > 1 else x, bf16)
         fh, fw = f.shape[-2:]
         k = Ks.clone()
         k[..., 0, :] *= fw / W
