@@ -13,7 +13,7 @@ from torch import nn
 
 from ..ops.cost_volume import inverse_depth_candidates, soft_argmax_depth
 from .backbone import group_norm
-from .geometry import nearest_views
+from .geometry import intrinsics_for_size, nearest_views
 from .layout import cat_channels_last, upsample_channels_last
 from .matching import (cpu_multiplies_bf16, ncc_cost_volume, sweep_neighbours,
                        vgg_cost_volume)
@@ -222,9 +222,7 @@ class DepthPredictor(nn.Module):
         h, w = fused.shape[-2:]
         k = min(cfg.num_neighbours, v - 1)
         neighbours = nearest_views(viewmats, k)
-        Ks_low = Ks.clone()
-        Ks_low[..., 0, :] *= w / W
-        Ks_low[..., 1, :] *= h / H
+        Ks_low = intrinsics_for_size(Ks, (h, w), (H, W))
         depths = inverse_depth_candidates(near, far, cfg.num_depths).to(fused.dtype)
         depths = depths.repeat_interleave(v, 0)  # [B*V, D]
         cost = (sweep_neighbours(fused, Ks_low, viewmats, depths, neighbours)
@@ -269,9 +267,7 @@ class DepthPredictor(nn.Module):
             feats_up = F.interpolate(fused.flatten(0, 1), size=(h2, w2), mode="bilinear",
                                      align_corners=False)
             f2 = self.half_proj(torch.cat([half.flatten(0, 1), feats_up], 1))
-            Ks_half = Ks.clone()
-            Ks_half[..., 0, :] *= w2 / W
-            Ks_half[..., 1, :] *= h2 / H
+            Ks_half = intrinsics_for_size(Ks, (h2, w2), (H, W))
             cost2 = sweep_neighbours(f2.view(b, v, *f2.shape[1:]), Ks_half, viewmats, depths2,
                                neighbours)
             prior2 = None

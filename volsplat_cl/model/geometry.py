@@ -2,6 +2,8 @@
 centres at (j + 0.5, i + 0.5) as docs/design.md fixes them)."""
 from __future__ import annotations
 
+from typing import Tuple
+
 import torch
 
 from ..gaussian_math import pixel_centers
@@ -55,4 +57,15 @@ def scale_intrinsics(Ks: torch.Tensor, factor: float) -> torch.Tensor:
     x' = factor * x for continuous coordinates, so fx, fy, cx, cy all scale)."""
     out = Ks.clone()
     out[..., :2, :] = out[..., :2, :] * factor
+    return out
+
+
+def intrinsics_for_size(Ks: torch.Tensor, size: Tuple[int, int], image_size: Tuple[int, int]
+                        ) -> torch.Tensor:
+    """Intrinsics of an (H, W) = ``image_size`` image's map of (h, w) = ``size`` pixels, each
+    axis by its own ratio (w / W for fx and cx, h / H for fy and cy), as
+    :func:`scale_intrinsics` does with one factor."""
+    out = Ks.clone()
+    out[..., 0, :] *= size[1] / image_size[1]
+    out[..., 1, :] *= size[0] / image_size[0]
     return out

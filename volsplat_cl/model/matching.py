@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from ..ops.cost_volume import plane_sweep_cost_volume
-from .geometry import relative_pose, scale_intrinsics
+from .geometry import intrinsics_for_size, relative_pose, scale_intrinsics
 
 _LUMA = (0.299, 0.587, 0.114)
 
@@ -125,9 +125,7 @@ def vgg_cost_volume(images: torch.Tensor, neighbours: torch.Tensor, Ks: torch.Te
         x = images.flatten(0, 1)
         f = vgg_features(F.avg_pool2d(x, stride) if stride > 1 else x, bf16)
         fh, fw = f.shape[-2:]
-        k = Ks.clone()
-        k[..., 0, :] *= fw / W
-        k[..., 1, :] *= fh / H
+        k = intrinsics_for_size(Ks, (fh, fw), (H, W))
         cost = _cosine_sweep(f.view(b, v, *f.shape[1:]), k, viewmats, depths, neighbours)
         if (fh, fw) != tuple(size):
             cost = F.interpolate(cost, size=tuple(size), mode="bilinear", align_corners=False)
