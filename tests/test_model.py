@@ -1,5 +1,6 @@
 """The VolSplat model: stage shapes, gradients through every stage and op, backend parity,
 empty grids, bad inputs; and the Gaussians' PLY round trip."""
+import math
 import warnings
 
 import pytest
@@ -199,12 +200,13 @@ def test_centroid_anchor_places_gaussians_at_the_points_mean_and_reaches_the_dep
     dict(ncc_resolution="ncc", learned_cost=False),
     dict(ncc_resolution="ncc", learned_cost=False, regressor_features=False),
     dict(second_scale=True),
-    dict(vgg_prior=True)])
+    dict(vgg_prior=True),
+    dict(cost_unet_levels=2)])
 def test_depth_variants_shapes_and_gradients(overrides):
     """Regressing at the NCC's stride 2, without the learned cost, without image features in
     the regressor, a second scale with per-pixel candidates (and the NCC prior there too), the
-    VGG16 prior beside the others: the coarse outputs at the regressor's stride, and every
-    depth parameter gets a gradient."""
+    VGG16 prior beside the others, the cost-volume U-Net: the coarse outputs at the
+    regressor's stride, and every depth parameter gets a gradient."""
     torch.manual_seed(0)
     model = _small_model("sh38")
     for k, val in overrides.items():
@@ -221,9 +223,12 @@ def test_depth_variants_shapes_and_gradients(overrides):
     if overrides.get("second_scale"):
         assert model.depth.regressor2.prior_scale is not None  # the NCC prior at stride 2
     (d["depth"].mean() + d["coarse_logits"].square().mean()).backward()
-    # (the refinement's inner layers get none at first: its last layer starts at zero)
+    # (the refinement's and the U-Net's inner layers get none at first: the last layer of
+    # each starts at zero)
     for name, p in model.depth.named_parameters():
-        if not name.startswith(("refine.0", "refine.2")):
+        inner_unet = name.startswith("regressor.unet.") and not name.startswith(
+            "regressor.unet.up.0.")
+        if not name.startswith(("refine.0", "refine.2")) and not inner_unet:
             assert p.grad is not None and bool(p.grad.abs().sum() > 0), name
 
 
@@ -236,7 +241,8 @@ def test_depth_config_refuses_inconsistent_options():
                        "second_scale must be False"),
                       (dict(vgg_prior=True, second_scale=True), "vgg_prior is a stride-4"),
                       (dict(ncc_prior=True, vgg_prior=True, ncc_resolution="ncc"),
-                       "vgg_prior is a stride-4")):
+                       "vgg_prior is a stride-4"),
+                      (dict(cost_unet_levels=-1), "cost_unet_levels must be")):
         with pytest.raises(ValueError, match=match):
             DepthConfig(**kw)
 
@@ -267,6 +273,36 @@ def test_adding_the_vgg_prior_to_trained_weights_keeps_the_depth():
     assert bool(reg.inp.weight.grad[:, -8:].abs().sum() > 0)  # the 8 candidates' VGG columns
     with pytest.raises(ValueError, match="already"):
         add_vgg_prior(grown.state_dict())
+
+
+@pytest.mark.parametrize("side", [64, 36])
+def test_cost_unet_starts_as_no_change_and_keeps_odd_sizes(side):
+    """The cost-volume U-Net's last projection starts at zero: a model with it computes the
+    depth of the same weights without it, exactly (its branch adds zeros); at 36² the stride-4
+    maps are 9² and its levels 5² and 3², each brought back to its skip's size. Once its last
+    projection is not zero, the depth changes and the inner levels get gradients."""
+    torch.manual_seed(0)
+    model = _small_model("sh38")
+    images, Ks, viewmats, near, far = _scene(h=side, w=side)
+    with use_backend("torch"), torch.no_grad():
+        before = model.predict_depth(images, Ks, viewmats, near, far)
+    cfg = model.config
+    cfg.depth.cost_unet_levels = 2
+    grown = VolSplat(cfg)
+    missing = grown.load_state_dict(model.state_dict(), strict=False).missing_keys
+    assert missing and all(".unet." in k for k in missing)
+    with use_backend("torch"):
+        with torch.no_grad():
+            after = grown.predict_depth(images, Ks, viewmats, near, far)
+        assert torch.equal(after["depth"], before["depth"])
+        up0 = grown.depth.regressor.unet.up[0]
+        with torch.no_grad():
+            up0.weight.normal_(std=0.1)
+        moved = grown.predict_depth(images, Ks, viewmats, near, far)
+        moved["coarse_logits"].square().mean().backward()
+    assert not torch.equal(moved["depth"], before["depth"])
+    inner = grown.depth.regressor.unet.down[-1][0].weight.grad
+    assert inner is not None and bool(inner.abs().sum() > 0)
 
 
 def _param_groups(model):
@@ -359,25 +395,31 @@ def test_bad_inputs():
             model(**kwargs)
 
 
-def test_add_vgg_prior_tool(tmp_path, capsys):
-    """tools/add_vgg_prior.py: a checkpoint in, one with depth.vgg_prior on out, whose weights
+def _grow_tool():
+    import importlib.util
+    import pathlib
+    spec = importlib.util.spec_from_file_location(
+        "grow_checkpoint",
+        pathlib.Path(__file__).resolve().parents[1] / "tools" / "grow_checkpoint.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool
+
+
+def test_grow_checkpoint_tool_vgg_prior(tmp_path, capsys):
+    """tools/grow_checkpoint.py --add depth.vgg_prior: a checkpoint in, one with the prior on out, whose weights
     `train --init-from` takes into a model with the prior and whose depth is the original's;
     bad input gives one line and exit status 2."""
     import dataclasses
-    import importlib.util
-    import pathlib
 
     from volsplat_cl.train import init_weights
-    spec = importlib.util.spec_from_file_location(
-        "add_vgg_prior", pathlib.Path(__file__).resolve().parents[1] / "tools" / "add_vgg_prior.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = _grow_tool()
     torch.manual_seed(0)
     model = _small_model("sh38")
     src, dst = tmp_path / "src.pt", tmp_path / "dst.pt"
     torch.save({"model": model.state_dict(), "model_config": dataclasses.asdict(model.config),
                 "step": 7}, src)
-    assert tool.main([str(src), str(dst)]) == 0
+    assert tool.main([str(src), str(dst), "--add", "depth.vgg_prior"]) == 0
     cfg = model.config
     cfg.depth.vgg_prior = True
     grown = VolSplat(cfg)
@@ -388,9 +430,48 @@ def test_add_vgg_prior_tool(tmp_path, capsys):
         b = grown.predict_depth(images, Ks, viewmats, near, far)["depth"]
     torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
     capsys.readouterr()
-    assert tool.main([str(dst), str(tmp_path / "again.pt")]) == 2
+    assert tool.main([str(dst), str(tmp_path / "again.pt"), "--add", "depth.vgg_prior"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "vgg_prior is on already" in err[0]
     torch.save({"weights": {}}, tmp_path / "bad.pt")
-    assert tool.main([str(tmp_path / "bad.pt"), str(tmp_path / "x.pt")]) == 2
+    assert tool.main([str(tmp_path / "bad.pt"), str(tmp_path / "x.pt"), "--add",
+                      "depth.vgg_prior"]) == 2
+
+
+@pytest.mark.parametrize("head", ["sh38", "seed18", "pixel_aligned"])
+def test_density_inputs_grown_into_trained_weights(head, tmp_path):
+    """head.density_inputs grown into trained weights (tools/grow_checkpoint.py): the same
+    Gaussians exactly until trained (the new input columns are zero), then the head's first
+    layer gets a gradient in them; the inputs say log(V / 2) (and log of each voxel's point
+    count), so 2 and 3 views give the head different inputs."""
+    import copy
+    import dataclasses
+
+    from volsplat_cl.model.heads import density_inputs
+    from volsplat_cl.train import init_weights
+    torch.manual_seed(0)
+    model = _small_model(head)
+    src, dst = tmp_path / "src.pt", tmp_path / "dst.pt"
+    torch.save({"model": model.state_dict(), "model_config": dataclasses.asdict(model.config)},
+               src)
+    assert _grow_tool().main([str(src), str(dst), "--add", "head.density_inputs"]) == 0
+    cfg = copy.deepcopy(model.config)
+    cfg.head.density_inputs = True
+    grown = VolSplat(cfg)
+    assert init_weights(grown, str(dst)) == []
+    images, Ks, viewmats, near, far = _scene(v=3)
+    with use_backend("torch"):
+        with torch.no_grad():
+            a = model(images, Ks, viewmats, near, far)
+        b = grown(images, Ks, viewmats, near, far)
+        for f in ("means", "opacities", "sh"):
+            assert torch.equal(getattr(a, f), getattr(b, f)), f
+        (b.means.square().sum() + b.opacities.sum() + b.sh.square().sum()).backward()
+    first = grown.head.mlp[0] if grown.head.voxel_aligned else grown.head.net[0]
+    extra = 2 if grown.head.voxel_aligned else 1
+    assert bool(first.weight.grad[:, -extra:].abs().sum() > 0)
+    d2 = density_inputs(2, 3, torch.float32, torch.tensor([1, 2, 8]))
+    torch.testing.assert_close(d2, torch.tensor([[0.0, 0.0], [0.0, math.log(2)],
+                                                 [0.0, math.log(8)]]))
+    assert float(density_inputs(6, 1, torch.float32)[0, 0]) == pytest.approx(math.log(3))
     assert not (tmp_path / "x.pt").exists() and not (tmp_path / "again.pt").exists()

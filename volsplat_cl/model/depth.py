@@ -25,6 +25,11 @@ class DepthConfig:
     num_neighbours: int = 2          # source views of each cost volume
     cnn_channels: int = 64
     cnn_blocks: int = 2
+    # A 2D U-Net over the regressor's stride-4 maps (MVSplat refines its cost volume so): this
+    # many stride-2 levels below them, each with one residual block, as a zero-initialised
+    # residual branch after the blocks. 0: none. Context across the whole image for regions
+    # the matching cannot decide (near, foreshortened or untextured surfaces).
+    cost_unet_levels: int = 0
     second_scale: bool = False       # refine at stride 2 with per-pixel candidates
     second_num_depths: int = 8
     second_range: float = 2.0        # +- this many first-scale candidate steps (in inverse depth)
@@ -67,6 +72,9 @@ class DepthConfig:
         if self.vgg_stride not in (0, 1, 2) or self.vgg_min_side < 1:
             raise ValueError(f"vgg_stride must be 0 (by input size), 1 or 2 and vgg_min_side "
                              f"positive, got {self.vgg_stride} and {self.vgg_min_side}")
+        if self.cost_unet_levels < 0:
+            raise ValueError(f"cost_unet_levels must be 0 (none) or positive, got "
+                             f"{self.cost_unet_levels}")
         if self.vgg_precision not in ("fp32", "bf16", "auto"):
             raise ValueError("vgg_precision must be 'fp32', 'bf16' or 'auto', got "
                              f"{self.vgg_precision!r}")
@@ -137,6 +145,34 @@ class _ResBlock(nn.Module):
         return F.gelu(x + self.body(x))
 
 
+class CostUNet(nn.Module):
+    """x [N,C,h,w] -> a residual [N,C,h,w] through ``levels`` stride-2 levels of C channels
+    (each a strided convolution and a residual block: about 0.11 M weights a level at C = 64),
+    back up by bilinear upsampling, a 1x1 projection and the skip. Its last projection starts
+    at zero, so adding it changes nothing until trained."""
+
+    def __init__(self, c: int, levels: int, groups: int):
+        super().__init__()
+        self.down = nn.ModuleList(nn.Sequential(nn.Conv2d(c, c, 3, 2, 1), group_norm(c, groups),
+                                                nn.GELU(), _ResBlock(c, groups))
+                                  for _ in range(levels))
+        self.up = nn.ModuleList(nn.Conv2d(c, c, 1) for _ in range(levels))
+        nn.init.zeros_(self.up[0].weight)
+        nn.init.zeros_(self.up[0].bias)
+
+    def forward(self, x):
+        skips = [x]
+        for down in self.down:
+            skips.append(down(skips[-1]))
+        y = skips.pop()
+        for up in reversed(self.up[1:]):
+            skip = skips.pop()
+            y = skip + up(F.interpolate(y, size=skip.shape[-2:], mode="bilinear",
+                                        align_corners=False))
+        return self.up[0](F.interpolate(y, size=x.shape[-2:], mode="bilinear",
+                                        align_corners=False))
+
+
 class CostRegressor(nn.Module):
     """[learned cost volume, NCC prior, image features, VGG prior] -> per-candidate logits: the
     costs themselves plus a learned residual."""
@@ -150,6 +186,8 @@ class CostRegressor(nn.Module):
         costs = int(prior) + int(learned) + int(vgg)
         self.inp = nn.Conv2d(num_depths * costs + feat_channels, c, 3, 1, 1)
         self.blocks = nn.Sequential(*[_ResBlock(c, cfg.norm_groups) for _ in range(cfg.cnn_blocks)])
+        self.unet = (CostUNet(c, cfg.cost_unet_levels, cfg.norm_groups)
+                     if cfg.cost_unet_levels else None)
         self.out = nn.Conv2d(c, num_depths, 3, 1, 1)
         # NCC is in [-1, 1]; a temperature of 10 makes its softmax about as peaked as a
         # winner-take-all matcher at the start, and training sets the balance.
@@ -162,8 +200,10 @@ class CostRegressor(nn.Module):
         # the VGG cost last: a trained regressor's input weights extend by zero columns
         x = torch.cat(costs + ([feats] if self.with_features else [])
                       + ([vgg] if self.vgg_scale is not None else []), 1)
-        x = F.gelu(self.inp(x))
-        logits = self.out(self.blocks(x))  # a residual on the matching costs themselves
+        x = self.blocks(F.gelu(self.inp(x)))
+        if self.unet is not None:
+            x = x + self.unet(x)
+        logits = self.out(x)  # a residual on the matching costs themselves
         if self.learned:
             logits = logits + cost
         if self.prior_scale is not None:

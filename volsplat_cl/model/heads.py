@@ -8,7 +8,8 @@ features to the fields of :class:`~volsplat_cl.model.gaussians.Gaussians`, and o
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Dict, Type
+import math
+from typing import Callable, Dict, Optional, Type
 
 import torch
 import torch.nn.functional as F
@@ -42,6 +43,11 @@ class HeadConfig:
     # no quantisation to the grid, and the renders' gradient reaches the depth as it does for
     # the pixel-aligned head).
     mean_anchor: str = "center"
+    # The head also reads how densely the context views cover what it renders: log(V / 2) of
+    # the V context views, and for voxel heads log of the voxel's point count. Without it a
+    # head sizes its Gaussians for the mix of view counts it trained on: the shipped pair
+    # renders 2 views best with its Gaussians 1.3x larger, 6 views as they are (README).
+    density_inputs: bool = False
 
     def __post_init__(self):
         if self.kind not in HEADS:
@@ -66,6 +72,38 @@ class GaussianHead(nn.Module):
         return dict(means=z(0, 3), opacities=z(0), sh=z(0, k, 3), scales=z(0, 3), quats=z(0, 4))
 
 
+def density_input_count(cfg: HeadConfig, voxel_aligned: bool) -> int:
+    """Input channels the head reads beyond the features: log(V / 2), and for voxel heads
+    log(points in the voxel)."""
+    return (1 + int(voxel_aligned)) if cfg.density_inputs else 0
+
+
+def density_inputs(views: int, rows: int, dtype: torch.dtype,
+                   counts: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """[rows, 1 or 2]: log(views / 2), then log(counts) where given (0 for 2 views and for
+    single-point voxels, so the head starts where training without them left it)."""
+    cols = [torch.full((rows, 1), math.log(views / 2.0), dtype=dtype)]
+    if counts is not None:
+        cols.append(counts.to(dtype).clamp_min(1).log()[:, None])
+    return torch.cat(cols, 1)
+
+
+def add_density_inputs(weights: Dict[str, torch.Tensor], kind: str,
+                       prefix: str = "head.") -> Dict[str, torch.Tensor]:
+    """A trained model's weights for the same model with ``head.density_inputs`` on: the head's
+    first layer gains zero weights for the new input channels (its last ones), so the model
+    computes what it computed before until training moves them."""
+    cls = HEADS[kind]
+    name = f"{prefix}{'net' if not cls.voxel_aligned else 'mlp'}.0.weight"
+    if name not in weights:
+        raise ValueError(f"no {name} in these weights: not a volsplat-cl {kind} head")
+    w = weights[name]
+    extra = density_input_count(HeadConfig(kind=kind, density_inputs=True), cls.voxel_aligned)
+    out = dict(weights)
+    out[name] = torch.cat([w, w.new_zeros(w.shape[0], extra, *w.shape[2:])], 1)
+    return out
+
+
 def _unit_quats(raw: torch.Tensor) -> torch.Tensor:
     q = raw + torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=raw.dtype)
     return q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8)
@@ -78,7 +116,8 @@ class _VoxelHead(GaussianHead):
 
     def __init__(self, in_channels: int, cfg: HeadConfig):
         super().__init__(cfg)
-        self.mlp = nn.Sequential(nn.Linear(in_channels, cfg.hidden), nn.GELU(),
+        extra = density_input_count(cfg, True)
+        self.mlp = nn.Sequential(nn.Linear(in_channels + extra, cfg.hidden), nn.GELU(),
                                  nn.Linear(cfg.hidden, cfg.hidden), nn.GELU(),
                                  nn.Linear(cfg.hidden, self.out_dims))
         # Start from centred, half-voxel-sized, semi-transparent Gaussians with no
@@ -151,7 +190,8 @@ class PixelAlignedHead(GaussianHead):
 
     def __init__(self, in_channels: int, cfg: HeadConfig):
         super().__init__(cfg)
-        self.net = nn.Sequential(nn.Conv2d(in_channels, cfg.hidden, 3, 1, 1), nn.GELU(),
+        extra = density_input_count(cfg, False)
+        self.net = nn.Sequential(nn.Conv2d(in_channels + extra, cfg.hidden, 3, 1, 1), nn.GELU(),
                                  nn.Conv2d(cfg.hidden, cfg.hidden, 3, 1, 1), nn.GELU(),
                                  nn.Conv2d(cfg.hidden, 1 + 1 + 3 + 4 + 27, 1))
         nn.init.normal_(self.net[-1].weight, std=1e-3)

@@ -17,7 +17,8 @@ from .backbone import Backbone, BackboneConfig
 from .depth import DepthConfig, DepthPredictor
 from .gaussians import Gaussians
 from .geometry import unproject_depth
-from .heads import HEADS, HeadConfig
+from .heads import HEADS, HeadConfig, density_inputs
+from .layout import cat_channels_last
 from .lifting import LiftConfig, Lifter
 from .unet import SparseUNet, SparseUNetConfig
 
@@ -145,6 +146,10 @@ class VolSplat(nn.Module):
                 dirs = F.normalize(points - cam_centre[:, None, None], dim=-1)
                 focal = Ks[..., 0, 0].flatten(0, 1)[:, None, None]
             with stage("head"):
+                if self.head.cfg.density_inputs:
+                    n = pix.shape[0]
+                    dens = density_inputs(v, n, pix.dtype).view(n, 1, 1, 1).expand(n, 1, H, W)
+                    pix = cat_channels_last([pix, dens])
                 out = self.head(pix, images.flatten(0, 1), depth, points, dirs, depth / focal)
                 batch = torch.arange(b).repeat_interleave(v * H * W)
                 g = Gaussians(batch_index=batch, batch_size=b, **out)
@@ -165,6 +170,9 @@ class VolSplat(nn.Module):
                     voxel_rgb = grid.feats[:, c:c + 3]
                     anchors = (grid.mean_points if self.head.cfg.mean_anchor == "centroid"
                                else grid.centers())
+                    if self.head.cfg.density_inputs:
+                        refined = torch.cat([refined, density_inputs(
+                            v, refined.shape[0], refined.dtype, grid.counts)], 1)
                     out = self.head(refined, anchors.to(refined.dtype), voxel_rgb,
                                     grid.voxel_size)
                     g = Gaussians(batch_index=grid.coords[:, 0].long(), batch_size=b, **out)
