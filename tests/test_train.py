@@ -214,6 +214,15 @@ def test_model_overrides_set_typed_nested_fields():
                        ("depth.ncc_prior=maybe", "true or false"), ("depth", "field=value")):
         with pytest.raises(ValueError, match=match):
             apply_overrides(cfg, bad)
+    # tuples: colon-separated, the empty value for none; the head refuses non-positive scales
+    apply_overrides(cfg, "head.view_scales=1.3:1.1:1")
+    assert cfg.head.view_scales == (1.3, 1.1, 1.0)
+    apply_overrides(cfg, "head.view_scales=")
+    assert cfg.head.view_scales == ()
+    with pytest.raises(ValueError, match="floats separated by ':'"):
+        apply_overrides(cfg, "head.view_scales=big")
+    with pytest.raises(ValueError, match="view_scales must be positive"):
+        apply_overrides(cfg, "head.view_scales=1.2:0")
     # a combination the depth config refuses is refused as an override too
     with pytest.raises(ValueError, match="needs ncc_prior"):
         apply_overrides(VolSplatConfig.preset("cpu-small", "sh38"),
@@ -243,3 +252,49 @@ def test_candidate_cross_entropy_targets_the_two_nearest_candidates():
     candidate_cross_entropy(saturated, depths.view(1, 1, 4).double(), gt.double()).backward()
     assert saturated.grad[0, 0, :, 0, 0].abs().max() > 0.5
     assert saturated.grad[0, 0, :, 0, 1].abs().max() == 0  # the unknown cell
+
+
+def test_calibrate_view_scales_tool(one_scene, tmp_path, capsys):
+    """tools/calibrate_view_scales.py on a short run's checkpoint: per view count the multiplier
+    of least training loss over the grid, the loss of every one recorded (and the chosen one is
+    the least of them), the override printed last; that override set on the model scales its
+    Gaussians by the entry for its view count; bad arguments give one line and status 2."""
+    import importlib.util
+    import json
+    import pathlib
+
+    from volsplat_cl.inference import load_model
+    spec = importlib.util.spec_from_file_location(
+        "calibrate_view_scales",
+        pathlib.Path(__file__).resolve().parents[1] / "tools" / "calibrate_view_scales.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    cfg = _tiny(data=one_scene, out=str(tmp_path / "run"), head="sh38", steps=2, lr=1e-3,
+                checkpoint_every=2, seed=3, context_views=2, context_views_max=3)
+    train(cfg)
+    ck = str(tmp_path / "run" / "checkpoint.pt")
+    out = tmp_path / "cal"
+    assert tool.main([ck, "--data", one_scene, "--out", str(out), "--views", "2", "3",
+                      "--examples", "2", "--factors", "0.5:2:0.5"]) == 0
+    override = capsys.readouterr().out.strip().splitlines()[-1]
+    rec = json.loads((out / "calibration.json").read_text())
+    assert rec["factors"] == [0.5, 1.0, 1.5, 2.0] and rec["views"] == [2, 3]
+    for v, best in zip(("2", "3"), rec["view_scales"]):
+        losses = rec["loss"][v]
+        assert losses[f"{best:g}"] == min(losses.values())
+    assert override == rec["override"] and override.startswith("head.view_scales=")
+    plain = load_model(ck, "head.view_scales=").model
+    scaled = load_model(ck, override).model
+    images, Ks, viewmats = (torch.rand(1, 3, 3, 32, 32), torch.tensor(
+        [[[28.8, 0, 16], [0, 28.8, 16], [0, 0, 1.0]]]).repeat(1, 3, 1, 1), torch.eye(4).repeat(1, 3, 1, 1))
+    viewmats[..., 0, 3] = -0.1 * torch.arange(3, dtype=torch.float32)
+    near, far = torch.tensor([0.5]), torch.tensor([10.0])
+    with torch.no_grad():
+        a = plain(images, Ks, viewmats, near, far)
+        b = scaled(images, Ks, viewmats, near, far)
+    torch.testing.assert_close(b.scales, a.scales * rec["view_scales"][1])  # V = 3
+    torch.testing.assert_close(b.means, a.means)
+    for bad in (["--factors", "2:1:0.5"], ["--views", "2", "4"], ["--examples", "0"]):
+        capsys.readouterr()
+        assert tool.main([ck, "--data", one_scene, "--out", str(out)] + bad) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -127,7 +127,8 @@ __all__ = ["ConfigError", "LEGACY_KEYS", "restore"]
 
 def apply_overrides(config, text: str) -> None:
     """Set dotted fields of a (nested) dataclass config from "a.b=value,c=value" (the ablation
-    switch); each value is parsed as the type of the field's current value."""
+    switch); each value is parsed as the type of the field's current value, a tuple's as
+    colon-separated elements of its first element's type (floats for an empty one)."""
     touched = []
     for item in filter(None, (t.strip() for t in text.split(","))):
         path, sep, value = item.partition("=")
@@ -153,8 +154,16 @@ def apply_overrides(config, text: str) -> None:
                                  f"got {v!r}") from None
         elif isinstance(current, str):
             parsed = v
+        elif isinstance(current, tuple):
+            kind = type(current[0]) if current else float
+            try:
+                parsed = tuple(kind(x) for x in v.split(":")) if v else ()
+            except ValueError:
+                raise ValueError(f"--model-overrides: {path} takes {kind.__name__}s separated by "
+                                 f"':', got {v!r}") from None
         else:
-            raise ValueError(f"--model-overrides: {path} is not a number, bool or string field")
+            raise ValueError(f"--model-overrides: {path} is not a number, bool, string or tuple "
+                             "field")
         setattr(node, name, parsed)
         touched.append(node)
     for node in touched:  # the combination must still be a valid config

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable, Dict, Optional, Type
+from typing import Callable, Dict, Optional, Tuple, Type
 
 import torch
 import torch.nn.functional as F
@@ -48,10 +48,18 @@ class HeadConfig:
     # head sizes its Gaussians for the mix of view counts it trained on: the shipped pair
     # renders 2 views best with its Gaussians 1.3x larger, 6 views as they are (README).
     density_inputs: bool = False
+    # Multipliers of the Gaussians' scales by the number of context views V: entry i for
+    # V = i + 2, the last for more views; () for none. A head trained on a mix of view counts
+    # sizes its Gaussians for the mix; tools/calibrate_view_scales.py fits these to the
+    # training loss on training examples of each count.
+    view_scales: Tuple[float, ...] = ()
 
     def __post_init__(self):
         if self.kind not in HEADS:
             raise ValueError(f"head kind must be one of {tuple(HEADS)}, got {self.kind!r}")
+        self.view_scales = tuple(float(f) for f in self.view_scales)
+        if not all(math.isfinite(f) and f > 0 for f in self.view_scales):
+            raise ValueError(f"head view_scales must be positive numbers, got {self.view_scales}")
         if self.mean_anchor not in MEAN_ANCHORS:
             raise ValueError(f"head mean_anchor must be one of {MEAN_ANCHORS}, got "
                              f"{self.mean_anchor!r}")
@@ -86,6 +94,26 @@ def density_inputs(views: int, rows: int, dtype: torch.dtype,
     if counts is not None:
         cols.append(counts.to(dtype).clamp_min(1).log()[:, None])
     return torch.cat(cols, 1)
+
+
+def view_scale(cfg: HeadConfig, views: int) -> float:
+    """The scale multiplier of ``cfg.view_scales`` for ``views`` context views (1 without)."""
+    if not cfg.view_scales:
+        return 1.0
+    return cfg.view_scales[min(max(views, 2) - 2, len(cfg.view_scales) - 1)]
+
+
+def scale_gaussians(fields: Dict[str, torch.Tensor], factor: float) -> Dict[str, torch.Tensor]:
+    """A head's output with every Gaussian ``factor`` times as large (scales, or covariances by
+    its square)."""
+    if factor == 1.0:
+        return fields
+    out = dict(fields)
+    if "scales" in out:
+        out["scales"] = out["scales"] * factor
+    if "covars" in out:
+        out["covars"] = out["covars"] * factor ** 2
+    return out
 
 
 def add_density_inputs(weights: Dict[str, torch.Tensor], kind: str,
