@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--views", type=int, nargs="+", default=[2, 3, 4, 5, 6])
     p.add_argument("--examples", type=int, default=16, help="training examples per view count")
-    p.add_argument("--factors", default="0.8:1.8:0.05", help="lo:hi:step (default %(default)s)")
+    p.add_argument("--factors", default="0.5:2:0.05", help="lo:hi:step (default %(default)s)")
     p.add_argument("--seed", type=int, default=1000, help="the examples' draw (default %(default)s)")
     args = p.parse_args(argv)
     try:
