@@ -45,8 +45,9 @@ class HeadConfig:
     mean_anchor: str = "center"
     # The head also reads how densely the context views cover what it renders: log(V / 2) of
     # the V context views, and for voxel heads log of the voxel's point count. Without it a
-    # head sizes its Gaussians for the mix of view counts it trained on: the shipped pair
-    # renders 2 views best with its Gaussians 1.3x larger, 6 views as they are (README).
+    # head sizes its Gaussians for the mix of view counts it trained on: trained on 2 to 6
+    # views, the 128² pair rendered 2 views best with its Gaussians 1.3x larger and 6 views
+    # as they were (README, "The Gaussians' size by the number of context views").
     density_inputs: bool = False
     # Multipliers of the Gaussians' scales by the number of context views V: entry i for
     # V = i + 2, the last for more views; () for none. A head trained on a mix of view counts
@@ -80,16 +81,16 @@ class GaussianHead(nn.Module):
         return dict(means=z(0, 3), opacities=z(0), sh=z(0, k, 3), scales=z(0, 3), quats=z(0, 4))
 
 
-def density_input_count(cfg: HeadConfig, voxel_aligned: bool) -> int:
-    """Input channels the head reads beyond the features: log(V / 2), and for voxel heads
-    log(points in the voxel)."""
-    return (1 + int(voxel_aligned)) if cfg.density_inputs else 0
+def density_input_count(enabled: bool, voxel_aligned: bool) -> int:
+    """Input channels a head reads beyond the features with ``HeadConfig.density_inputs``
+    ``enabled``: log(V / 2), and for voxel heads log(points in the voxel)."""
+    return (1 + int(voxel_aligned)) if enabled else 0
 
 
 def density_inputs(views: int, rows: int, dtype: torch.dtype,
                    counts: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """[rows, 1 or 2]: log(views / 2), then log(counts) where given (0 for 2 views and for
-    single-point voxels, so the head starts where training without them left it)."""
+    """[rows, 1 or 2]: log(views / 2), then log(counts) where given (both 0 for 2 views and
+    single-point voxels)."""
     cols = [torch.full((rows, 1), math.log(views / 2.0), dtype=dtype)]
     if counts is not None:
         cols.append(counts.to(dtype).clamp_min(1).log()[:, None])
@@ -126,7 +127,7 @@ def add_density_inputs(weights: Dict[str, torch.Tensor], kind: str,
     if name not in weights:
         raise ValueError(f"no {name} in these weights: not a volsplat-cl {kind} head")
     w = weights[name]
-    extra = density_input_count(HeadConfig(kind=kind, density_inputs=True), cls.voxel_aligned)
+    extra = density_input_count(True, cls.voxel_aligned)
     out = dict(weights)
     out[name] = torch.cat([w, w.new_zeros(w.shape[0], extra, *w.shape[2:])], 1)
     return out
@@ -144,7 +145,7 @@ class _VoxelHead(GaussianHead):
 
     def __init__(self, in_channels: int, cfg: HeadConfig):
         super().__init__(cfg)
-        extra = density_input_count(cfg, True)
+        extra = density_input_count(cfg.density_inputs, True)
         self.mlp = nn.Sequential(nn.Linear(in_channels + extra, cfg.hidden), nn.GELU(),
                                  nn.Linear(cfg.hidden, cfg.hidden), nn.GELU(),
                                  nn.Linear(cfg.hidden, self.out_dims))
@@ -218,7 +219,7 @@ class PixelAlignedHead(GaussianHead):
 
     def __init__(self, in_channels: int, cfg: HeadConfig):
         super().__init__(cfg)
-        extra = density_input_count(cfg, False)
+        extra = density_input_count(cfg.density_inputs, False)
         self.net = nn.Sequential(nn.Conv2d(in_channels + extra, cfg.hidden, 3, 1, 1), nn.GELU(),
                                  nn.Conv2d(cfg.hidden, cfg.hidden, 3, 1, 1), nn.GELU(),
                                  nn.Conv2d(cfg.hidden, 1 + 1 + 3 + 4 + 27, 1))
