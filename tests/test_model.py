@@ -475,3 +475,30 @@ def test_density_inputs_grown_into_trained_weights(head, tmp_path):
                                                  [0.0, math.log(8)]]))
     assert float(density_inputs(6, 1, torch.float32)[0, 0]) == pytest.approx(math.log(3))
     assert not (tmp_path / "x.pt").exists() and not (tmp_path / "again.pt").exists()
+
+
+def test_view_adjustments_scale_and_composite_the_gaussians():
+    """heads.adjust_gaussians: scales (covariances by the square) times the multiplier; an
+    opacity power p gives the opacity of p copies composited (for p = 2, o + o(1 - o)); tiny
+    opacities keep their relative precision, and the gradient stays finite at o = 1. The
+    tuples index by view count, the last entry for more views."""
+    from volsplat_cl.model.heads import HeadConfig, adjust_for_views, adjust_gaussians
+    o = torch.tensor([0.0, 1e-9, 0.3, 0.9, 1.0], dtype=torch.float64, requires_grad=True)
+    fields = dict(opacities=o, scales=torch.ones(5, 3, dtype=torch.float64),
+                  covars=torch.eye(3, dtype=torch.float64).expand(5, 3, 3))
+    two = adjust_gaussians(fields, 1.5, 2.0)
+    torch.testing.assert_close(two["scales"], fields["scales"] * 1.5)
+    torch.testing.assert_close(two["covars"], fields["covars"] * 2.25)
+    torch.testing.assert_close(two["opacities"][:4], (o + o * (1 - o))[:4].detach(),
+                               rtol=1e-12, atol=0)
+    assert float(two["opacities"][4].detach()) == pytest.approx(1.0, abs=1e-11)
+    adjust_gaussians(fields, 1.0, 0.5)["opacities"].sum().backward()
+    assert torch.isfinite(o.grad).all()
+    assert adjust_gaussians(fields)["opacities"] is o  # no adjustment, the same tensors
+    cfg = HeadConfig(kind="sh38", view_scales=(1.2, 1.0), view_opacities=(1.5, 1.25, 1.0))
+    for views, (s, p) in ((2, (1.2, 1.5)), (3, (1.0, 1.25)), (6, (1.0, 1.0))):
+        out = adjust_for_views(cfg, fields, views)
+        torch.testing.assert_close(out["scales"], fields["scales"] * s)
+        torch.testing.assert_close(out["opacities"], adjust_gaussians(fields, 1, p)["opacities"])
+    with pytest.raises(ValueError, match="view_opacities must be positive"):
+        HeadConfig(kind="sh38", view_opacities=(1.5, -1.0))

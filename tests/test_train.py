@@ -256,9 +256,10 @@ def test_candidate_cross_entropy_targets_the_two_nearest_candidates():
 
 def test_calibrate_view_scales_tool(one_scene, tmp_path, capsys):
     """tools/calibrate_view_scales.py on a short run's checkpoint: per view count the multiplier
-    of least training loss over the grid, the loss of every one recorded (and the chosen one is
-    the least of them), the override printed last; that override set on the model scales its
-    Gaussians by the entry for its view count; bad arguments give one line and status 2."""
+    and opacity power the descent ends at, the loss of every pair tried recorded (the chosen pair
+    is the least of them, and its grid neighbours were tried), the override printed last; that
+    override set on the model scales its Gaussians and raises its opacities by the entries for
+    its view count; bad arguments give one line and status 2."""
     import importlib.util
     import json
     import pathlib
@@ -275,15 +276,22 @@ def test_calibrate_view_scales_tool(one_scene, tmp_path, capsys):
     ck = str(tmp_path / "run" / "checkpoint.pt")
     out = tmp_path / "cal"
     assert tool.main([ck, "--data", one_scene, "--out", str(out), "--views", "2", "3",
-                      "--examples", "2", "--factors", "0.5:2:0.5"]) == 0
+                      "--examples", "2", "--factors", "0.5:2:0.5", "--powers", "0.5:1.5:0.5",
+                      "--rounds", "12"]) == 0  # 12 pairs: the descent has settled by then
     override = capsys.readouterr().out.strip().splitlines()[-1]
     rec = json.loads((out / "calibration.json").read_text())
-    assert rec["factors"] == [0.5, 1.0, 1.5, 2.0] and rec["views"] == [2, 3]
-    for v, best in zip(("2", "3"), rec["view_scales"]):
+    assert rec["factors"] == [0.5, 1.0, 1.5, 2.0] and rec["powers"] == [0.5, 1.0, 1.5]
+    assert rec["views"] == [2, 3]
+    for v, f, p in zip(("2", "3"), rec["view_scales"], rec["view_opacities"]):
         losses = rec["loss"][v]
-        assert losses[f"{best:g}"] == min(losses.values())
+        assert losses[f"{f:g}:{p:g}"] == min(losses.values())
+        fs, ps = rec["factors"], rec["powers"]
+        for g, x, key in ((fs, f, lambda y: f"{y:g}:{p:g}"), (ps, p, lambda y: f"{f:g}:{y:g}")):
+            i = g.index(x)
+            assert all(key(g[j]) in losses for j in (i - 1, i + 1) if 0 <= j < len(g))
     assert override == rec["override"] and override.startswith("head.view_scales=")
-    plain = load_model(ck, "head.view_scales=").model
+    assert ",head.view_opacities=" in override
+    plain = load_model(ck, "head.view_scales=,head.view_opacities=").model
     scaled = load_model(ck, override).model
     images, Ks, viewmats = (torch.rand(1, 3, 3, 32, 32), torch.tensor(
         [[[28.8, 0, 16], [0, 28.8, 16], [0, 0, 1.0]]]).repeat(1, 3, 1, 1), torch.eye(4).repeat(1, 3, 1, 1))
@@ -293,8 +301,11 @@ def test_calibrate_view_scales_tool(one_scene, tmp_path, capsys):
         a = plain(images, Ks, viewmats, near, far)
         b = scaled(images, Ks, viewmats, near, far)
     torch.testing.assert_close(b.scales, a.scales * rec["view_scales"][1])  # V = 3
+    p3 = rec["view_opacities"][1]
+    torch.testing.assert_close(b.opacities, 1 - (1 - a.opacities) ** p3)
     torch.testing.assert_close(b.means, a.means)
-    for bad in (["--factors", "2:1:0.5"], ["--views", "2", "4"], ["--examples", "0"]):
+    for bad in (["--factors", "2:1:0.5"], ["--powers", "none"], ["--views", "2", "4"],
+                ["--examples", "0"], ["--rounds", "0"]):
         capsys.readouterr()
         assert tool.main([ck, "--data", one_scene, "--out", str(out)] + bad) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1

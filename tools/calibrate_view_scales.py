@@ -1,18 +1,27 @@
-"""Fit a checkpoint's Gaussian scale multipliers per context-view count (``head.view_scales``)
-to its own training loss on training examples.
+"""Fit a checkpoint's Gaussian scale multipliers and opacity powers per context-view count
+(``head.view_scales``, ``head.view_opacities``) to its own training loss on training examples.
 
-A head trained on a mix of view counts (2 to 6 in the shipped recipe) sizes its Gaussians for
-the mix: with 2 views, whose points cover a surface sparsely, larger Gaussians close the gaps;
-with 6, the trained sizes fit. For each count V this encodes ``--examples`` training examples
-with V context views (drawn as the training run drew them: its gaps, seed ``--seed``, no flips
-or augmentation), renders their targets with every multiplier of ``--factors``, and takes the
-one with the least loss (the run's MSE + lpips_weight x LPIPS). Nothing of an evaluation split
-is read.
+A head trained on a mix of view counts (2 to 6 in the shipped recipe) sizes its Gaussians and
+sets their opacities for the mix: with 2 views, whose points cover a surface sparsely, larger and
+more opaque Gaussians close the gaps; with 6, the trained ones fit. For each count V this encodes
+``--examples`` training examples with V context views (drawn as the training run drew them: its
+gaps, seed ``--seed``, no flips or augmentation) and renders their targets with multipliers of
+``--factors`` and powers of ``--powers`` (opacity o -> 1 - (1 - o)^p), each pair's loss the
+run's MSE + lpips_weight x LPIPS. From the grid points nearest (1, 1) it descends along the
+multipliers at the current power, then along the powers at the new multiplier (a step to the
+lower-loss grid neighbour until neither is lower), for at most ``--rounds`` rounds or until a
+round moves nothing. One round (the default) fits the multipliers at the trained opacities,
+then the powers at those multipliers; more rounds slide along a valley where a smaller
+multiplier and a larger power give nearly the same training loss (the 128² pair: within 0.5 %
+over 0.2 of multiplier), which 24 examples do not pin down, and held up worse on the
+validation split. Nothing of an evaluation split is read. ``--powers 1`` fits the multipliers
+alone.
 
     python tools/calibrate_view_scales.py CKPT --data data/train128 --out runs/calib_sh38
-    python tools/export_checkpoint.py CKPT CKPT --model-overrides head.view_scales=1.3:1.15:...
+    python tools/export_checkpoint.py CKPT CKPT \
+        --model-overrides head.view_scales=1.3:1.15:...,head.view_opacities=1.5:1.25:...
 
-Writes OUT/calibration.json (the loss of every multiplier and count) and prints the override.
+Writes OUT/calibration.json (the loss of every pair tried, per count) and prints the override.
 """
 import argparse
 import dataclasses
@@ -28,21 +37,55 @@ from volsplat_cl.config import restore  # noqa: E402
 from volsplat_cl.host_memory import retain_freed_host_memory  # noqa: E402
 from volsplat_cl.inference import load_model  # noqa: E402
 from volsplat_cl.io import write_json  # noqa: E402
-from volsplat_cl.model.heads import scale_gaussians  # noqa: E402
+from volsplat_cl.model.heads import adjust_gaussians  # noqa: E402
 from volsplat_cl.train import StepExamples, TrainConfig, _collate, compute_loss  # noqa: E402
 
 
-def factor_grid(text: str):
-    """"lo:hi:step" -> [lo, lo + step, ..., hi]."""
-    lo, hi, step = (float(x) for x in text.split(":"))
+def value_grid(text: str, flag: str):
+    """"lo:hi:step" -> [lo, lo + step, ..., hi]; a single number -> [it]."""
+    parts = text.split(":")
+    if len(parts) == 1:
+        parts = [parts[0], parts[0], "1"]
+    try:
+        lo, hi, step = (float(x) for x in parts)
+    except ValueError:
+        raise ValueError(f"{flag} must be lo:hi:step or one number, got {text!r}") from None
     if not (0 < lo <= hi and step > 0):
-        raise ValueError(f"--factors must be lo:hi:step with 0 < lo <= hi, step > 0, got {text!r}")
+        raise ValueError(f"{flag} must be lo:hi:step with 0 < lo <= hi, step > 0, got {text!r}")
     n = int(round((hi - lo) / step))
     return [round(lo + i * step, 6) for i in range(n + 1)]
 
 
-def calibrate(ckpt: str, data: str, views, examples: int, factors, seed: int):
-    loaded = load_model(ckpt, "head.view_scales=")  # the head's own sizes
+def _encode(model, example):
+    """The example's batch, its Gaussians and their fields."""
+    batch = _collate([example])
+    ctx = batch["context"]
+    with torch.no_grad():
+        g = model(ctx["images"], ctx["Ks"], ctx["viewmats"], ctx["near"][:, 0], ctx["far"][:, 0])
+    fields = {k: getattr(g, k) for k in ("means", "opacities", "sh", "scales", "quats", "covars")
+              if getattr(g, k) is not None}
+    return batch, g, fields
+
+
+def _nearest(grid, value: float) -> float:
+    return min(grid, key=lambda x: abs(x - value))
+
+
+def _descend(grid, start: float, loss) -> float:
+    """From ``start``, step to the grid neighbour of lower loss until neither is lower: a few
+    evaluations instead of the grid, and the grid's minimum where the loss has one valley along
+    it (every curve of the shipped pair's exhaustive fits had)."""
+    i = grid.index(start)
+    while True:
+        lower = [j for j in (i - 1, i + 1) if 0 <= j < len(grid) and loss(grid[j]) < loss(grid[i])]
+        if not lower:
+            return grid[i]
+        i = min(lower, key=lambda j: loss(grid[j]))
+
+
+def calibrate(ckpt: str, data: str, views, examples: int, factors, powers, seed: int,
+              rounds: int):
+    loaded = load_model(ckpt, "head.view_scales=,head.view_opacities=")  # the head's own
     model = loaded.model.eval()
     train_cfg = restore(TrainConfig, read_checkpoint(ckpt)["train_config"], "train_config")
     table = {}
@@ -50,25 +93,34 @@ def calibrate(ckpt: str, data: str, views, examples: int, factors, seed: int):
         cfg = dataclasses.replace(train_cfg, data=data, context_views=v, context_views_max=0,
                                   depth_weight=0.0, seed=seed, near_far_jitter=1.0)
         ds = StepExamples(cfg, stage="val")
-        losses = {f: 0.0 for f in factors}
-        for e in range(examples):
-            batch = _collate([ds[e]])
-            ctx, tgt = batch["context"], batch["target"]
-            with torch.no_grad():
-                g = model(ctx["images"], ctx["Ks"], ctx["viewmats"], ctx["near"][:, 0],
-                          ctx["far"][:, 0])
-                h, w = tgt["images"].shape[-2:]
-                fields = {k: getattr(g, k) for k in ("means", "opacities", "sh", "scales",
-                                                     "quats", "covars") if getattr(g, k) is not None}
-                for f in factors:
-                    scaled = dataclasses.replace(g, **scale_gaussians(fields, f))
-                    pred, _ = model.render(scaled, tgt["viewmats"], tgt["Ks"], h, w)
-                    loss, _ = compute_loss(cfg, pred, batch, {})
-                    losses[f] += float(loss) / examples
-        best = min(losses, key=losses.get)
+        encoded = [_encode(model, ds[e]) for e in range(examples)]
+        losses = {}
+
+        def loss_of(f, p):
+            if (f, p) not in losses:
+                total = 0.0
+                for batch, g, fields in encoded:
+                    tgt = batch["target"]
+                    h, w = tgt["images"].shape[-2:]
+                    with torch.no_grad():
+                        adjusted = dataclasses.replace(g, **adjust_gaussians(fields, f, p))
+                        pred, _ = model.render(adjusted, tgt["viewmats"], tgt["Ks"], h, w)
+                        loss, _ = compute_loss(cfg, pred, batch, {})
+                    total += float(loss)
+                losses[(f, p)] = total / examples
+            return losses[(f, p)]
+
+        f, p = _nearest(factors, 1.0), _nearest(powers, 1.0)
+        for _ in range(rounds):
+            new_f = _descend(factors, f, lambda x: loss_of(x, p))
+            new_p = _descend(powers, p, lambda x: loss_of(new_f, x))
+            if (new_f, new_p) == (f, p):
+                break
+            f, p = new_f, new_p
+        best = (f, p)
         table[v] = {"best": best, "loss": losses}
-        print(f"V={v}: best x{best} (loss {losses[best]:.5f}; x1: {losses.get(1.0, float('nan')):.5f})",
-              flush=True)
+        print(f"V={v}: best x{best[0]:g}, power {best[1]:g} (loss {losses[best]:.5f}; "
+              f"x1, power 1: {losses.get((1.0, 1.0), float('nan')):.5f})", flush=True)
     return table
 
 
@@ -79,28 +131,41 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--views", type=int, nargs="+", default=[2, 3, 4, 5, 6])
     p.add_argument("--examples", type=int, default=16, help="training examples per view count")
-    p.add_argument("--factors", default="0.5:2:0.05", help="lo:hi:step (default %(default)s)")
+    p.add_argument("--factors", default="0.5:2:0.05",
+                   help="scale multipliers, lo:hi:step (default %(default)s)")
+    p.add_argument("--powers", default="0.5:2.5:0.25",
+                   help="opacity powers, lo:hi:step or 1 for none (default %(default)s)")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="rounds of the search over both grids (default %(default)s)")
     p.add_argument("--seed", type=int, default=1000, help="the examples' draw (default %(default)s)")
     args = p.parse_args(argv)
     try:
-        factors = factor_grid(args.factors)
+        factors = value_grid(args.factors, "--factors")
+        powers = value_grid(args.powers, "--powers")
         views = sorted(set(args.views))
         if views[0] < 2 or views != list(range(2, views[-1] + 1)):
             raise ValueError(f"--views must be 2, 3, ... without gaps, got {args.views}")
         if args.examples < 1:
             raise ValueError(f"--examples must be positive, got {args.examples}")
+        if args.rounds < 1:
+            raise ValueError(f"--rounds must be positive, got {args.rounds}")
         retain_freed_host_memory()
-        table = calibrate(args.checkpoint, args.data, views, args.examples, factors, args.seed)
+        table = calibrate(args.checkpoint, args.data, views, args.examples, factors, powers,
+                          args.seed, args.rounds)
     except (ValueError, CheckpointError, FileNotFoundError) as e:  # one line, exit status 2
         print(f"calibrate_view_scales: error: {e}", file=sys.stderr)
         return 2
-    scales = [table[v]["best"] for v in views]
-    override = "head.view_scales=" + ":".join(f"{f:g}" for f in scales)
+    scales = [table[v]["best"][0] for v in views]
+    opacities = [table[v]["best"][1] for v in views]
+    override = ("head.view_scales=" + ":".join(f"{f:g}" for f in scales)
+                + ",head.view_opacities=" + ":".join(f"{p:g}" for p in opacities))
     write_json(str(pathlib.Path(args.out) / "calibration.json"),
                {"checkpoint": args.checkpoint, "data": args.data, "examples": args.examples,
-                "seed": args.seed, "factors": factors, "views": views,
-                "view_scales": scales, "override": override,
-                "loss": {str(v): {f"{f:g}": table[v]["loss"][f] for f in factors} for v in views}})
+                "seed": args.seed, "factors": factors, "powers": powers, "rounds": args.rounds,
+                "views": views, "view_scales": scales, "view_opacities": opacities,
+                "override": override,
+                "loss": {str(v): {f"{f:g}:{p:g}": loss for (f, p), loss in table[v]["loss"].items()}
+                         for v in views}})
     print(override)
     return 0
 

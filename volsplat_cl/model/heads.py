@@ -54,13 +54,19 @@ class HeadConfig:
     # sizes its Gaussians for the mix; tools/calibrate_view_scales.py fits these to the
     # training loss on training examples of each count.
     view_scales: Tuple[float, ...] = ()
+    # Opacity powers by the number of context views, indexed as view_scales: each opacity o
+    # becomes 1 - (1 - o)^p, the opacity of p copies composited (p > 1 more opaque); () for
+    # none. Fitted with the view scales, jointly (tools/calibrate_view_scales.py).
+    view_opacities: Tuple[float, ...] = ()
 
     def __post_init__(self):
         if self.kind not in HEADS:
             raise ValueError(f"head kind must be one of {tuple(HEADS)}, got {self.kind!r}")
-        self.view_scales = tuple(float(f) for f in self.view_scales)
-        if not all(math.isfinite(f) and f > 0 for f in self.view_scales):
-            raise ValueError(f"head view_scales must be positive numbers, got {self.view_scales}")
+        for name in ("view_scales", "view_opacities"):
+            values = tuple(float(f) for f in getattr(self, name))
+            if not all(math.isfinite(f) and f > 0 for f in values):
+                raise ValueError(f"head {name} must be positive numbers, got {values}")
+            setattr(self, name, values)
         if self.mean_anchor not in MEAN_ANCHORS:
             raise ValueError(f"head mean_anchor must be one of {MEAN_ANCHORS}, got "
                              f"{self.mean_anchor!r}")
@@ -97,24 +103,45 @@ def density_inputs(views: int, rows: int, dtype: torch.dtype,
     return torch.cat(cols, 1)
 
 
+def _for_views(values: Tuple[float, ...], views: int) -> float:
+    """The entry of a per-view-count tuple (V = 2, 3, ..., the last for more) for ``views``
+    context views; 1 for an empty tuple."""
+    if not values:
+        return 1.0
+    return values[min(max(views, 2) - 2, len(values) - 1)]
+
+
 def view_scale(cfg: HeadConfig, views: int) -> float:
     """The scale multiplier of ``cfg.view_scales`` for ``views`` context views (1 without)."""
-    if not cfg.view_scales:
-        return 1.0
-    return cfg.view_scales[min(max(views, 2) - 2, len(cfg.view_scales) - 1)]
+    return _for_views(cfg.view_scales, views)
 
 
-def scale_gaussians(fields: Dict[str, torch.Tensor], factor: float) -> Dict[str, torch.Tensor]:
-    """A head's output with every Gaussian ``factor`` times as large (scales, or covariances by
-    its square)."""
-    if factor == 1.0:
-        return fields
+def view_opacity_power(cfg: HeadConfig, views: int) -> float:
+    """The opacity power of ``cfg.view_opacities`` for ``views`` context views (1 without)."""
+    return _for_views(cfg.view_opacities, views)
+
+
+def adjust_gaussians(fields: Dict[str, torch.Tensor], scale: float = 1.0,
+                     opacity_power: float = 1.0) -> Dict[str, torch.Tensor]:
+    """A head's output with every Gaussian ``scale`` times as large (scales, or covariances by
+    its square) and every opacity o as 1 - (1 - o)^opacity_power."""
     out = dict(fields)
-    if "scales" in out:
-        out["scales"] = out["scales"] * factor
-    if "covars" in out:
-        out["covars"] = out["covars"] * factor ** 2
+    if scale != 1.0:
+        if "scales" in out:
+            out["scales"] = out["scales"] * scale
+        if "covars" in out:
+            out["covars"] = out["covars"] * scale ** 2
+    if opacity_power != 1.0:
+        # log1p keeps small opacities exact; the clamp keeps the gradient finite at o = 1
+        o = out["opacities"].clamp(max=1.0 - 1e-6)
+        out["opacities"] = -torch.expm1(opacity_power * torch.log1p(-o))
     return out
+
+
+def adjust_for_views(cfg: HeadConfig, fields: Dict[str, torch.Tensor],
+                     views: int) -> Dict[str, torch.Tensor]:
+    """``fields`` with the view scale and opacity power of ``cfg`` for ``views`` context views."""
+    return adjust_gaussians(fields, view_scale(cfg, views), view_opacity_power(cfg, views))
 
 
 def add_density_inputs(weights: Dict[str, torch.Tensor], kind: str,

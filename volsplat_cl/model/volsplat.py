@@ -17,7 +17,7 @@ from .backbone import Backbone, BackboneConfig
 from .depth import DepthConfig, DepthPredictor
 from .gaussians import Gaussians
 from .geometry import unproject_depth
-from .heads import HEADS, HeadConfig, density_inputs, scale_gaussians, view_scale
+from .heads import HEADS, HeadConfig, adjust_for_views, density_inputs
 from .layout import cat_channels_last
 from .lifting import LiftConfig, Lifter
 from .unet import SparseUNet, SparseUNetConfig
@@ -151,7 +151,7 @@ class VolSplat(nn.Module):
                     dens = density_inputs(v, n, pix.dtype).view(n, 1, 1, 1).expand(n, 1, H, W)
                     pix = cat_channels_last([pix, dens])
                 out = self.head(pix, images.flatten(0, 1), depth, points, dirs, depth / focal)
-                out = scale_gaussians(out, view_scale(self.head.cfg, v))
+                out = adjust_for_views(self.head.cfg, out, v)
                 batch = torch.arange(b).repeat_interleave(v * H * W)
                 g = Gaussians(batch_index=batch, batch_size=b, **out)
         else:
@@ -176,7 +176,7 @@ class VolSplat(nn.Module):
                             v, refined.shape[0], refined.dtype, grid.counts)], 1)
                     out = self.head(refined, anchors.to(refined.dtype), voxel_rgb,
                                     grid.voxel_size)
-                    out = scale_gaussians(out, view_scale(self.head.cfg, v))
+                    out = adjust_for_views(self.head.cfg, out, v)
                     g = Gaussians(batch_index=grid.coords[:, 0].long(), batch_size=b, **out)
         return (g, aux) if return_aux else g
 
