@@ -111,16 +111,6 @@ def _for_views(values: Tuple[float, ...], views: int) -> float:
     return values[min(max(views, 2) - 2, len(values) - 1)]
 
 
-def view_scale(cfg: HeadConfig, views: int) -> float:
-    """The scale multiplier of ``cfg.view_scales`` for ``views`` context views (1 without)."""
-    return _for_views(cfg.view_scales, views)
-
-
-def view_opacity_power(cfg: HeadConfig, views: int) -> float:
-    """The opacity power of ``cfg.view_opacities`` for ``views`` context views (1 without)."""
-    return _for_views(cfg.view_opacities, views)
-
-
 def adjust_gaussians(fields: Dict[str, torch.Tensor], scale: float = 1.0,
                      opacity_power: float = 1.0) -> Dict[str, torch.Tensor]:
     """A head's output with every Gaussian ``scale`` times as large (scales, or covariances by
@@ -141,7 +131,8 @@ def adjust_gaussians(fields: Dict[str, torch.Tensor], scale: float = 1.0,
 def adjust_for_views(cfg: HeadConfig, fields: Dict[str, torch.Tensor],
                      views: int) -> Dict[str, torch.Tensor]:
     """``fields`` with the view scale and opacity power of ``cfg`` for ``views`` context views."""
-    return adjust_gaussians(fields, view_scale(cfg, views), view_opacity_power(cfg, views))
+    return adjust_gaussians(fields, _for_views(cfg.view_scales, views),
+                            _for_views(cfg.view_opacities, views))
 
 
 def add_density_inputs(weights: Dict[str, torch.Tensor], kind: str,
