@@ -502,3 +502,44 @@ def test_view_adjustments_scale_and_composite_the_gaussians():
         torch.testing.assert_close(out["opacities"], adjust_gaussians(fields, 1, p)["opacities"])
     with pytest.raises(ValueError, match="view_opacities must be positive"):
         HeadConfig(kind="sh38", view_opacities=(1.5, -1.0))
+
+
+def test_colour_residual_weight_blends_the_dc_between_input_and_learned():
+    """adjust_gaussians' colour_residual w: the DC becomes sh_input + w (sh_dc - sh_input) (0 the
+    input colour alone, 1 as trained), higher SH orders untouched, sh_input always consumed;
+    heads with a residual return sh_input, and the model's Gaussians follow the configured
+    weight per view count."""
+    from volsplat_cl.model.heads import HeadConfig, adjust_for_views, adjust_gaussians
+    gen = torch.Generator().manual_seed(5)
+    sh = torch.randn(7, 9, 3, generator=gen, dtype=torch.float64)
+    base = torch.randn(7, 3, generator=gen, dtype=torch.float64)
+    fields = dict(opacities=torch.rand(7, dtype=torch.float64), sh=sh, sh_input=base)
+    for w in (0.0, 0.25, 1.0, 1.5):
+        out = adjust_gaussians(fields, colour_residual=w)
+        assert "sh_input" not in out
+        torch.testing.assert_close(out["sh"][:, 0], base + w * (sh[:, 0] - base), rtol=1e-12, atol=0)
+        torch.testing.assert_close(out["sh"][:, 1:], sh[:, 1:])
+    cfg = HeadConfig(kind="sh38", view_colour_residuals=(0.0, 0.5))
+    torch.testing.assert_close(adjust_for_views(cfg, fields, 2)["sh"][:, 0], base)
+    torch.testing.assert_close(adjust_for_views(cfg, fields, 6)["sh"][:, 0], 0.5 * (base + sh[:, 0]))
+    with pytest.raises(ValueError, match="view_colour_residuals must be numbers >= 0"):
+        HeadConfig(kind="sh38", view_colour_residuals=(-0.5,))
+    # both heads with a residual: at weight 0 the DC is the input colour exactly
+    from volsplat_cl.gaussian_math import rgb_to_sh0
+    from volsplat_cl.model.volsplat import VolSplat, VolSplatConfig
+    images = torch.rand(1, 2, 3, 32, 32, generator=gen)
+    Ks = torch.tensor([[28.8, 0, 16], [0, 28.8, 16], [0, 0, 1.0]]).repeat(1, 2, 1, 1)
+    viewmats = torch.eye(4).repeat(1, 2, 1, 1)
+    viewmats[0, 1, 0, 3] = -0.1
+    near, far = torch.tensor([0.5]), torch.tensor([10.0])
+    for head in ("sh38", "pixel_aligned"):
+        mcfg = VolSplatConfig.preset("cpu-small", head)
+        mcfg.lift.voxel_size = 0.25
+        mcfg.head.view_colour_residuals = (0.0,)
+        torch.manual_seed(0)
+        model = VolSplat(mcfg).eval()
+        with torch.no_grad():
+            torch.nn.init.normal_(model.head.mlp[-1].weight if head == "sh38" else model.head.net[-1].weight)
+            g, aux = model(images, Ks, viewmats, near, far, return_aux=True)
+        torch.testing.assert_close(g.sh[:, 0], aux["head_fields"]["sh_input"])
+        assert float((aux["head_fields"]["sh"][:, 0] - g.sh[:, 0]).abs().max()) > 1e-2

@@ -1,6 +1,7 @@
 """Training: overfitting one scene lowers the loss, resume continues exactly, flips are
 consistent, and 2-process DDP averages gradients as one process on the union batch does."""
 import dataclasses
+import math
 import os
 import socket
 
@@ -12,9 +13,10 @@ from volsplat_cl.config import apply_overrides
 from volsplat_cl.data import packaged_test_split, read_raw_chunk, write_index, write_re10k_chunk
 from volsplat_cl.model.geometry import unproject_depth
 from volsplat_cl.model.volsplat import VolSplatConfig
-from volsplat_cl.train import (StepExamples, TrainConfig, _collate, _RankSlots,
+from volsplat_cl.train import (CONSISTENCY_BAND, StepExamples, TrainConfig, _collate, _RankSlots,
                                build_model, candidate_cross_entropy, check_config, compute_loss,
-                               flip_views, photometric_jitter, render_targets, train)
+                               flip_views, multiview_depth_consistency, photometric_jitter,
+                               render_targets, train)
 
 
 def _tiny(**overrides) -> TrainConfig:
@@ -83,6 +85,53 @@ def test_flip_keeps_geometry_consistent():
     torch.testing.assert_close(mirrored[..., 0][ok], (w - views["uv01"][..., 0])[ok], atol=2e-3,
                                rtol=0)
     torch.testing.assert_close(mirrored[..., 1][ok], views["uv01"][..., 1][ok], atol=2e-3, rtol=0)
+
+
+def _plane_pair(dtype=torch.float64):
+    """Two cameras 0.2 apart sideways, both facing the plane z = 3: both true depths are 3."""
+    k = torch.tensor([[40.0, 0, 16], [0, 40.0, 16], [0, 0, 1]], dtype=dtype)
+    mats = torch.eye(4, dtype=dtype).repeat(2, 1, 1)
+    mats[1, 0, 3] = -0.2  # world-to-camera: camera 1 sits at x = +0.2
+    return torch.full((1, 2, 32, 32), 3.0, dtype=dtype), k.repeat(1, 2, 1, 1), mats[None]
+
+
+def test_depth_consistency_is_zero_when_views_agree_and_the_log_ratio_when_not():
+    depth, ks, mats = _plane_pair()
+    # agreeing views: every pair lands on a constant map, so bilinear reads are exact
+    assert float(multiview_depth_consistency(depth, ks, mats)) < 1e-12
+    # view 0 10 % too far: z_01 = 3.3 against 3, and z_10 = 3 against 3.3 (a sideways baseline
+    # keeps z): every counted pixel contributes log 1.1, in both directions
+    scaled = depth.clone()
+    scaled[:, 0] *= 1.1
+    torch.testing.assert_close(multiview_depth_consistency(scaled, ks, mats),
+                               torch.tensor(math.log(1.1), dtype=torch.float64), rtol=1e-9, atol=0)
+    # beyond the band (an occlusion, or a gross error) nothing counts: no gradient either
+    far = depth.clone().requires_grad_(True)
+    far_scaled = far * torch.tensor([CONSISTENCY_BAND * 1.05, 1.0], dtype=torch.float64)[:, None, None]
+    loss = multiview_depth_consistency(far_scaled, ks, mats)
+    loss.backward()
+    assert float(loss.detach()) == 0.0 and float(far.grad.abs().sum()) == 0.0
+
+
+def test_depth_consistency_gradient_pulls_the_views_together():
+    """A step against the gradient lowers the loss and moves view 0's too-far depth nearer and
+    view 1's farther; the rooms' true depth scores far below a 5 % disagreement."""
+    depth, ks, mats = _plane_pair()
+    d = depth.clone()
+    d[:, 0] *= 1.05
+    d.requires_grad_(True)
+    loss = multiview_depth_consistency(d, ks, mats)
+    loss.backward()
+    assert float(d.grad[:, 0].sum()) > 0 > float(d.grad[:, 1].sum())
+    with torch.no_grad():
+        assert float(multiview_depth_consistency(d - 0.05 * d.grad / d.grad.abs().max(), ks, mats)) < float(loss.detach())
+    views = StepExamples(_tiny(data=str(packaged_test_split()), depth_weight=1.0, flip=False))[0]["context"]
+    true = multiview_depth_consistency(views["depths"][None], views["Ks"][None], views["viewmats"][None])
+    off = views["depths"].clone()
+    off[0] *= 1.05
+    wrong = multiview_depth_consistency(off[None], views["Ks"][None], views["viewmats"][None])
+    # true depth: the bilinear reads across depth edges only (measured 0.004 at 32x32)
+    assert float(true) < 0.5 * float(wrong), (float(true), float(wrong))
 
 
 def _free_port() -> int:
@@ -255,11 +304,12 @@ def test_candidate_cross_entropy_targets_the_two_nearest_candidates():
 
 
 def test_calibrate_view_scales_tool(one_scene, tmp_path, capsys):
-    """tools/calibrate_view_scales.py on a short run's checkpoint: per view count the multiplier
-    and opacity power the descent ends at, the loss of every pair tried recorded (the chosen pair
-    is the least of them, and its grid neighbours were tried), the override printed last; that
-    override set on the model scales its Gaussians and raises its opacities by the entries for
-    its view count; bad arguments give one line and status 2."""
+    """tools/calibrate_view_scales.py on a short run's checkpoint: per view count the multiplier,
+    opacity power and colour residual weight the descent ends at, the loss of every triple tried
+    recorded (the chosen one is the least of them, and its grid neighbours along each axis were
+    tried), the override printed last; that override set on the model scales its Gaussians,
+    raises its opacities and weighs its DC residual by the entries for its view count; bad
+    arguments give one line and status 2."""
     import importlib.util
     import json
     import pathlib
@@ -277,21 +327,24 @@ def test_calibrate_view_scales_tool(one_scene, tmp_path, capsys):
     out = tmp_path / "cal"
     assert tool.main([ck, "--data", one_scene, "--out", str(out), "--views", "2", "3",
                       "--examples", "2", "--factors", "0.5:2:0.5", "--powers", "0.5:1.5:0.5",
-                      "--rounds", "12"]) == 0  # 12 pairs: the descent has settled by then
+                      "--residuals", "0:1:0.5", "--rounds", "12"]) == 0  # settled by then
     override = capsys.readouterr().out.strip().splitlines()[-1]
     rec = json.loads((out / "calibration.json").read_text())
     assert rec["factors"] == [0.5, 1.0, 1.5, 2.0] and rec["powers"] == [0.5, 1.0, 1.5]
-    assert rec["views"] == [2, 3]
-    for v, f, p in zip(("2", "3"), rec["view_scales"], rec["view_opacities"]):
+    assert rec["residuals"] == [0.0, 0.5, 1.0] and rec["views"] == [2, 3]
+    for v, f, p, r in zip(("2", "3"), rec["view_scales"], rec["view_opacities"],
+                          rec["view_colour_residuals"]):
         losses = rec["loss"][v]
-        assert losses[f"{f:g}:{p:g}"] == min(losses.values())
-        fs, ps = rec["factors"], rec["powers"]
-        for g, x, key in ((fs, f, lambda y: f"{y:g}:{p:g}"), (ps, p, lambda y: f"{f:g}:{y:g}")):
+        assert losses[f"{f:g}:{p:g}:{r:g}"] == min(losses.values())
+        fs, ps, rs = rec["factors"], rec["powers"], rec["residuals"]
+        for g, x, key in ((fs, f, lambda y: f"{y:g}:{p:g}:{r:g}"),
+                          (ps, p, lambda y: f"{f:g}:{y:g}:{r:g}"),
+                          (rs, r, lambda y: f"{f:g}:{p:g}:{y:g}")):
             i = g.index(x)
             assert all(key(g[j]) in losses for j in (i - 1, i + 1) if 0 <= j < len(g))
     assert override == rec["override"] and override.startswith("head.view_scales=")
-    assert ",head.view_opacities=" in override
-    plain = load_model(ck, "head.view_scales=,head.view_opacities=").model
+    assert ",head.view_opacities=" in override and ",head.view_colour_residuals=" in override
+    plain = load_model(ck, tool._IDENTITY).model
     scaled = load_model(ck, override).model
     images, Ks, viewmats = (torch.rand(1, 3, 3, 32, 32), torch.tensor(
         [[[28.8, 0, 16], [0, 28.8, 16], [0, 0, 1.0]]]).repeat(1, 3, 1, 1), torch.eye(4).repeat(1, 3, 1, 1))
@@ -304,8 +357,17 @@ def test_calibrate_view_scales_tool(one_scene, tmp_path, capsys):
     p3 = rec["view_opacities"][1]
     torch.testing.assert_close(b.opacities, 1 - (1 - a.opacities) ** p3)
     torch.testing.assert_close(b.means, a.means)
+    # the DC: the input colour's plus the weight times the residual, the residual read from a
+    # model whose weight is 0 (the input colour alone); higher SH orders untouched
+    base = load_model(ck, tool._IDENTITY.replace("residuals=", "residuals=0")).model
+    with torch.no_grad():
+        c = base(images, Ks, viewmats, near, far)
+    r3 = rec["view_colour_residuals"][1]
+    torch.testing.assert_close(b.sh[:, 0], c.sh[:, 0] + r3 * (a.sh[:, 0] - c.sh[:, 0]))
+    torch.testing.assert_close(b.sh[:, 1:], a.sh[:, 1:])
     for bad in (["--factors", "2:1:0.5"], ["--powers", "none"], ["--views", "2", "4"],
-                ["--examples", "0"], ["--rounds", "0"]):
+                ["--examples", "0"], ["--rounds", "0"], ["--residuals=-0.5:1:0.5"],
+                ["--powers", "0:1:0.5"]):
         capsys.readouterr()
         assert tool.main([ck, "--data", one_scene, "--out", str(out)] + bad) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import random
 import time
@@ -31,6 +32,7 @@ from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig
 from .data.dataset import ChunkCache, make_example
 from .inference import checkpoint_config
 from .io import atomic_output, write_json
+from .model.geometry import unproject_depth
 from .model.volsplat import VolSplat, VolSplatConfig
 from .runtime import BACKENDS, backend_scope
 
@@ -67,6 +69,10 @@ class TrainConfig:
     # each L1 depth term: the soft-argmax alone lets the softmax saturate on one candidate, its
     # gradient vanish, and the refinement learn depth from appearance instead (it did, at lr 1e-3)
     depth_ce_weight: float = 0.1
+    # multi-view depth consistency, no ground truth: each context view's depth against every
+    # other's where its points land in that view within a factor CONSISTENCY_BAND (larger gaps
+    # are occlusions). Points of different views that agree to within a voxel share it.
+    depth_consistency_weight: float = 0.0
     flip: bool = True
     photometric_aug: bool = False        # per context view: exposure, white balance, gamma, noise, blur
     stage: str = "full"                  # "full": Gaussians and renders; "depth": depth stages alone
@@ -252,6 +258,11 @@ def compute_loss(cfg: TrainConfig, pred: torch.Tensor, batch: dict, aux: dict):
         loss = loss + cfg.depth_weight * dl
         parts["depth"] = dl.detach()
         parts["depth_ce"] = ce.detach()
+    if cfg.depth_consistency_weight > 0:
+        ctx = batch["context"]
+        dc = multiview_depth_consistency(aux["depth"], ctx["Ks"], ctx["viewmats"])
+        loss = loss + cfg.depth_consistency_weight * dc
+        parts["depth_consistency"] = dc.detach()
     with torch.no_grad():
         parts["psnr"] = -10 * torch.log10(F.mse_loss(pred.clamp(0, 1), gt).clamp_min(1e-10))
     return loss, parts
@@ -266,6 +277,46 @@ def inverse_depth_l1(pred: torch.Tensor, gt: torch.Tensor):
     p, g = pred[valid], gt[valid]
     l1 = (1.0 / p - 1.0 / g).abs().mean()
     return l1, ((p - g).abs() / g).mean().detach()
+
+
+# depth ratios beyond this between a view's point and the other view's depth where it lands are
+# taken for occlusions (or gross errors) and left out of the consistency loss
+CONSISTENCY_BAND = 1.25
+
+
+def multiview_depth_consistency(depth: torch.Tensor, Ks: torch.Tensor,
+                                viewmats: torch.Tensor) -> torch.Tensor:
+    """Mean |log z_ab - log d_b(u_ab)| over ordered pairs of views (a, b): z_ab is the depth in
+    view b of view a's pixel unprojected with its depth, d_b(u_ab) view b's depth bilinearly
+    read where that point lands. Pairs count where the point lands inside b in front of its
+    camera and the ratio is within CONSISTENCY_BAND. depth [B,V,H,W], Ks [B,V,3,3] (pixels of
+    the depth map), viewmats [B,V,4,4] world-to-camera; differentiable in both depths."""
+    b, v, h, w = depth.shape
+    points = unproject_depth(depth, Ks, viewmats)  # [B,V,H,W,3]
+    total = depth.new_zeros(())
+    count = depth.new_zeros(())
+    band = math.log(CONSISTENCY_BAND)
+    for a in range(v):
+        for o in range(v):
+            if a == o:
+                continue
+            rot, trans = viewmats[:, o, :3, :3], viewmats[:, o, :3, 3]
+            cam = torch.einsum("bij,bhwj->bhwi", rot, points[:, a]) + trans[:, None, None]
+            z = cam[..., 2]
+            front = z > 1e-3
+            uvw = torch.einsum("bij,bhwj->bhwi", Ks[:, o], cam)
+            uv = uvw[..., :2] / uvw[..., 2:].clamp_min(1e-3)
+            # pixel centres sit at half-integers (gaussian_math.pixel_centers)
+            grid = torch.stack([uv[..., 0] / w * 2 - 1, uv[..., 1] / h * 2 - 1], -1)
+            inside = front & (grid.abs() <= 1).all(-1)
+            seen = F.grid_sample(depth[:, o, None], grid.detach().where(inside[..., None], 0.0),
+                                 mode="bilinear", padding_mode="border",
+                                 align_corners=False)[:, 0]
+            gap = (z.clamp_min(1e-3).log() - seen.clamp_min(1e-3).log()).abs()
+            use = inside & (gap < band)
+            total = total + torch.where(use, gap, torch.zeros_like(gap)).sum()
+            count = count + use.sum()
+    return total / count.clamp_min(1.0)
 
 
 def candidate_cross_entropy(logits: torch.Tensor, candidates: torch.Tensor,
@@ -584,6 +635,9 @@ OPTION_HELP = {
     "depth_weight": "weight of the depth loss (L1 on inverse depth, plus the candidates' "
                     "cross-entropy) against the chunks' depth maps, 0 to skip it "
                     "(default %(default)s)",
+    "depth_consistency_weight": "weight of the multi-view depth consistency loss (each "
+                                "context view's depth against the others' where its points "
+                                "land; no ground truth), 0 to skip it (default %(default)s)",
     "depth_ce_weight": "weight, inside each depth loss, of the coarse depth candidates' "
                        "cross-entropy against the ground truth (default %(default)s)",
     "flip": "mirror half the examples left-right (default: on)",
@@ -675,7 +729,8 @@ def check_config(cfg: TrainConfig) -> None:
     for name in ("lr", "grad_clip"):
         if not getattr(cfg, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')}: expected > 0, got {getattr(cfg, name)}")
-    for name in ("weight_decay", "lpips_weight", "depth_weight", "depth_ce_weight"):
+    for name in ("weight_decay", "lpips_weight", "depth_weight", "depth_ce_weight",
+                 "depth_consistency_weight"):
         if not getattr(cfg, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')}: expected >= 0, got {getattr(cfg, name)}")
 

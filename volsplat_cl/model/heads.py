@@ -58,14 +58,23 @@ class HeadConfig:
     # becomes 1 - (1 - o)^p, the opacity of p copies composited (p > 1 more opaque); () for
     # none. Fitted with the view scales, jointly (tools/calibrate_view_scales.py).
     view_opacities: Tuple[float, ...] = ()
+    # Weights of the learned DC colour residual by the number of context views, indexed as
+    # view_scales: the DC becomes the input colour's plus w x the residual (0: the input colour
+    # alone; 1: as trained); () for 1. Trained with photometric augmentation of the context views
+    # only, the residual learns to undo a colour jitter that clean inputs do not have. Heads
+    # without a residual (seed18) ignore it. Fitted with the others.
+    view_colour_residuals: Tuple[float, ...] = ()
 
     def __post_init__(self):
         if self.kind not in HEADS:
             raise ValueError(f"head kind must be one of {tuple(HEADS)}, got {self.kind!r}")
-        for name in ("view_scales", "view_opacities"):
+        for name, low in (("view_scales", 0.0), ("view_opacities", 0.0),
+                          ("view_colour_residuals", None)):
             values = tuple(float(f) for f in getattr(self, name))
-            if not all(math.isfinite(f) and f > 0 for f in values):
+            if low is not None and not all(math.isfinite(f) and f > low for f in values):
                 raise ValueError(f"head {name} must be positive numbers, got {values}")
+            if low is None and not all(math.isfinite(f) and f >= 0 for f in values):
+                raise ValueError(f"head {name} must be numbers >= 0, got {values}")
             setattr(self, name, values)
         if self.mean_anchor not in MEAN_ANCHORS:
             raise ValueError(f"head mean_anchor must be one of {MEAN_ANCHORS}, got "
@@ -112,10 +121,19 @@ def _for_views(values: Tuple[float, ...], views: int) -> float:
 
 
 def adjust_gaussians(fields: Dict[str, torch.Tensor], scale: float = 1.0,
-                     opacity_power: float = 1.0) -> Dict[str, torch.Tensor]:
+                     opacity_power: float = 1.0,
+                     colour_residual: float = 1.0) -> Dict[str, torch.Tensor]:
     """A head's output with every Gaussian ``scale`` times as large (scales, or covariances by
-    its square) and every opacity o as 1 - (1 - o)^opacity_power."""
+    its square), every opacity o as 1 - (1 - o)^opacity_power, and its DC colour as the input
+    colour's plus ``colour_residual`` x the learned residual. ``fields["sh_input"]`` ([M,3], the
+    input colour's DC, where the head has a residual) is consumed: the result holds Gaussian
+    fields only."""
     out = dict(fields)
+    base = out.pop("sh_input", None)
+    if colour_residual != 1.0 and base is not None:
+        sh = out["sh"]
+        dc = base + colour_residual * (sh[:, 0] - base)
+        out["sh"] = torch.cat([dc[:, None], sh[:, 1:]], 1)
     if scale != 1.0:
         if "scales" in out:
             out["scales"] = out["scales"] * scale
@@ -130,9 +148,11 @@ def adjust_gaussians(fields: Dict[str, torch.Tensor], scale: float = 1.0,
 
 def adjust_for_views(cfg: HeadConfig, fields: Dict[str, torch.Tensor],
                      views: int) -> Dict[str, torch.Tensor]:
-    """``fields`` with the view scale and opacity power of ``cfg`` for ``views`` context views."""
+    """``fields`` with the view scale, opacity power and colour residual weight of ``cfg`` for
+    ``views`` context views."""
     return adjust_gaussians(fields, _for_views(cfg.view_scales, views),
-                            _for_views(cfg.view_opacities, views))
+                            _for_views(cfg.view_opacities, views),
+                            _for_views(cfg.view_colour_residuals, views))
 
 
 def add_density_inputs(weights: Dict[str, torch.Tensor], kind: str,
@@ -221,10 +241,11 @@ class SH38Head(_VoxelHead):
         opacity, offset, scale, quat, sh = self.mlp(feats).split([1, 3, 3, 4, 27], dim=-1)
         scales = (F.softplus(scale + 0.5413) + self.cfg.min_scale) * voxel_size * 0.5
         sh = sh.view(feats.shape[0], 9, 3)
-        sh = torch.cat([sh[:, :1] + rgb_to_sh0(voxel_rgb.clamp(0, 1))[:, None], sh[:, 1:]], 1)
+        sh0 = rgb_to_sh0(voxel_rgb.clamp(0, 1))
+        sh = torch.cat([sh[:, :1] + sh0[:, None], sh[:, 1:]], 1)
         return dict(means=self._means(offset, anchors, voxel_size),
                     opacities=torch.sigmoid(opacity.squeeze(-1)), scales=scales,
-                    quats=_unit_quats(quat), sh=sh)
+                    quats=_unit_quats(quat), sh=sh, sh_input=sh0)
 
 
 @register_head("pixel_aligned")
@@ -256,4 +277,4 @@ class PixelAlignedHead(GaussianHead):
         sh = sh.view(-1, 9, 3)
         sh = torch.cat([sh[:, :1] + sh0[:, None], sh[:, 1:]], 1)
         return dict(means=means, opacities=torch.sigmoid(opacity.squeeze(-1)), scales=scales,
-                    quats=_unit_quats(quat), sh=sh)
+                    quats=_unit_quats(quat), sh=sh, sh_input=sh0)

@@ -115,7 +115,9 @@ class VolSplat(nn.Module):
     def forward(self, images, Ks, viewmats, near, far, return_aux: bool = False,
                 stage_timer: Optional[Callable[[str], ContextManager]] = None):
         """images [B,V,3,H,W] in [0,1], Ks [B,V,3,3] pixels, viewmats [B,V,4,4] world-to-camera,
-        near/far [B] -> Gaussians (and, with ``return_aux``, a dict of intermediate results).
+        near/far [B] -> Gaussians (and, with ``return_aux``, a dict of intermediate results: the
+        depth stage's outputs, "voxels" for voxel heads, and "head_fields", the head's own fields
+        before the per-view-count adjustments of its config).
 
         ``stage_timer(name)``, if given, is entered around each stage (backbone, depth, lifting,
         U-Net, head): the inference commands report time per stage with it."""
@@ -151,6 +153,7 @@ class VolSplat(nn.Module):
                     dens = density_inputs(v, n, pix.dtype).view(n, 1, 1, 1).expand(n, 1, H, W)
                     pix = cat_channels_last([pix, dens])
                 out = self.head(pix, images.flatten(0, 1), depth, points, dirs, depth / focal)
+                aux["head_fields"] = out
                 out = adjust_for_views(self.head.cfg, out, v)
                 batch = torch.arange(b).repeat_interleave(v * H * W)
                 g = Gaussians(batch_index=batch, batch_size=b, **out)
@@ -161,8 +164,9 @@ class VolSplat(nn.Module):
             aux["voxels"] = grid
             if grid.num_voxels == 0:
                 warnings.warn("VolSplat: the voxel grid is empty; no Gaussians", RuntimeWarning)
+                aux["head_fields"] = self.head.empty(images.dtype)
                 g = Gaussians(batch_index=torch.zeros(0, dtype=torch.int64), batch_size=b,
-                              **self.head.empty(images.dtype))
+                              **aux["head_fields"])
             else:
                 with stage("U-Net"):
                     refined = self.unet.refine(grid.feats, grid.coords)
@@ -176,6 +180,7 @@ class VolSplat(nn.Module):
                             v, refined.shape[0], refined.dtype, grid.counts)], 1)
                     out = self.head(refined, anchors.to(refined.dtype), voxel_rgb,
                                     grid.voxel_size)
+                    aux["head_fields"] = out
                     out = adjust_for_views(self.head.cfg, out, v)
                     g = Gaussians(batch_index=grid.coords[:, 0].long(), batch_size=b, **out)
         return (g, aux) if return_aux else g
