@@ -525,7 +525,6 @@ def test_colour_residual_weight_blends_the_dc_between_input_and_learned():
     with pytest.raises(ValueError, match="view_colour_residuals must be numbers >= 0"):
         HeadConfig(kind="sh38", view_colour_residuals=(-0.5,))
     # both heads with a residual: at weight 0 the DC is the input colour exactly
-    from volsplat_cl.gaussian_math import rgb_to_sh0
     from volsplat_cl.model.volsplat import VolSplat, VolSplatConfig
     images = torch.rand(1, 2, 3, 32, 32, generator=gen)
     Ks = torch.tensor([[28.8, 0, 16], [0, 28.8, 16], [0, 0, 1.0]]).repeat(1, 2, 1, 1)

@@ -68,13 +68,12 @@ class HeadConfig:
     def __post_init__(self):
         if self.kind not in HEADS:
             raise ValueError(f"head kind must be one of {tuple(HEADS)}, got {self.kind!r}")
-        for name, low in (("view_scales", 0.0), ("view_opacities", 0.0),
-                          ("view_colour_residuals", None)):
+        for name, zero_ok in (("view_scales", False), ("view_opacities", False),
+                              ("view_colour_residuals", True)):
             values = tuple(float(f) for f in getattr(self, name))
-            if low is not None and not all(math.isfinite(f) and f > low for f in values):
-                raise ValueError(f"head {name} must be positive numbers, got {values}")
-            if low is None and not all(math.isfinite(f) and f >= 0 for f in values):
-                raise ValueError(f"head {name} must be numbers >= 0, got {values}")
+            if not all(math.isfinite(f) and (f >= 0 if zero_ok else f > 0) for f in values):
+                wanted = "numbers >= 0" if zero_ok else "positive numbers"
+                raise ValueError(f"head {name} must be {wanted}, got {values}")
             setattr(self, name, values)
         if self.mean_anchor not in MEAN_ANCHORS:
             raise ValueError(f"head mean_anchor must be one of {MEAN_ANCHORS}, got "
