@@ -164,6 +164,42 @@ def test_voxel_size_by_input_size():
         assert bool(((g.means - aux["voxels"].mean_points).abs() <= r / 2 + 1e-5).all())
 
 
+def test_voxel_edge_capped_by_pixel_footprints():
+    """``lift.voxel_footprints`` c (0: off): the edge is at most c median pixel footprints
+    (depth / fx), so a scene seen from close up gets finer voxels and one seen from afar keeps
+    the configured edge; the rule is unit-free (a world in units 7 times smaller gets an edge 7
+    times smaller); the model builds its grid at that edge; negative c is refused."""
+    from volsplat_cl.model.lifting import LiftConfig
+    Ks = torch.tensor([[100.0, 0, 64], [0, 100.0, 64], [0, 0, 1]]).repeat(1, 2, 1, 1)
+    depth = torch.full((1, 2, 128, 128), 3.0)
+    depth[:, 1] = 1.0
+    depth[:, 1, :, :64] = 5.0               # a quarter at 1, half at 3, a quarter at 5: median 3
+    cfg = LiftConfig(voxel_size=0.02, voxel_size_side=128, voxel_footprints=0.5)
+    # footprint 3 / 100 = 0.03; 0.5 of it = 0.015 < 0.02 -> capped
+    assert cfg.voxel_size_at(depth, Ks) == pytest.approx(0.015)
+    assert cfg.voxel_size_at(depth * 2, Ks) == pytest.approx(0.02)      # 0.03 > 0.02: kept
+    assert cfg.voxel_size_at(depth / 7, Ks) == pytest.approx(0.015 / 7)
+    # the size rule still applies first: at 256 px the edge is 0.01, below the cap
+    big = torch.nn.functional.interpolate(depth, scale_factor=2.0)
+    assert cfg.voxel_size_at(big, Ks * torch.tensor([2.0, 2.0, 1.0])[:, None]) == \
+        pytest.approx(0.0075)               # footprint 3 / 200, half of it
+    off = LiftConfig(voxel_size=0.02, voxel_size_side=128)
+    assert off.voxel_size_at(depth / 7, Ks) == 0.02
+    with pytest.raises(ValueError, match="voxel_footprints"):
+        LiftConfig(voxel_footprints=-0.5)
+    torch.manual_seed(0)
+    model = _small_model("sh38", voxel_size=10.0).eval()   # 10 units: the cap always binds
+    model.config.lift.voxel_footprints = 0.8
+    images, Ks, viewmats, near, far = _scene()
+    with torch.no_grad(), use_backend("torch"):
+        g, aux = model(images, Ks, viewmats, near, far, return_aux=True)
+    expected = 0.8 * float((aux["depth"] / Ks[..., 0, 0][..., None, None]).median())
+    assert aux["voxels"].voxel_size == pytest.approx(expected)
+    # the head's units follow the edge: offsets within r = 3 edges of the centroids
+    r = model.config.head.offset_range * expected
+    assert bool(((g.means - aux["voxels"].mean_points).abs() <= r / 2 + 1e-5).all())
+
+
 def test_centroid_anchor_places_gaussians_at_the_points_mean_and_reaches_the_depth():
     """``head.mean_anchor="centroid"`` (the preset's): with a zero offset the Gaussian sits at the mean of its
     voxel's unprojected points (recomputed here from the depth), not at the voxel centre, and the

@@ -22,17 +22,33 @@ class LiftConfig:
     # voxel spans as many pixel footprints (depth / focal) as in training when the same view
     # comes at another resolution (the shipped sh38 trained 0.02 at 128²: 0.01 at 256²).
     voxel_size_side: int = 0
+    # 0: off. Else the edge is at most this many median pixel footprints (depth / focal over
+    # every pixel of the batch's views, the depth detached): a scene seen from close up, whose
+    # points the edge above would fuse several to a voxel, gets finer voxels; others keep it.
+    voxel_footprints: float = 0.0
 
     def __post_init__(self):
         if not self.voxel_size > 0 or self.voxel_size_side < 0:
             raise ValueError(f"lift voxel_size must be positive and voxel_size_side 0 (fixed) or "
                              f"positive, got {self.voxel_size} and {self.voxel_size_side}")
+        if not self.voxel_footprints >= 0:
+            raise ValueError(f"lift voxel_footprints must be 0 (off) or positive, got "
+                             f"{self.voxel_footprints}")
 
     def voxel_size_for(self, height: int, width: int) -> float:
         """The voxel edge (world units) for an input of height x width."""
         if not self.voxel_size_side:
             return self.voxel_size
         return self.voxel_size * self.voxel_size_side / min(height, width)
+
+    def voxel_size_at(self, depth: torch.Tensor, Ks: torch.Tensor) -> float:
+        """The voxel edge for views of ``depth`` [B,V,H,W] with intrinsics ``Ks`` [B,V,3,3]:
+        :meth:`voxel_size_for` their size, capped at ``voxel_footprints`` median footprints."""
+        edge = self.voxel_size_for(*depth.shape[-2:])
+        if self.voxel_footprints:
+            footprint = depth.detach() / Ks[..., 0, 0].to(depth.dtype)[..., None, None]
+            edge = min(edge, self.voxel_footprints * float(footprint.median()))
+        return edge
 
 
 class PixelFeatureRegressor(nn.Module):
@@ -79,4 +95,4 @@ class Lifter(nn.Module):
         points = unproject_depth(depth, Ks, viewmats).reshape(-1, 3)
         feats = pix.view(b, v, c, H, W).permute(0, 1, 3, 4, 2).reshape(-1, c)
         batch = torch.arange(b).repeat_interleave(v * H * W)
-        return voxel_scatter_mean(points, feats, self.cfg.voxel_size_for(H, W), batch_index=batch)
+        return voxel_scatter_mean(points, feats, self.cfg.voxel_size_at(depth, Ks), batch_index=batch)
