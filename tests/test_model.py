@@ -200,6 +200,27 @@ def test_voxel_edge_capped_by_pixel_footprints():
     assert bool(((g.means - aux["voxels"].mean_points).abs() <= r / 2 + 1e-5).all())
 
 
+def test_reconstruct_in_units_takes_a_given_edge_without_the_cap():
+    """``reconstruct --voxel-size`` is literal: a given edge (``SceneUnits.voxel_size_given``)
+    builds the same Gaussians as a model without the footprint cap at that edge; an edge from
+    the data keeps the cap; the model's config is restored either way."""
+    from volsplat_cl.inference import reconstruct_in_units
+    from volsplat_cl.units import SceneUnits
+    torch.manual_seed(0)
+    model = _small_model("sh38", voxel_size=0.3).eval()
+    images, Ks, viewmats, near, far = _scene()
+    args = (images[0], Ks[0], viewmats[0])
+    units = dict(scale=1.0, near=1.0, far=8.0, voxel_size=0.3, median_depth=None, source="test")
+    with torch.no_grad(), use_backend("torch"):
+        plain = reconstruct_in_units(model, *args, SceneUnits(**units))
+        model.config.lift.voxel_footprints = 0.2      # well below 0.3 at these depths: binds
+        capped = reconstruct_in_units(model, *args, SceneUnits(**units))
+        given = reconstruct_in_units(model, *args, SceneUnits(**units, voxel_size_given=True))
+    assert model.config.lift.voxel_footprints == 0.2 and model.config.lift.voxel_size == 0.3
+    assert capped.num > plain.num                     # finer voxels: more of them
+    torch.testing.assert_close(given.means, plain.means, rtol=0, atol=0)
+
+
 def test_centroid_anchor_places_gaussians_at_the_points_mean_and_reaches_the_depth():
     """``head.mean_anchor="centroid"`` (the preset's): with a zero offset the Gaussian sits at the mean of its
     voxel's unprojected points (recomputed here from the depth), not at the voxel centre, and the

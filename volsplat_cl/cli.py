@@ -309,6 +309,10 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                                    near=args.near, far=args.far, voxel_size=args.voxel_size,
                                    model_size=images_in.shape[-2:])
     print(units.describe())
+    cap = loaded.model.lifter.cfg.voxel_footprints
+    if cap and loaded.model.head.voxel_aligned and not units.voxel_size_given:
+        print(f"voxel edge at most {cap:g} median pixel footprints of the predicted depth "
+              f"(lift.voxel_footprints; --voxel-size gives an edge without this cap)")
     g = reconstruct_in_units(loaded.model, images_in, Ks_in, viewmats, units, timer=timer,
                              backend=args.backend)
     with timer("export PLY"):

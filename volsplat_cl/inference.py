@@ -287,19 +287,23 @@ def reconstruct_in_units(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor
                          backend: Optional[str] = None) -> Gaussians:
     """:func:`reconstruct` of a scene in the model's trained units (``units``, a
     :class:`volsplat_cl.units.SceneUnits`): the world divided by ``units.scale`` goes in, its
-    depth range and voxel edge with it, and the Gaussians come back in world units."""
+    depth range and voxel edge with it, and the Gaussians come back in world units. A voxel
+    edge the user gave (``units.voxel_size_given``) is used as it is, without the config's
+    footprint cap."""
     from .units import scale_gaussians, scale_viewmats
 
     s = float(units.scale)
     lift = model.lifter.cfg
-    trained = lift.voxel_size, lift.voxel_size_side
+    trained = lift.voxel_size, lift.voxel_size_side, lift.voxel_footprints
     # units.voxel_size is this input size's edge already (choose_scene_units): no rescaling
     lift.voxel_size, lift.voxel_size_side = float(units.voxel_size) / s, 0
+    if units.voxel_size_given:
+        lift.voxel_footprints = 0.0
     try:
         g = reconstruct(model, images, Ks, scale_viewmats(viewmats.double(), 1.0 / s).float(),
                         units.near / s, units.far / s, timer=timer, backend=backend)
     finally:
-        lift.voxel_size, lift.voxel_size_side = trained
+        lift.voxel_size, lift.voxel_size_side, lift.voxel_footprints = trained
     return scale_gaussians(g, s)
 
 

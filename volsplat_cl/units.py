@@ -49,6 +49,7 @@ class SceneUnits:
     voxel_size: float
     median_depth: Optional[float]   # world units; None without depth samples
     source: str                     # where the scale came from, for the user
+    voxel_size_given: bool = False  # the user's edge (--voxel-size): used as it is, no cap
 
     def describe(self) -> str:
         return (f"scale: 1 model unit = {self.scale:.4g} scene units ({self.source}); voxel "
@@ -95,9 +96,10 @@ def choose_units(depths: np.ndarray, trained_near: float, trained_far: float,
     far = data_far if far is None else far
     if not far > near:
         raise ValueError(f"--near/--far: need near < far, got near={near:.4g} far={far:.4g}")
-    voxel_size = trained_voxel_size * scale if voxel_size is None else voxel_size
+    given = voxel_size is not None
+    voxel_size = voxel_size if given else trained_voxel_size * scale
     return SceneUnits(scale=scale, near=near, far=far, voxel_size=voxel_size,
-                      median_depth=median, source=source)
+                      median_depth=median, source=source, voxel_size_given=given)
 
 
 def scale_viewmats(viewmats: torch.Tensor, factor: float) -> torch.Tensor:
