@@ -23,6 +23,12 @@ def unproject_depth(depth: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tenso
     return torch.einsum("...ij,...hwj->...hwi", rot, cam) + trans[..., None, None, :]
 
 
+def pixel_footprints(depth: torch.Tensor, Ks: torch.Tensor) -> torch.Tensor:
+    """The world size of each pixel at its depth, depth / fx: depth [..., H, W], Ks [..., 3, 3]
+    (pixels of this depth map) -> [..., H, W]."""
+    return depth / Ks[..., 0, 0].to(depth.dtype)[..., None, None]
+
+
 def camera_centers(viewmats: torch.Tensor) -> torch.Tensor:
     """Camera centres in world space: [..., 4, 4] -> [..., 3]."""
     rot, trans = viewmats[..., :3, :3], viewmats[..., :3, 3]

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from ..ops.voxel import VoxelGrid, voxel_scatter_mean
-from .geometry import unproject_depth
+from .geometry import pixel_footprints, unproject_depth
 from .layout import cat_channels_last, upsample_channels_last
 
 
@@ -46,8 +46,8 @@ class LiftConfig:
         :meth:`voxel_size_for` their size, capped at ``voxel_footprints`` median footprints."""
         edge = self.voxel_size_for(*depth.shape[-2:])
         if self.voxel_footprints:
-            footprint = depth.detach() / Ks[..., 0, 0].to(depth.dtype)[..., None, None]
-            edge = min(edge, self.voxel_footprints * float(footprint.median()))
+            footprint = float(pixel_footprints(depth.detach(), Ks).median())
+            edge = min(edge, self.voxel_footprints * footprint)
         return edge
 
 

@@ -16,7 +16,7 @@ from ..ops.rasterize import rasterization
 from .backbone import Backbone, BackboneConfig
 from .depth import DepthConfig, DepthPredictor
 from .gaussians import Gaussians
-from .geometry import unproject_depth
+from .geometry import pixel_footprints, unproject_depth
 from .heads import HEADS, HeadConfig, adjust_for_views, density_inputs
 from .layout import cat_channels_last
 from .lifting import LiftConfig, Lifter
@@ -146,13 +146,13 @@ class VolSplat(nn.Module):
                 points = unproject_depth(d["depth"], Ks, viewmats).flatten(0, 1)
                 cam_centre = torch.linalg.inv(viewmats)[..., :3, 3].flatten(0, 1)
                 dirs = F.normalize(points - cam_centre[:, None, None], dim=-1)
-                focal = Ks[..., 0, 0].flatten(0, 1)[:, None, None]
+                footprints = pixel_footprints(d["depth"], Ks).flatten(0, 1)
             with stage("head"):
                 if self.head.cfg.density_inputs:
                     n = pix.shape[0]
                     dens = density_inputs(v, n, pix.dtype).view(n, 1, 1, 1).expand(n, 1, H, W)
                     pix = cat_channels_last([pix, dens])
-                out = self.head(pix, images.flatten(0, 1), depth, points, dirs, depth / focal)
+                out = self.head(pix, images.flatten(0, 1), depth, points, dirs, footprints)
                 aux["head_fields"] = out
                 out = adjust_for_views(self.head.cfg, out, v)
                 batch = torch.arange(b).repeat_interleave(v * H * W)
