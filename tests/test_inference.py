@@ -352,3 +352,69 @@ def test_export_checkpoint_keeps_what_inference_needs(tmp_path):
     with pytest.raises(ValueError, match="not a volsplat-cl training checkpoint"):
         torch.save({"model": {}}, tmp_path / "other.pt")
         export_checkpoint(str(tmp_path / "other.pt"), str(tmp_path / "x.pt"))
+
+
+def _tool(name):
+    import importlib.util
+    import pathlib
+    spec = importlib.util.spec_from_file_location(
+        name, pathlib.Path(__file__).resolve().parents[1] / "tools" / f"{name}.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool
+
+
+def test_depth_metrics_median_ratio_is_the_scale_bias():
+    """median(pred / gt) over the valid pixels: 1.5 where most pixels are 1.5 x too far, not
+    moved by a few wild ones (which AbsRel is), blind to unknown truth and bad predictions."""
+    from volsplat_cl.metrics import depth_metrics
+    gt = torch.linspace(0.5, 8.0, 100, dtype=torch.float64).view(10, 10)
+    pred = 1.5 * gt
+    pred[0, :3] = 10 * gt[0, :3]            # three wild pixels
+    pred[1, 0], pred[1, 1] = float("nan"), -1.0  # never valid
+    gt2 = gt.clone()
+    gt2[2, :] = 0                           # unknown truth
+    m = depth_metrics(pred, gt2)
+    assert m["median_ratio"] == pytest.approx(1.5, rel=1e-12)
+    assert m["valid_pixels"] == 100 - 2 - 10
+    assert m["abs_rel"] == pytest.approx((85 * 0.5 + 3 * 9.0) / 88, rel=1e-9)
+
+
+def test_depth_by_room_tool(tmp_path, fresh_checkpoint, capsys):
+    """tools/depth_by_room.py: the camera span is the widest pair of centres, the rooms split
+    at --span with their means, medians and the share too far, each room's row holds the depth
+    metrics of that room's reconstruction, and bad arguments stop with status 2."""
+    from volsplat_cl.data import DatasetConfig, Re10kEvalDataset
+    tool = _tool("depth_by_room")
+    centres = torch.tensor([[0.0, 0, 0], [0.375, 0, 0], [0.0, 0.5, 0]])  # exact in fp32
+    viewmats = torch.eye(4).repeat(3, 1, 1)
+    viewmats[:, :3, 3] = -centres           # identity rotation: the centre is -t
+    assert tool.camera_span(viewmats) == pytest.approx(0.625, rel=1e-12)
+
+    rows = [{"camera_span": s, "abs_rel": a, "median_ratio": r}
+            for s, a, r in ((0.1, 0.4, 1.5), (0.5, 0.2, 0.9), (1.0, 0.1, 1.1), (2.0, 0.05, 1.0))]
+    s = tool.summarize(rows, 0.6)
+    assert s["narrow"] == pytest.approx({"rooms": 2, "mean_abs_rel": 0.3, "median_abs_rel": 0.3,
+                                         "median_ratio": 1.2})
+    assert s["wide"]["rooms"] == 2 and s["wide"]["mean_abs_rel"] == pytest.approx(0.075)
+    assert s["all"]["rooms"] == 4 and s["share_too_far"] == 0.5  # 1.0 is not too far
+    assert tool.summarize(rows, 0.05)["narrow"] == {"rooms": 0}
+
+    out = tmp_path / "rooms"
+    assert tool.main(["--checkpoint", fresh_checkpoint, "--contexts", "2", "--scenes", "2",
+                      "--backend", "torch", "--out", str(out)]) == 0
+    rec = json.loads((out / "depth_by_room.json").read_text())
+    ds = Re10kEvalDataset(DatasetConfig(root=str(packaged_test_split()), image_size=(32, 32)),
+                          str(packaged_test_split() / "evaluation_index_ctx2.json"))
+    assert [r["scene"] for r in rec["rooms"]] == [ds[0]["scene"], ds[1]["scene"]]
+    for r, i in zip(rec["rooms"], range(2)):
+        assert r["camera_span"] == pytest.approx(tool.camera_span(ds[i]["context"]["viewmats"]))
+        assert r["abs_rel"] > 0 and r["median_ratio"] > 0
+    assert rec["summary"]["all"]["rooms"] == 2
+    assert "median pred / true" in (out / "depth_by_room.md").read_text()
+    capsys.readouterr()
+    for bad, word in ((["--span", "0"], "--span"), (["--contexts", "5"], "--contexts"),
+                      (["--scenes", "-1"], "--scenes")):
+        with pytest.raises(SystemExit) as e:
+            tool.main(["--checkpoint", fresh_checkpoint, "--out", str(tmp_path / "x"), *bad])
+        assert e.value.code == 2 and word in capsys.readouterr().err

@@ -231,12 +231,14 @@ def lpips(pred: torch.Tensor, gt: torch.Tensor, net: str = "vgg") -> torch.Tenso
 
 
 def depth_metrics(pred: torch.Tensor, gt: torch.Tensor) -> Dict[str, float]:
-    """AbsRel (mean |pred - gt| / gt), δ<1.25 (share of pixels within 25%), RMSE (metres) over
-    pixels with known ground truth (gt > 0) and a positive, finite prediction."""
+    """AbsRel (mean |pred - gt| / gt), δ<1.25 (share of pixels within 25%), RMSE (metres) and
+    the median of pred / gt (the scale bias: > 1 too far) over pixels with known ground truth
+    (gt > 0) and a positive, finite prediction."""
     valid = (gt > 0) & torch.isfinite(pred) & (pred > 0)
     p, g = pred[valid].double(), gt[valid].double()
     ratio = torch.maximum(p / g, g / p)
     return {"abs_rel": float(((p - g).abs() / g).mean()),
             "delta_1.25": float((ratio < 1.25).double().mean()),
             "rmse": float(((p - g) ** 2).mean().sqrt()),
+            "median_ratio": float((p / g).median()),
             "valid_pixels": int(valid.sum())}
