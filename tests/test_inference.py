@@ -385,11 +385,14 @@ def test_depth_by_room_tool(tmp_path, fresh_checkpoint, capsys):
     at --span with their means, medians and the share too far, each room's row holds the depth
     metrics of that room's reconstruction, and bad arguments stop with status 2."""
     from volsplat_cl.data import DatasetConfig, Re10kEvalDataset
+    from volsplat_cl.model.geometry import camera_span
     tool = _tool("depth_by_room")
     centres = torch.tensor([[0.0, 0, 0], [0.375, 0, 0], [0.0, 0.5, 0]])  # exact in fp32
     viewmats = torch.eye(4).repeat(3, 1, 1)
     viewmats[:, :3, 3] = -centres           # identity rotation: the centre is -t
-    assert tool.camera_span(viewmats) == pytest.approx(0.625, rel=1e-12)
+    assert float(camera_span(viewmats)) == pytest.approx(0.625, rel=1e-7)
+    batched = camera_span(torch.stack([viewmats, viewmats[[0, 1, 0]]]))  # [2]: 0.625, 0.375
+    assert batched.tolist() == pytest.approx([0.625, 0.375], rel=1e-7)
 
     rows = [{"camera_span": s, "abs_rel": a, "median_ratio": r}
             for s, a, r in ((0.1, 0.4, 1.5), (0.5, 0.2, 0.9), (1.0, 0.1, 1.1), (2.0, 0.05, 1.0))]
@@ -408,7 +411,7 @@ def test_depth_by_room_tool(tmp_path, fresh_checkpoint, capsys):
                           str(packaged_test_split() / "evaluation_index_ctx2.json"))
     assert [r["scene"] for r in rec["rooms"]] == [ds[0]["scene"], ds[1]["scene"]]
     for r, i in zip(rec["rooms"], range(2)):
-        assert r["camera_span"] == pytest.approx(tool.camera_span(ds[i]["context"]["viewmats"]))
+        assert r["camera_span"] == pytest.approx(float(camera_span(ds[i]["context"]["viewmats"])))
         assert r["abs_rel"] > 0 and r["median_ratio"] > 0
     assert rec["summary"]["all"]["rooms"] == 2
     assert "median pred / true" in (out / "depth_by_room.md").read_text()

@@ -371,3 +371,31 @@ def test_calibrate_view_scales_tool(one_scene, tmp_path, capsys):
         capsys.readouterr()
         assert tool.main([ck, "--data", one_scene, "--out", str(out)] + bad) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_depth_max_span_keeps_the_depth_loss_to_narrow_examples(one_scene):
+    """--depth-max-span S: the depth loss of a batch whose first example's cameras span 0.1 m and
+    second's 2 m equals the loss with the second's depth unknown when 0.1 < S <= 2, the full
+    loss when S > 2 or 0 (off), and nothing when S <= 0.1; the renders' part is unchanged."""
+    from volsplat_cl.train import depth_loss
+    torch.manual_seed(0)
+    b, v, d, h, w, H, W = 2, 2, 8, 4, 4, 8, 8
+    viewmats = torch.eye(4).repeat(b, v, 1, 1)
+    viewmats[0, 1, 0, 3] = -0.1             # identity rotations: centres are -t
+    viewmats[1, 1, 0, 3] = -2.0
+    gt = torch.rand(b, v, H, W) * 4 + 1
+    aux = {"depth": torch.rand(b, v, H, W) * 4 + 1, "coarse_logits": torch.randn(b, v, d, h, w),
+           "candidates": (1.0 / torch.linspace(1 / 0.5, 1 / 10, d)).expand(b, v, d)}
+    batch = {"context": {"depths": gt, "viewmats": viewmats},
+             "target": {"images": torch.rand(b, 1, 3, H, W)}}
+    pred = torch.rand(b, 1, H, W, 3)
+    base = _tiny(depth_weight=0.5)
+    full = depth_loss(base, aux, gt)[0]
+    narrow_only = depth_loss(base, aux, gt * torch.tensor([1.0, 0.0])[:, None, None, None])[0]
+    assert not torch.isclose(full, narrow_only)
+    for span, want in ((0.0, full), (3.0, full), (1.0, narrow_only), (0.05, torch.tensor(0.0))):
+        loss, parts = compute_loss(dataclasses.replace(base, depth_max_span=span), pred, batch, aux)
+        assert parts["depth"] == pytest.approx(float(want), rel=1e-6, abs=1e-12)
+        assert float(loss) == pytest.approx(float(parts["mse"] + 0.5 * parts["depth"]), rel=1e-6)
+    with pytest.raises(ValueError, match="--depth-max-span"):
+        check_config(_tiny(data=one_scene, depth_max_span=-1.0))

@@ -17,20 +17,12 @@ from typing import Dict, List
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-import torch  # noqa: E402
-
 from volsplat_cl.data import DatasetConfig, Re10kEvalDataset, packaged_test_split  # noqa: E402
 from volsplat_cl.inference import load_model, reconstruct  # noqa: E402
 from volsplat_cl.io import write_json, write_text  # noqa: E402
 from volsplat_cl.metrics import depth_metrics  # noqa: E402
-from volsplat_cl.model.geometry import camera_centers  # noqa: E402
+from volsplat_cl.model.geometry import camera_span  # noqa: E402
 from volsplat_cl.runtime import BACKENDS  # noqa: E402
-
-
-def camera_span(viewmats: torch.Tensor) -> float:
-    """The largest distance between two camera centres of viewmats [V,4,4] (world -> camera)."""
-    c = camera_centers(viewmats.double())
-    return float(torch.cdist(c, c).max())
 
 
 def summarize(rows: List[Dict[str, float]], span: float) -> Dict[str, object]:
@@ -100,7 +92,7 @@ def main(argv=None) -> int:
                              float(ctx["near"][0]), float(ctx["far"][0]), backend=args.backend,
                              return_aux=True)
         m = depth_metrics(aux["depth"][0], ctx["depths"])
-        rows.append({"scene": ex["scene"], "camera_span": camera_span(ctx["viewmats"]),
+        rows.append({"scene": ex["scene"], "camera_span": float(camera_span(ctx["viewmats"].double())),
                      "abs_rel": m["abs_rel"], "median_ratio": m["median_ratio"]})
     summary = summarize(rows, args.span)
     os.makedirs(args.out, exist_ok=True)

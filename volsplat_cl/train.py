@@ -32,7 +32,7 @@ from .data import DatasetConfig, NotEnoughFrames, ViewSampler, ViewSamplerConfig
 from .data.dataset import ChunkCache, make_example
 from .inference import checkpoint_config
 from .io import atomic_output, write_json
-from .model.geometry import unproject_depth
+from .model.geometry import camera_span, unproject_depth
 from .model.volsplat import VolSplat, VolSplatConfig
 from .runtime import BACKENDS, backend_scope
 
@@ -69,6 +69,10 @@ class TrainConfig:
     # each L1 depth term: the soft-argmax alone lets the softmax saturate on one candidate, its
     # gradient vanish, and the refinement learn depth from appearance instead (it did, at lr 1e-3)
     depth_ce_weight: float = 0.1
+    # > 0: the depth loss only on examples whose context cameras span less than this (metres),
+    # where the render loss says little about depth (targets near the cameras render alike at
+    # any depth); elsewhere the renders alone shape it
+    depth_max_span: float = 0.0
     # multi-view depth consistency, no ground truth: each context view's depth against every
     # other's where its points land in that view within a factor CONSISTENCY_BAND (larger gaps
     # are occlusions). Points of different views that agree to within a voxel share it.
@@ -254,7 +258,11 @@ def compute_loss(cfg: TrainConfig, pred: torch.Tensor, batch: dict, aux: dict):
         loss = loss + cfg.lpips_weight * lp
         parts["lpips"] = lp.detach()
     if cfg.depth_weight > 0 and "depths" in batch["context"]:
-        dl, _, ce = depth_loss(cfg, aux, batch["context"]["depths"])
+        true_depth = batch["context"]["depths"]
+        if cfg.depth_max_span > 0:  # the other examples' depth counts as unknown (0)
+            narrow = camera_span(batch["context"]["viewmats"]) < cfg.depth_max_span
+            true_depth = true_depth * narrow.to(true_depth.dtype)[:, None, None, None]
+        dl, _, ce = depth_loss(cfg, aux, true_depth)
         loss = loss + cfg.depth_weight * dl
         parts["depth"] = dl.detach()
         parts["depth_ce"] = ce.detach()
@@ -638,6 +646,8 @@ OPTION_HELP = {
     "depth_consistency_weight": "weight of the multi-view depth consistency loss (each "
                                 "context view's depth against the others' where its points "
                                 "land; no ground truth), 0 to skip it (default %(default)s)",
+    "depth_max_span": "apply the depth loss only to examples whose context cameras span "
+                      "less than this many metres, 0 for all (default %(default)s)",
     "depth_ce_weight": "weight, inside each depth loss, of the coarse depth candidates' "
                        "cross-entropy against the ground truth (default %(default)s)",
     "flip": "mirror half the examples left-right (default: on)",
@@ -730,7 +740,7 @@ def check_config(cfg: TrainConfig) -> None:
         if not getattr(cfg, name) > 0:
             raise ValueError(f"--{name.replace('_', '-')}: expected > 0, got {getattr(cfg, name)}")
     for name in ("weight_decay", "lpips_weight", "depth_weight", "depth_ce_weight",
-                 "depth_consistency_weight"):
+                 "depth_max_span", "depth_consistency_weight"):
         if not getattr(cfg, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')}: expected >= 0, got {getattr(cfg, name)}")
 

@@ -35,6 +35,13 @@ def camera_centers(viewmats: torch.Tensor) -> torch.Tensor:
     return -torch.einsum("...ji,...j->...i", rot, trans)
 
 
+def camera_span(viewmats: torch.Tensor) -> torch.Tensor:
+    """The largest distance between two camera centres: viewmats [..., V, 4, 4] -> [...]. Views
+    that span little leave the cost volume little parallax to match."""
+    c = camera_centers(viewmats)
+    return torch.cdist(c, c).flatten(-2).max(-1).values
+
+
 def nearest_views(viewmats: torch.Tensor, k: int) -> torch.Tensor:
     """For each view, the indices of its ``k`` nearest other views by camera-centre distance:
     viewmats [B, V, 4, 4] -> [B, V, k] (ties broken by index, so the choice is deterministic)."""
