@@ -1,4 +1,6 @@
+import importlib.util
 import os
+import pathlib
 
 import pytest
 import torch
@@ -40,3 +42,12 @@ def requires_fp64():
     from volsplat_cl.runtime import get_runtime
     if not get_runtime().limits.fp64:
         pytest.skip("the OpenCL device has no fp64 (cl_khr_fp64)")
+
+
+def load_tool(name: str):
+    """tools/<name>.py as a module (the tools are scripts, not part of the package)."""
+    path = pathlib.Path(__file__).resolve().parents[1] / "tools" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool

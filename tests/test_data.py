@@ -12,6 +12,8 @@ from volsplat_cl.data import (ChunkError, DatasetConfig, NotEnoughFrames, Re10kD
                               resize_and_crop, packaged_test_split, write_index, write_re10k_chunk)
 from volsplat_cl.data import synthetic as syn
 
+from conftest import load_tool
+
 
 def random_pose(gen):
     q = torch.randn(4, generator=gen, dtype=torch.float64)
@@ -466,9 +468,6 @@ def test_packaged_split_is_small_and_consistent():
 def test_merge_datasets_tool(tmp_path):
     """tools/merge_datasets.py: the training set of the shipped checkpoint is three make-data
     runs merged; the merged index reads back every scene of every source."""
-    import importlib.util
-    import pathlib
-
     from volsplat_cl.data import load_re10k_chunk, make_data_main, read_index
 
     for seed in (1, 2):
@@ -476,10 +475,7 @@ def test_merge_datasets_tool(tmp_path):
                                str(seed), "--out", str(tmp_path / f"s{seed}"),
                                "--scenes-per-chunk", "1", "--quiet", "--supersample", "1",
                                "--eval-contexts", "2"]) == 0
-    spec = importlib.util.spec_from_file_location(
-        "merge_datasets", pathlib.Path(__file__).resolve().parents[1] / "tools" / "merge_datasets.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_tool("merge_datasets")
     assert tool.main([str(tmp_path / "s1"), str(tmp_path / "s2"), "--out", str(tmp_path / "m")]) == 0
     merged = read_index(tmp_path / "m")
     want = {**read_index(tmp_path / "s1"), **read_index(tmp_path / "s2")}

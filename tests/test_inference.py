@@ -20,7 +20,7 @@ from volsplat_cl.model.gaussians import Gaussians
 from volsplat_cl.model.volsplat import VolSplat, VolSplatConfig, render
 from volsplat_cl.runtime import use_backend
 
-from conftest import requires_opencl
+from conftest import load_tool, requires_opencl
 
 
 @pytest.fixture(scope="module")
@@ -354,16 +354,6 @@ def test_export_checkpoint_keeps_what_inference_needs(tmp_path):
         export_checkpoint(str(tmp_path / "other.pt"), str(tmp_path / "x.pt"))
 
 
-def _tool(name):
-    import importlib.util
-    import pathlib
-    spec = importlib.util.spec_from_file_location(
-        name, pathlib.Path(__file__).resolve().parents[1] / "tools" / f"{name}.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
-    return tool
-
-
 def test_depth_metrics_median_ratio_is_the_scale_bias():
     """median(pred / gt) over the valid pixels: 1.5 where most pixels are 1.5 x too far, not
     moved by a few wild ones (which AbsRel is), blind to unknown truth and bad predictions."""
@@ -386,7 +376,7 @@ def test_depth_by_room_tool(tmp_path, fresh_checkpoint, capsys):
     metrics of that room's reconstruction, and bad arguments stop with status 2."""
     from volsplat_cl.data import DatasetConfig, Re10kEvalDataset
     from volsplat_cl.model.geometry import camera_span
-    tool = _tool("depth_by_room")
+    tool = load_tool("depth_by_room")
     centres = torch.tensor([[0.0, 0, 0], [0.375, 0, 0], [0.0, 0.5, 0]])  # exact in fp32
     viewmats = torch.eye(4).repeat(3, 1, 1)
     viewmats[:, :3, 3] = -centres           # identity rotation: the centre is -t

@@ -6,7 +6,7 @@ import warnings
 import pytest
 import torch
 
-from conftest import requires_opencl
+from conftest import load_tool, requires_opencl
 from volsplat_cl.model.backbone import Backbone, BackboneConfig
 from volsplat_cl.gaussian_math import (quat_scale_to_covar, quat_to_rotmat, rotmat_to_quat,
                                        scale_rot_from_covariance)
@@ -453,14 +453,7 @@ def test_bad_inputs():
 
 
 def _grow_tool():
-    import importlib.util
-    import pathlib
-    spec = importlib.util.spec_from_file_location(
-        "grow_checkpoint",
-        pathlib.Path(__file__).resolve().parents[1] / "tools" / "grow_checkpoint.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
-    return tool
+    return load_tool("grow_checkpoint")
 
 
 def test_grow_checkpoint_tool_vgg_prior(tmp_path, capsys):

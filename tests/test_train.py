@@ -18,6 +18,8 @@ from volsplat_cl.train import (CONSISTENCY_BAND, StepExamples, TrainConfig, _col
                                flip_views, multiview_depth_consistency, photometric_jitter,
                                render_targets, train)
 
+from conftest import load_tool
+
 
 def _tiny(**overrides) -> TrainConfig:
     """32x32 images, short context gaps, no LPIPS (its weights are a separate download)."""
@@ -310,16 +312,10 @@ def test_calibrate_view_scales_tool(one_scene, tmp_path, capsys):
     tried), the override printed last; that override set on the model scales its Gaussians,
     raises its opacities and weighs its DC residual by the entries for its view count; bad
     arguments give one line and status 2."""
-    import importlib.util
     import json
-    import pathlib
 
     from volsplat_cl.inference import load_model
-    spec = importlib.util.spec_from_file_location(
-        "calibrate_view_scales",
-        pathlib.Path(__file__).resolve().parents[1] / "tools" / "calibrate_view_scales.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_tool("calibrate_view_scales")
     cfg = _tiny(data=one_scene, out=str(tmp_path / "run"), head="sh38", steps=2, lr=1e-3,
                 checkpoint_every=2, seed=3, context_views=2, context_views_max=3)
     train(cfg)
