@@ -154,9 +154,14 @@ __kernel void voxel_reduce_feats(__global const real_t *feats, __global const ui
             for (uint q = 0; q < nc; ++q) dst[q] = acc[q].sum / count;
         }
     }
-    /* The input check rides along the one read of every feature. */
+    /* The input check rides along the one read of every feature. Its lanes are read through
+     * a union, not any(isnan(bad)): PoCL 3.0 on a target without AVX-512 (LLVM 14 calls a Zen 4
+     * "znver3") passes 16-wide vectors to its builtins under another ABI, and the kernel then
+     * reported finite inputs as NaN, or crashed. */
 #if CHANNEL_VEC > 1
-    if (any(isnan(bad))) finite = 0;
+    union { REAL_VEC v; real_t s[CHANNEL_VEC]; } lanes;
+    lanes.v = bad;
+    for (int q = 0; q < CHANNEL_VEC; ++q) finite &= IS_FINITE(lanes.s[q]);
 #endif
     if (!finite) atomic_or(err, ERR_FEAT_NONFINITE);
 }

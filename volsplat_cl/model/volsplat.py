@@ -16,7 +16,7 @@ from ..ops.rasterize import rasterization
 from .backbone import Backbone, BackboneConfig
 from .depth import DepthConfig, DepthPredictor
 from .gaussians import Gaussians
-from .geometry import pixel_footprints, unproject_depth
+from .geometry import camera_centers, pixel_footprints, unproject_depth
 from .heads import HEADS, HeadConfig, adjust_for_views, density_inputs
 from .layout import cat_channels_last
 from .lifting import LiftConfig, Lifter
@@ -144,7 +144,7 @@ class VolSplat(nn.Module):
                                                  near, far)
                 depth = d["depth"].flatten(0, 1)
                 points = unproject_depth(d["depth"], Ks, viewmats).flatten(0, 1)
-                cam_centre = torch.linalg.inv(viewmats)[..., :3, 3].flatten(0, 1)
+                cam_centre = camera_centers(viewmats).flatten(0, 1)
                 dirs = F.normalize(points - cam_centre[:, None, None], dim=-1)
                 footprints = pixel_footprints(d["depth"], Ks).flatten(0, 1)
             with stage("head"):
