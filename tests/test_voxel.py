@@ -233,6 +233,28 @@ def test_bad_inputs(backend):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("backend", ["torch", pytest.param("opencl", marks=requires_opencl)])
+def test_nonfinite_feature_in_any_lane_is_refused(backend, dtype):
+    # 37 channels: two full 16-lane blocks of the CPU kernels' vector path and a tail of 5 on
+    # the scalar path. One NaN or inf anywhere must be refused; the largest finite values must
+    # not (x - x is 0 for them, as for every finite x).
+    if backend == "opencl" and dtype == torch.float64:
+        requires_fp64()
+    g = torch.Generator().manual_seed(3)
+    pts = torch.rand(200, 3, generator=g, dtype=dtype)
+    feats = torch.randn(200, 37, generator=g, dtype=dtype)
+    huge = feats.clone()
+    huge[::7] = torch.finfo(dtype).max
+    voxel_scatter_mean(pts, huge, 0.1, backend=backend)
+    for row, channel in [(0, 0), (17, 15), (199, 16), (64, 31), (5, 32), (123, 36)]:
+        for value in (float("nan"), float("inf"), -float("inf")):
+            bad = feats.clone()
+            bad[row, channel] = value
+            with pytest.raises(ValueError, match="feats must be finite"):
+                voxel_scatter_mean(pts, bad, 0.1, backend=backend)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("backend", ["torch", pytest.param("opencl", marks=requires_opencl)])
 def test_key_overflow_is_refused(backend, dtype):
     # 2^31 voxels per axis in 3 axes need more than 63 bits: refused with an explicit error
     # instead of wrapping around into wrong voxels. (1.07e9 is exact in float32 too.)
