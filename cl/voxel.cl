@@ -154,17 +154,15 @@ __kernel void voxel_reduce_feats(__global const real_t *feats, __global const ui
             for (uint q = 0; q < nc; ++q) dst[q] = acc[q].sum / count;
         }
     }
-    /* The input check rides along the one read of every feature. The lanes are summed by
-     * halves (NaN in any lane makes the sum NaN), not tested with any(isnan(bad)): PoCL 3.0 on a
-     * target without AVX-512 (LLVM 14 calls a Zen 4 "znver3") passes 16-wide vectors to its
-     * builtins under another ABI, and the kernel then reported finite inputs as NaN, or crashed. */
-#if CHANNEL_VEC == 16
-    const CAT(REAL_NAME, 8) bad8 = bad.lo + bad.hi;
-    const CAT(REAL_NAME, 4) bad4 = bad8.lo + bad8.hi;
-    const CAT(REAL_NAME, 2) bad2 = bad4.lo + bad4.hi;
-    if (!IS_FINITE(bad2.x + bad2.y)) finite = 0;
-#elif CHANNEL_VEC > 1
-#error "voxel_reduce_feats sums the lanes of its NaN check for CHANNEL_VEC 16 or 1 only"
+    /* The input check rides along the one read of every feature. Its lanes are read through
+     * a union, not tested with any(isnan(bad)): PoCL 3.0 on a target without AVX-512 (LLVM 14
+     * calls a Zen 4 "znver3") passes 16-wide vectors to its builtins under another ABI, and the
+     * kernel then reported finite inputs as NaN, or crashed. (Summing the lanes by .lo/.hi
+     * halves crashed Oclgrind 21.10.) */
+#if CHANNEL_VEC > 1
+    union { REAL_VEC v; real_t s[CHANNEL_VEC]; } lanes;
+    lanes.v = bad;
+    for (int q = 0; q < CHANNEL_VEC; ++q) finite &= IS_FINITE(lanes.s[q]);
 #endif
     if (!finite) atomic_or(err, ERR_FEAT_NONFINITE);
 }
