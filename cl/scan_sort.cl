@@ -50,34 +50,39 @@ __kernel void scan_chunk_write(__global const uint *in, const uint n, const uint
 
 /* Digit counts of one radix pass of `bits`-bit digits, laid out digit-major:
  * hist[digit * items + chunk]. Scanning that array gives every (digit, chunk) its first output
- * slot, which keeps the sort stable. */
+ * slot, which keeps the sort stable. Each work-item counts in its own contiguous block of
+ * `counts` (item-major) and writes hist once at the end: counting in hist itself put the 16
+ * counters of a digit, one per chunk, in one cache line, which the cores of a CPU driver then
+ * passed to and fro on every increment. */
 __kernel void radix_histogram(__global const ulong *keys, const uint n, const uint chunk,
                               const uint items, const uint shift, const uint bits,
-                              __global uint *hist) {
+                              __global uint *counts, __global uint *hist) {
     const uint gid = get_global_id(0);
     if (gid >= items) return;
     const uint radix = 1u << bits, mask = radix - 1u;
-    for (uint d = 0; d < radix; ++d) hist[d * items + gid] = 0;
+    __global uint *own = counts + (size_t)gid * radix;
+    for (uint d = 0; d < radix; ++d) own[d] = 0;
     const uint begin = min(n, gid * chunk), end = min(n, begin + chunk);
-    for (uint i = begin; i < end; ++i) {
-        const uint d = (uint)(keys[i] >> shift) & mask;
-        hist[d * items + gid] += 1;
-    }
+    for (uint i = begin; i < end; ++i) own[(uint)(keys[i] >> shift) & mask] += 1;
+    for (uint d = 0; d < radix; ++d) hist[d * items + gid] = own[d];
 }
 
-/* Scatter one radix pass using the scanned histogram as running output positions. */
+/* Scatter one radix pass from the scanned histogram: each work-item copies its first output
+ * slots into its own block of `cursor` and advances them there (item-major, as the counts). */
 __kernel void radix_scatter(__global const ulong *keys_in, __global const uint *vals_in,
                             const uint n, const uint chunk, const uint items, const uint shift,
-                            const uint bits, __global uint *offsets, __global ulong *keys_out,
+                            const uint bits, __global const uint *offsets,
+                            __global uint *cursor, __global ulong *keys_out,
                             __global uint *vals_out) {
     const uint gid = get_global_id(0);
     if (gid >= items) return;
-    const uint mask = (1u << bits) - 1u;
+    const uint radix = 1u << bits, mask = radix - 1u;
+    __global uint *own = cursor + (size_t)gid * radix;
+    for (uint d = 0; d < radix; ++d) own[d] = offsets[d * items + gid];
     const uint begin = min(n, gid * chunk), end = min(n, begin + chunk);
     for (uint i = begin; i < end; ++i) {
         const ulong k = keys_in[i];
-        const uint d = (uint)(k >> shift) & mask;
-        const uint pos = offsets[d * items + gid]++;
+        const uint pos = own[(uint)(k >> shift) & mask]++;
         keys_out[pos] = k;
         vals_out[pos] = vals_in[i];
     }

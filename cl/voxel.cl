@@ -17,6 +17,24 @@ typedef float point_t;
 /* Indices beyond +-2^30 would overflow the int32 coordinates once offsets are applied. */
 #define INDEX_LIMIT 1073741824.0
 
+/* From this magnitude on every point_t is an integer (2^23 in fp32, 2^52 in fp64). */
+#ifdef POINT_IS_DOUBLE
+#define POINT_EXACT 4503599627370496.0
+#else
+#define POINT_EXACT 8388608.0f
+#endif
+
+/* Round half to even, as rint and torch.round, without the builtin, which took about half of
+ * voxel_quantize's time on PoCL (393k points, 2-core EPYC: 5.0 -> 2.9 ms on 3.1, 7.2 -> 3.0 ms
+ * on 3.0). Adding and subtracting 2^23 (2^52) rounds in the default round-to-nearest-even
+ * mode; the programs are never built with relaxed maths, so the compiler keeps both steps. */
+inline point_t round_half_even(const point_t s) {
+    const point_t a = s < 0 ? -s : s;
+    if (!(a < (point_t)POINT_EXACT)) return s;
+    const point_t r = (a + (point_t)POINT_EXACT) - (point_t)POINT_EXACT;
+    return s < 0 ? -r : r;
+}
+
 /* Error bits reported to the host. */
 #define ERR_POINT_NONFINITE 1
 #define ERR_POINT_RANGE 2
@@ -43,7 +61,7 @@ __kernel void voxel_quantize(__global const point_t *points, __global const int 
             const point_t s = x / voxel_size;
             if (!IS_FINITE(x)) { flags |= ERR_POINT_NONFINITE; q[a + 1] = 0; continue; }
             if (!((s < 0 ? -s : s) < (point_t)INDEX_LIMIT)) { flags |= ERR_POINT_RANGE; q[a + 1] = 0; continue; }
-            q[a + 1] = (int)rint(s); /* round half to even, as torch.round */
+            q[a + 1] = (int)round_half_even(s);
         }
         for (int a = 0; a < 4; ++a) {
             lo[a] = MIN_OF(lo[a], q[a]);

@@ -66,6 +66,42 @@ def test_matches_reference(case):
     torch.testing.assert_close(a.feats.double(), means, rtol=FP32_TOL, atol=FP32_TOL)
 
 
+def _rounding_cases(dtype):
+    """Values of x / voxel_size where rounding can go wrong: ties k + 0.5 at every scale up to
+    where the type stops holding halves (2^23 in fp32, 2^52 in fp64), their neighbours one ulp
+    off, the magnitudes around that limit (where every value is an integer) and up to 2^30."""
+    exact = 2.0 ** (23 if dtype == torch.float32 else 52)
+    limit = min(exact, 2.0 ** 30)  # and the op refuses |x / voxel_size| >= 2^30
+    ties = [k + 0.5 for k in (0, 1, 2, 3, 10, 1023, 2 ** 20 + 1, limit / 2 - 1, limit - 2)]
+    ties = torch.tensor(ties, dtype=dtype)
+    near = torch.cat([torch.nextafter(ties, torch.zeros_like(ties)),
+                      torch.nextafter(ties, torch.full_like(ties, 2 ** 31))])
+    big = torch.tensor([exact - 1, exact - 0.5, exact, exact + 1, exact + 2, 2 ** 29 + 3,
+                        2 ** 30 - 64], dtype=dtype)
+    big = big[big < 2 ** 30]
+    near = near[near < 2 ** 30]
+    values = torch.cat([ties, near, big, torch.tensor([0.0, -0.0, 0.25, 0.75], dtype=dtype)])
+    return torch.cat([values, -values])
+
+
+@requires_opencl
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_rounding_is_half_to_even_at_every_scale(dtype, axis):
+    # the kernel rounds by adding and subtracting 2^23 (2^52), not with rint: its voxels must be
+    # torch.round's wherever the two could differ, on each axis
+    if dtype == torch.float64:
+        requires_fp64()
+    values = _rounding_cases(dtype)
+    pts = torch.zeros(len(values), 3, dtype=dtype)
+    pts[:, axis] = values
+    feats = torch.arange(len(values), dtype=dtype)[:, None]
+    a = voxel_scatter_mean(pts, feats, 1.0, backend="opencl")
+    b = voxel_scatter_mean_reference(pts, feats, 1.0)
+    assert torch.equal(a.coords, b.coords)
+    assert torch.equal(a.point_to_voxel, b.point_to_voxel)
+
+
 @requires_opencl
 @pytest.mark.parametrize("channels", [1, 3, 16, 17, 64, 164])
 def test_channel_counts_and_batches(channels):

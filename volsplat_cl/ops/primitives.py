@@ -89,14 +89,15 @@ def radix_sort_pairs(rt: Runtime, keys: DeviceArray, n: int, key_bits: int,
     passes, bits = radix_passes(key_bits, items)
     nh = (1 << bits) * items
     hist = rt.scratch((nh,), torch.int32)
+    counts = rt.scratch((nh,), torch.int32)  # per-chunk counters, item-major
     hist_k = rt.kernel(_PROGRAM, "radix_histogram")
     scatter_k = rt.kernel(_PROGRAM, "radix_scatter")
     for p in range(passes):
         shift = p * bits
-        rt.launch(hist_k, (items,), (local,), keys_a, n, chunk, items, shift, bits, hist)
+        rt.launch(hist_k, (items,), (local,), keys_a, n, chunk, items, shift, bits, counts, hist)
         exclusive_scan(rt, hist, nh, read_total=False)  # its total is n: no wait
         rt.launch(scatter_k, (items,), (local,), keys_a, vals_a, n, chunk, items,
-                  shift, bits, hist, keys_b, vals_b)
+                  shift, bits, hist, counts, keys_b, vals_b)
         keys_a, keys_b = keys_b, keys_a
         vals_a, vals_b = vals_b, vals_a
     return keys_a, vals_a
