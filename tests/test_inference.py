@@ -370,6 +370,41 @@ def test_depth_metrics_median_ratio_is_the_scale_bias():
     assert m["abs_rel"] == pytest.approx((85 * 0.5 + 3 * 9.0) / 88, rel=1e-9)
 
 
+def _plane_of_gaussians(z: float, half_width: float, step: float) -> "Gaussians":
+    """Small opaque isotropic Gaussians on a grid over the plane z = ``z``."""
+    from volsplat_cl.model.gaussians import Gaussians
+    ticks = torch.arange(-half_width, half_width + 1e-6, step)
+    xs, ys = torch.meshgrid(ticks, ticks, indexing="ij")
+    means = torch.stack([xs.flatten(), ys.flatten(), torch.full((xs.numel(),), z)], 1)
+    n = means.shape[0]
+    return Gaussians(means=means, opacities=torch.full((n,), 0.99), sh=torch.zeros(n, 1, 3),
+                     batch_index=torch.zeros(n, dtype=torch.int64),
+                     scales=torch.full((n, 3), step), quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1))
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("opencl", marks=requires_opencl)])
+def test_context_depth_metrics_measure_the_rendered_gaussians(backend):
+    """The "rendered" depth is the Gaussians' own: a plane of them at 2.2 m seen by cameras
+    whose true depth is 2 m everywhere reads 1.1x too far, whatever the depth maps say, and
+    the depth maps' metrics are those of the maps."""
+    from volsplat_cl.inference import context_depth_metrics
+    g = _plane_of_gaussians(2.2, 3.0, 0.04)
+    K = torch.tensor([[16.0, 0, 8], [0, 16.0, 8], [0, 0, 1]])
+    viewmats = torch.eye(4).repeat(2, 1, 1)
+    viewmats[1, 0, 3] = 0.1                  # the second camera 0.1 m to the side
+    context = {"images": torch.zeros(2, 3, 16, 16), "Ks": K.repeat(2, 1, 1),
+               "viewmats": viewmats, "depths": torch.full((2, 16, 16), 2.0)}
+    aux = {"depth": torch.full((1, 2, 16, 16), 1.8)}
+    m = context_depth_metrics(g, aux, context, backend)
+    assert m["depth"]["median_ratio"] == pytest.approx(0.9, rel=1e-6)
+    # the blend is of Gaussians at exactly 2.2 m in depth: the expected depth is 2.2 up to
+    # fp32 rounding wherever the plane covers the pixel, which it does everywhere
+    assert m["rendered"]["median_ratio"] == pytest.approx(1.1, rel=1e-5)
+    assert m["rendered"]["abs_rel"] == pytest.approx(0.1, rel=1e-4)
+    del context["depths"]
+    assert context_depth_metrics(g, aux, context, backend) is None
+
+
 def test_depth_by_room_tool(tmp_path, fresh_checkpoint, capsys):
     """tools/depth_by_room.py: the camera span is the widest pair of centres, the rooms split
     at --span with their means, medians and the share too far, each room's row holds the depth
@@ -384,14 +419,18 @@ def test_depth_by_room_tool(tmp_path, fresh_checkpoint, capsys):
     batched = camera_span(torch.stack([viewmats, viewmats[[0, 1, 0]]]))  # [2]: 0.625, 0.375
     assert batched.tolist() == pytest.approx([0.625, 0.375], rel=1e-7)
 
-    rows = [{"camera_span": s, "abs_rel": a, "median_ratio": r}
+    rows = [{"camera_span": s, "depth": {"abs_rel": a, "median_ratio": r},
+             "rendered": {"abs_rel": 2 * a, "median_ratio": 1.0}}
             for s, a, r in ((0.1, 0.4, 1.5), (0.5, 0.2, 0.9), (1.0, 0.1, 1.1), (2.0, 0.05, 1.0))]
-    s = tool.summarize(rows, 0.6)
+    s = tool.summarize(rows, 0.6, "depth")
     assert s["narrow"] == pytest.approx({"rooms": 2, "mean_abs_rel": 0.3, "median_abs_rel": 0.3,
                                          "median_ratio": 1.2})
     assert s["wide"]["rooms"] == 2 and s["wide"]["mean_abs_rel"] == pytest.approx(0.075)
     assert s["all"]["rooms"] == 4 and s["share_too_far"] == 0.5  # 1.0 is not too far
-    assert tool.summarize(rows, 0.05)["narrow"] == {"rooms": 0}
+    assert tool.summarize(rows, 0.05, "depth")["narrow"] == {"rooms": 0}
+    rendered = tool.summarize(rows, 0.6, "rendered")
+    assert rendered["narrow"]["mean_abs_rel"] == pytest.approx(0.6)
+    assert rendered["share_too_far"] == 0
 
     out = tmp_path / "rooms"
     assert tool.main(["--checkpoint", fresh_checkpoint, "--contexts", "2", "--scenes", "2",
@@ -402,8 +441,10 @@ def test_depth_by_room_tool(tmp_path, fresh_checkpoint, capsys):
     assert [r["scene"] for r in rec["rooms"]] == [ds[0]["scene"], ds[1]["scene"]]
     for r, i in zip(rec["rooms"], range(2)):
         assert r["camera_span"] == pytest.approx(float(camera_span(ds[i]["context"]["viewmats"])))
-        assert r["abs_rel"] > 0 and r["median_ratio"] > 0
-    assert rec["summary"]["all"]["rooms"] == 2
+        for source in ("depth", "rendered"):
+            assert r[source]["abs_rel"] > 0 and r[source]["median_ratio"] > 0
+    assert rec["summary"]["depth"]["all"]["rooms"] == 2
+    assert rec["summary"]["rendered"]["all"]["rooms"] == 2
     assert "median pred / true" in (out / "depth_by_room.md").read_text()
     capsys.readouterr()
     for bad, word in ((["--span", "0"], "--span"), (["--contexts", "5"], "--contexts"),

@@ -309,9 +309,11 @@ def reconstruct_in_units(model: VolSplat, images: torch.Tensor, Ks: torch.Tensor
 
 def render_views(gaussians: Gaussians, viewmats: torch.Tensor, Ks: torch.Tensor, height: int,
                  width: int, backend: Optional[str] = None, batch: int = 8,
-                 progress: Optional[str] = None) -> torch.Tensor:
+                 progress: Optional[str] = None, depth: bool = False) -> torch.Tensor:
     """Gaussians of one scene into C cameras (viewmats [C,4,4], Ks [C,3,3]) -> [C,H,W,3] in
-    [0, 1], ``batch`` cameras per rasterizer call; ``progress`` names a progress bar."""
+    [0, 1], ``batch`` cameras per rasterizer call; ``progress`` names a progress bar. With
+    ``depth``, the expected depth [C,H,W] instead (gsplat's "ED": the blend weights' mean depth
+    along each ray; 0 where nothing covers the pixel)."""
     from tqdm import tqdm
 
     out = []
@@ -319,8 +321,9 @@ def render_views(gaussians: Gaussians, viewmats: torch.Tensor, Ks: torch.Tensor,
     with torch.no_grad(), backend_scope(backend):
         for s in tqdm(starts, desc=progress, disable=progress is None, leave=False):
             vm, K = viewmats[s:s + batch].float(), Ks[s:s + batch].float()
-            img, _ = render(gaussians, vm[None], K[None], height, width)
-            out.append(img[0].clamp(0, 1))
+            img, _ = render(gaussians, vm[None], K[None], height, width,
+                            render_mode="ED" if depth else "RGB")
+            out.append(img[0, ..., 0] if depth else img[0].clamp(0, 1))
     return torch.cat(out)
 
 
@@ -358,13 +361,11 @@ def image_metrics(pred: torch.Tensor, gt: torch.Tensor, lpips_net: str = "vgg") 
     return out
 
 
-def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Sequence[int]] = None,
-             near: Optional[float] = None, far: Optional[float] = None, lpips_net: str = "vgg",
-             backend: Optional[str] = None, progress: bool = True) -> Dict[str, object]:
-    """Metrics per scene of an evaluation index (``{scene: {"context": [...], "target": [...]}}``)
-    and their mean. Images come at ``image_size`` (default: the checkpoint's training size)."""
-    from tqdm import tqdm
-
+def evaluation_dataset(loaded: LoadedModel, data: str, index: str,
+                       image_size: Optional[Sequence[int]] = None, near: Optional[float] = None,
+                       far: Optional[float] = None):
+    """The examples of an evaluation index over ``data`` at ``image_size`` (default: the
+    checkpoint's training size), with their depth maps where the data has them."""
     from .data import DatasetConfig, Re10kEvalDataset
 
     if not os.path.isdir(data):
@@ -372,10 +373,36 @@ def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Se
     if not os.path.isfile(index):
         raise FileNotFoundError(f"--index {index} does not exist")
     size = tuple(image_size) if image_size else loaded.image_size
-    cfg = DatasetConfig(root=data, image_size=size, with_depth=True,
-                        near=loaded.near if near is None else near,
-                        far=loaded.far if far is None else far)
-    ds = Re10kEvalDataset(cfg, index)
+    return Re10kEvalDataset(DatasetConfig(root=data, image_size=size, with_depth=True,
+                                          near=loaded.near if near is None else near,
+                                          far=loaded.far if far is None else far), index)
+
+
+def context_depth_metrics(gaussians: Gaussians, aux: Dict[str, torch.Tensor],
+                          context: Dict[str, torch.Tensor], backend: Optional[str] = None
+                          ) -> Optional[Dict[str, Dict[str, float]]]:
+    """:func:`~volsplat_cl.metrics.depth_metrics` of the context views against their true depth
+    maps (None where the data has none): "depth", of the depth stage's maps (``aux`` of
+    :func:`reconstruct`), and "rendered", of the Gaussians' own expected depth rendered into
+    the same views (the heads' offsets move the Gaussians off the depth maps)."""
+    if "depths" not in context or not bool((context["depths"] > 0).any()):
+        return None
+    h, w = context["images"].shape[-2:]
+    rendered = render_views(gaussians, context["viewmats"], context["Ks"], h, w, backend,
+                            depth=True)
+    return {"depth": depth_metrics(aux["depth"][0], context["depths"]),
+            "rendered": depth_metrics(rendered, context["depths"])}
+
+
+def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Sequence[int]] = None,
+             near: Optional[float] = None, far: Optional[float] = None, lpips_net: str = "vgg",
+             backend: Optional[str] = None, progress: bool = True) -> Dict[str, object]:
+    """Metrics per scene of an evaluation index (``{scene: {"context": [...], "target": [...]}}``)
+    and their mean. Images come at ``image_size`` (default: the checkpoint's training size)."""
+    from tqdm import tqdm
+
+    ds = evaluation_dataset(loaded, data, index, image_size, near, far)
+    cfg, size = ds.config, ds.config.image_size
     if len(ds):  # untimed warm-up: kernel builds and first allocations are not scene time
         ex = ds[0]
         reconstruct(loaded.model, ex["context"]["images"], ex["context"]["Ks"],
@@ -389,20 +416,19 @@ def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Se
             g, aux = reconstruct(loaded.model, ctx["images"], ctx["Ks"], ctx["viewmats"],
                                  float(ctx["near"][0]), float(ctx["far"][0]), backend=backend,
                                  return_aux=True)
-        depth_abs_rel = None  # of the context views, where the data has depth maps
-        if "depths" in ctx and bool((ctx["depths"] > 0).any()):
-            depth_abs_rel = depth_metrics(aux["depth"][0], ctx["depths"])["abs_rel"]
+        depth = context_depth_metrics(g, aux, ctx, backend)
         h, w = tgt["images"].shape[-2:]
         with timer("render"):
             pred = render_views(g, tgt["viewmats"], tgt["Ks"], h, w, backend=backend)
         gt = tgt["images"].permute(0, 2, 3, 1)
         rows.append({"scene": ex["scene"], **image_metrics(pred, gt, lpips_net),
-                     "depth_abs_rel": depth_abs_rel,
+                     "depth_abs_rel": depth and depth["depth"]["abs_rel"],
+                     "rendered_depth_abs_rel": depth and depth["rendered"]["abs_rel"],
                      "gaussians": g.num, "context_views": int(ctx["images"].shape[0]),
                      "encode_s": timer.times["encode"],
                      "render_s_per_view": timer.times["render"] / pred.shape[0]})
-    keys = ("psnr", "ssim", "lpips", "depth_abs_rel", "gaussians", "encode_s",
-            "render_s_per_view")
+    keys = ("psnr", "ssim", "lpips", "depth_abs_rel", "rendered_depth_abs_rel", "gaussians",
+            "encode_s", "render_s_per_view")
     mean = {}
     for k in keys:
         vals = [r[k] for r in rows if r[k] is not None]
@@ -414,9 +440,11 @@ def evaluate(loaded: LoadedModel, data: str, index: str, image_size: Optional[Se
 
 def metrics_markdown(result: Dict[str, object]) -> str:
     cols = [("scene", "scene"), ("psnr", "PSNR ↑"), ("ssim", "SSIM ↑"), ("lpips", "LPIPS ↓"),
-            ("depth_abs_rel", "depth AbsRel ↓"), ("gaussians", "Gaussians"),
+            ("depth_abs_rel", "depth AbsRel ↓"),
+            ("rendered_depth_abs_rel", "rendered depth AbsRel ↓"), ("gaussians", "Gaussians"),
             ("encode_s", "encode s"), ("render_s_per_view", "render s/view")]
     fmt = {"psnr": "{:.2f}", "ssim": "{:.4f}", "lpips": "{:.4f}", "depth_abs_rel": "{:.3f}",
+           "rendered_depth_abs_rel": "{:.3f}",
            "gaussians": "{:.0f}",
            "encode_s": "{:.3f}", "render_s_per_view": "{:.4f}"}
     lines = ["| " + " | ".join(c[1] for c in cols) + " |", "|" + "---|" * len(cols)]

@@ -186,19 +186,23 @@ class VolSplat(nn.Module):
         return (g, aux) if return_aux else g
 
     def render(self, gaussians: Gaussians, viewmats, Ks, height: int, width: int,
-               backgrounds=None):
+               backgrounds=None, render_mode: str = "RGB"):
         """Render each scene's Gaussians into its cameras: viewmats [B,C,4,4], Ks [B,C,3,3]
-        -> (images [B,C,H,W,3], alphas [B,C,H,W,1])."""
-        return render(gaussians, viewmats, Ks, height, width, backgrounds)
+        -> (images [B,C,H,W,K], alphas [B,C,H,W,1]), K the channels of ``render_mode``."""
+        return render(gaussians, viewmats, Ks, height, width, backgrounds, render_mode)
 
 
 def _no_timer(name: str) -> ContextManager:
     return contextlib.nullcontext()
 
 
-def render(gaussians: Gaussians, viewmats, Ks, height: int, width: int, backgrounds=None):
-    """Rasterize each scene b of ``gaussians`` into viewmats[b] / Ks[b] ([B,C,...])."""
+def render(gaussians: Gaussians, viewmats, Ks, height: int, width: int, backgrounds=None,
+           render_mode: str = "RGB"):
+    """Rasterize each scene b of ``gaussians`` into viewmats[b] / Ks[b] ([B,C,...]) in the
+    rasterizer's ``render_mode``: "RGB" gives 3 channels, "D" / "ED" the depth, "RGB+D" /
+    "RGB+ED" both (backgrounds [B,C,3] colour the RGB channels only)."""
     b, c = viewmats.shape[:2]
+    channels = (3 if render_mode.startswith("RGB") else 0) + (1 if "D" in render_mode else 0)
     images, alphas = [], []
     for s in range(b):
         g = gaussians.scene(s) if gaussians.batch_size > 1 else gaussians
@@ -206,14 +210,15 @@ def render(gaussians: Gaussians, viewmats, Ks, height: int, width: int, backgrou
         if g.num == 0:
             warnings.warn("render: no Gaussians in this scene; the image is the background",
                           RuntimeWarning)
-            base = torch.zeros(c, height, width, 3, dtype=viewmats.dtype)
-            img = base if bg is None else base + bg[:, None, None, :]
+            base = torch.zeros(c, height, width, channels, dtype=viewmats.dtype)
+            img = base if bg is None else base + F.pad(bg, (0, channels - 3))[:, None, None, :]
             images.append(img)
             alphas.append(torch.zeros(c, height, width, 1, dtype=viewmats.dtype))
             continue
         img, alpha, _ = rasterization(g.means, g.quats, g.scales, g.opacities, g.sh,
                                       viewmats[s], Ks[s], width, height, covars=g.covars,
-                                      sh_degree=g.sh_degree, backgrounds=bg)
+                                      sh_degree=g.sh_degree, backgrounds=bg,
+                                      render_mode=render_mode)
         images.append(img)
         alphas.append(alpha)
     return torch.stack(images), torch.stack(alphas)
