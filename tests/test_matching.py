@@ -253,7 +253,8 @@ def test_stereo_eval_command(tmp_path):
     assert "AbsRel" in r.stdout
     rec = json.loads((out / "stereo_eval.json").read_text())
     assert rec["size"] == [32, 48] and rec["patch_matcher"]["delta_1.25"] > 0.5
-    assert cv2.imread(str(out / "depth.png")).shape == (32, 4 * 48, 3)
+    assert rec["model_rendered"]["valid_pixels"] == rec["model"]["valid_pixels"] > 0
+    assert cv2.imread(str(out / "depth.png")).shape == (32, 5 * 48, 3)
     bad = subprocess.run(cmd[:-4] + ["--size", "30x48"], capture_output=True, text=True,
                          timeout=600)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--size" in bad.stderr

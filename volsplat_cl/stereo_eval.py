@@ -1,7 +1,9 @@
 """Zero-shot depth on a rectified stereo pair with known calibration (`volsplat-cl stereo-eval`).
 
 The model sees the two photographs as its two context views (left at the origin, right
-``baseline`` along +x) and predicts the left view's depth; beside it stands a matcher with no
+``baseline`` along +x) and predicts the left view's depth, scored twice: the depth stage's map,
+and the expected depth of the Gaussians it builds from the pair, rendered into the left view
+(as ``eval``'s "rendered depth"). Beside them stands a matcher with no
 learning at all: normalised 7x7 grey patches at half resolution through the project's own
 plane-sweep op, winner-take-all over inverse-depth candidates (model/matching.py). Both use the
 same near/far. Ground truth comes from the pair's disparity: depth = f·B / (d + doffs).
@@ -187,6 +189,17 @@ def model_depth(model, pair: StereoPair, near: float, far: float,
     return d["depth"][0, 0].float()
 
 
+def rendered_depth(model, pair: StereoPair, near: float, far: float,
+                   backend: Optional[str] = None) -> torch.Tensor:
+    """The expected depth of the model's Gaussians of both photographs, rendered into the left
+    view -> [H, W] (0 where none covers a pixel)."""
+    from .inference import reconstruct, render_views
+    images, Ks, viewmats = _batch(pair)
+    g = reconstruct(model, images[0], Ks[0], viewmats[0], near, far, backend=backend)
+    return render_views(g, viewmats[0, :1], Ks[0, :1], *pair.size, backend=backend,
+                        depth=True)[0].float()
+
+
 def depth_picture(pair: StereoPair, maps: Dict[str, torch.Tensor], near: float, far: float
                   ) -> np.ndarray:
     """[H, (1 + len(maps)) * W, 3] uint8 BGR: the left image, then each depth map (inverse depth
@@ -214,12 +227,15 @@ def evaluate_pair(loaded, pair: StereoPair, size: Sequence[int], near: float, fa
     """Both depths of ``pair`` resized to ``size`` against its ground truth."""
     small = resize_pair(pair, size)
     pred = model_depth(loaded.model, small, near, far, backend)
+    rendered = rendered_depth(loaded.model, small, near, far, backend)
     base = patch_matcher_depth(small, near, far)
     return {"pair": pair.name, "size": list(small.size), "near": near, "far": far,
             "checkpoint": loaded.path,
             "model": depth_metrics(pred, small.depth),
+            "model_rendered": depth_metrics(rendered, small.depth),
             "patch_matcher": depth_metrics(base, small.depth),
-            "maps": {"ground truth": small.depth, "model": pred, "patch matcher": base},
+            "maps": {"ground truth": small.depth, "model": pred, "rendered": rendered,
+                     "patch matcher": base},
             "resized": small}
 
 
@@ -275,7 +291,8 @@ def table(result: Dict[str, object]) -> str:
              "with ground truth",
              "| depth of the left view | AbsRel ↓ | δ<1.25 ↑ | RMSE m ↓ |",
              "|---|---|---|---|"]
-    for key, label in (("model", "model (zero-shot)"),
+    for key, label in (("model", "model (zero-shot), depth map"),
+                       ("model_rendered", "model (zero-shot), its Gaussians rendered"),
                        ("patch_matcher", "NCC 7x7 patches, half res, 128 candidates, WTA")):
         m = result[key]
         lines.append(f"| {label} | {m['abs_rel']:.3f} | {m['delta_1.25']:.3f} | {m['rmse']:.3f} |")
