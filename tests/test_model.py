@@ -429,6 +429,14 @@ def test_empty_voxel_grid_gives_zero_gaussians_and_background(monkeypatch):
     assert any("no Gaussians" in m for m in messages)
     torch.testing.assert_close(imgs[0, 1], torch.tensor([0.2, 0.4, 0.6]).expand(32, 32, 3))
     assert float(alphas.abs().max()) == 0.0
+    # the depth modes as the rasterizer gives them: the background colours RGB only
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        both, _ = model.render(g, viewmats, Ks, 32, 32, backgrounds=bg, render_mode="RGB+ED")
+        depth, _ = model.render(g, viewmats, Ks, 32, 32, render_mode="ED")
+    assert both.shape == (1, 2, 32, 32, 4) and depth.shape == (1, 2, 32, 32, 1)
+    torch.testing.assert_close(both[0, 1, ..., :3], imgs[0, 1])
+    assert float(both[..., 3].abs().max()) == 0.0 and float(depth.abs().max()) == 0.0
 
 
 def test_bad_inputs():

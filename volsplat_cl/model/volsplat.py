@@ -210,8 +210,9 @@ def render(gaussians: Gaussians, viewmats, Ks, height: int, width: int, backgrou
         if g.num == 0:
             warnings.warn("render: no Gaussians in this scene; the image is the background",
                           RuntimeWarning)
-            base = torch.zeros(c, height, width, channels, dtype=viewmats.dtype)
-            img = base if bg is None else base + F.pad(bg, (0, channels - 3))[:, None, None, :]
+            img = torch.zeros(c, height, width, channels, dtype=viewmats.dtype)
+            if bg is not None and render_mode.startswith("RGB"):  # depth background 0, as the rasterizer's
+                img = img + F.pad(bg, (0, channels - 3))[:, None, None, :]
             images.append(img)
             alphas.append(torch.zeros(c, height, width, 1, dtype=viewmats.dtype))
             continue
