@@ -379,7 +379,8 @@ def _plane_of_gaussians(z: float, half_width: float, step: float) -> "Gaussians"
     n = means.shape[0]
     return Gaussians(means=means, opacities=torch.full((n,), 0.99), sh=torch.zeros(n, 1, 3),
                      batch_index=torch.zeros(n, dtype=torch.int64),
-                     scales=torch.full((n, 3), step), quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1))
+                     scales=torch.full((n, 3), step),
+                     quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1))
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("opencl", marks=requires_opencl)])

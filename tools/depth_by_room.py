@@ -20,8 +20,8 @@ from typing import Dict, List
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from volsplat_cl.data import packaged_test_split  # noqa: E402
-from volsplat_cl.inference import (context_depth_metrics, evaluation_dataset, load_model,  # noqa: E402
-                                   reconstruct)
+from volsplat_cl.inference import (  # noqa: E402
+    context_depth_metrics, evaluation_dataset, load_model, reconstruct)
 from volsplat_cl.io import write_json, write_text  # noqa: E402
 from volsplat_cl.model.geometry import camera_span  # noqa: E402
 from volsplat_cl.runtime import BACKENDS  # noqa: E402
@@ -55,8 +55,8 @@ def markdown(rows: List[Dict[str, object]], summaries: Dict[str, Dict[str, objec
     lines += [f"| {r['scene']} | {r['camera_span']:.2f} | {r['depth']['abs_rel']:.3f} | "
               f"{r['depth']['median_ratio']:.2f} | {r['rendered']['abs_rel']:.3f} | "
               f"{r['rendered']['median_ratio']:.2f} |" for r in rows]
-    lines += ["", "| depth | rooms | count | mean AbsRel | median AbsRel | median of median ratios |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "| depth | rooms | count | mean AbsRel | median AbsRel | "
+              "median of median ratios |", "|---|---|---|---|---|---|"]
     for source, label in SOURCES:
         summary = summaries[source]
         for key, name in (("narrow", f"span < {summary['span']} m"),

@@ -211,7 +211,7 @@ def render(gaussians: Gaussians, viewmats, Ks, height: int, width: int, backgrou
             warnings.warn("render: no Gaussians in this scene; the image is the background",
                           RuntimeWarning)
             img = torch.zeros(c, height, width, channels, dtype=viewmats.dtype)
-            if bg is not None and render_mode.startswith("RGB"):  # depth background 0, as the rasterizer's
+            if bg is not None and render_mode.startswith("RGB"):  # depth's background: 0
                 img = img + F.pad(bg, (0, channels - 3))[:, None, None, :]
             images.append(img)
             alphas.append(torch.zeros(c, height, width, 1, dtype=viewmats.dtype))
