@@ -205,9 +205,10 @@ def test_mean_points_gradient(backend):
 
 
 @requires_opencl
-def test_gradient_matches_reference_fp32():
+@pytest.mark.parametrize("channels", [1, 15, 16, 33, 64])  # a partial block alone, whole ones, both
+def test_gradient_matches_reference_fp32(channels):
     pts = _clustered(2000)
-    feats = torch.randn(2000, 33, requires_grad=True)
+    feats = torch.randn(2000, channels, requires_grad=True)
     upstream = None
     grads = []
     for backend in ("opencl", "torch"):
