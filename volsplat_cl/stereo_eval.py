@@ -177,27 +177,18 @@ def patch_matcher_depth(pair: StereoPair, near: float, far: float, num_depths: i
     return F.interpolate(best[None, None], size=pair.size, mode="nearest")[0, 0]
 
 
-def model_depth(model, pair: StereoPair, near: float, far: float,
-                backend: Optional[str] = None) -> torch.Tensor:
-    """The model's depth of the left view, both photographs as context -> [H, W]."""
-    from .runtime import backend_scope
-    images, Ks, viewmats = _batch(pair)
-    model.eval()
-    with torch.no_grad(), backend_scope(backend):
-        d = model.predict_depth(images, Ks, viewmats, torch.tensor([float(near)]),
-                                torch.tensor([float(far)]))
-    return d["depth"][0, 0].float()
-
-
-def rendered_depth(model, pair: StereoPair, near: float, far: float,
-                   backend: Optional[str] = None) -> torch.Tensor:
-    """The expected depth of the model's Gaussians of both photographs, rendered into the left
-    view -> [H, W] (0 where none covers a pixel)."""
+def model_depths(model, pair: StereoPair, near: float, far: float,
+                 backend: Optional[str] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The model's depth of the left view, both photographs as context, from one
+    reconstruction: (the depth stage's map, the expected depth of its Gaussians rendered into
+    the left view, 0 where none covers a pixel), each [H, W]."""
     from .inference import reconstruct, render_views
     images, Ks, viewmats = _batch(pair)
-    g = reconstruct(model, images[0], Ks[0], viewmats[0], near, far, backend=backend)
-    return render_views(g, viewmats[0, :1], Ks[0, :1], *pair.size, backend=backend,
-                        depth=True)[0].float()
+    g, aux = reconstruct(model, images[0], Ks[0], viewmats[0], near, far, backend=backend,
+                         return_aux=True)
+    rendered = render_views(g, viewmats[0, :1], Ks[0, :1], *pair.size, backend=backend,
+                            depth=True)[0]
+    return aux["depth"][0, 0].float(), rendered.float()
 
 
 def depth_picture(pair: StereoPair, maps: Dict[str, torch.Tensor], near: float, far: float
@@ -226,8 +217,7 @@ def evaluate_pair(loaded, pair: StereoPair, size: Sequence[int], near: float, fa
                   backend: Optional[str] = None) -> Dict[str, object]:
     """Both depths of ``pair`` resized to ``size`` against its ground truth."""
     small = resize_pair(pair, size)
-    pred = model_depth(loaded.model, small, near, far, backend)
-    rendered = rendered_depth(loaded.model, small, near, far, backend)
+    pred, rendered = model_depths(loaded.model, small, near, far, backend)
     base = patch_matcher_depth(small, near, far)
     return {"pair": pair.name, "size": list(small.size), "near": near, "far": far,
             "checkpoint": loaded.path,
