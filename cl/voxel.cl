@@ -247,7 +247,7 @@ __kernel void voxel_scatter_mean_backward(__global const real_t *grad_out,
             dst[c0] = src[c0] * inv;
 #endif
         }
-        /* this work-item's partial block, if the last block is partial and its */
+        /* the partial last block, by the work-item whose stride lands on it (none for others) */
         for (uint q = c0; q < c_total && q < c0 + CHANNEL_VEC; ++q) dst[q] = src[q] * inv;
     }
 }
