@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from volsplat_cl.metrics import depth_metrics
 from volsplat_cl.model.matching import (ncc_cost_volume, normalized_patches, vgg_cost_volume,
@@ -163,6 +164,59 @@ def test_vgg_stride_by_input_size():
     for bad in (dict(vgg_stride=-1), dict(vgg_stride=4), dict(vgg_stride=0, vgg_min_side=0)):
         with pytest.raises(ValueError, match="vgg_stride must be"):
             DepthConfig(vgg_prior=True, **bad)
+
+
+def test_depth_input_factor_by_input_size():
+    from volsplat_cl.model.depth import DepthConfig, depth_input_factor
+
+    side128 = DepthConfig(input_min_side=128)
+    # the largest power of 2 leaving the short side >= 128 and both sides multiples of 4 f
+    expected = {(64, 64): 1, (128, 128): 1, (128, 192): 1, (255, 400): 1, (256, 256): 2,
+                (256, 384): 2, (384, 256): 2, (511, 600): 1, (512, 600): 2, (512, 640): 4, (520, 520): 2,
+                (260, 260): 1, (264, 264): 2, (1024, 2048): 8}
+    assert {size: depth_input_factor(side128, *size) for size in expected} == expected
+    assert depth_input_factor(DepthConfig(), 1024, 1024) == 1  # 0: the input as given
+    with pytest.raises(ValueError, match="input_min_side must be"):
+        DepthConfig(input_min_side=-1)
+
+
+def test_depth_at_its_own_input_size_is_the_pooled_inputs_depth_upsampled():
+    # the oracle spelled out: the same weights on the 2x average-pooled views, their own
+    # intrinsics, then inverse depth and confidence bilinearly back up; at a size the rule
+    # leaves alone (factor 1) the setting changes no bit
+    from volsplat_cl.model.volsplat import VolSplat, VolSplatConfig
+
+    torch.manual_seed(0)
+    models = {}
+    for side in (0, 24):
+        cfg = VolSplatConfig.preset("cpu-small", "sh38")
+        cfg.depth.input_min_side = side
+        models[side] = VolSplat(cfg).eval()
+        models[side].load_state_dict(models[0].state_dict())
+    Ks = torch.tensor([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]]).repeat(1, 2, 1, 1)
+    viewmats = torch.eye(4).repeat(1, 2, 1, 1)
+    viewmats[0, 1, 0, 3] = -0.2
+    near, far = torch.tensor([0.5]), torch.tensor([10.0])
+    images = torch.rand(1, 2, 3, 48, 64)
+    small = F.avg_pool2d(images[0], 2)[None]
+    Ks_small = Ks.clone()
+    Ks_small[..., :2, :] /= 2
+    with torch.no_grad():
+        got = models[24].predict_depth(images, Ks, viewmats, near, far)
+        ref = models[0].predict_depth(small, Ks_small, viewmats, near, far)
+        g, aux = models[24](images, Ks, viewmats, near, far, return_aux=True)
+        same_size = [m.predict_depth(small, Ks_small, viewmats, near, far)["depth"]
+                     for m in models.values()]
+    up = lambda x: F.interpolate(x[0][:, None], size=(48, 64), mode="bilinear",  # noqa: E731
+                                 align_corners=False)[:, 0][None]
+    assert got["depth"].shape == (1, 2, 48, 64)
+    # float32 through the same ops: only the reciprocal's rounding differs (a few ulp)
+    torch.testing.assert_close(got["depth"], 1 / up(1 / ref["depth"]), rtol=1e-6, atol=0)
+    torch.testing.assert_close(got["confidence"], up(ref["confidence"]), rtol=1e-6, atol=0)
+    assert torch.equal(got["coarse_logits"], ref["coarse_logits"])
+    assert torch.equal(aux["depth"], got["depth"])  # the full model lifts this depth
+    assert g.means.shape[0] > 0
+    assert torch.equal(same_size[0], same_size[1])
 
 
 @pytest.mark.parametrize("prior", ["ncc", "vgg"])

@@ -64,6 +64,13 @@ class DepthConfig:
     # False: the cost regressor sees the cost volumes alone, not the image features, so it can
     # filter matching costs but not learn the training rooms' appearance as a depth cue.
     regressor_features: bool = True
+    # The depth stage's own input: 0, the input as given; s > 0, the input average-pooled by the
+    # largest power of 2 that keeps its short side at least s pixels (see depth_input_factor),
+    # its depth upsampled back (inverse depth, bilinear). The cost volume's parallax per
+    # candidate and the learned features' receptive field are in pixels, so a stage trained at
+    # 128² matches a 256² view best at 128²: its depth there is closer to the truth than at
+    # 256² (README, "The depth stage at its trained size"), and cheaper.
+    input_min_side: int = 0
 
     def __post_init__(self):
         if self.ncc_stride < 0 or self.ncc_min_side < 1:
@@ -72,6 +79,9 @@ class DepthConfig:
         if self.vgg_stride not in (0, 1, 2) or self.vgg_min_side < 1:
             raise ValueError(f"vgg_stride must be 0 (by input size), 1 or 2 and vgg_min_side "
                              f"positive, got {self.vgg_stride} and {self.vgg_min_side}")
+        if self.input_min_side < 0:
+            raise ValueError(f"input_min_side must be 0 (the input as given) or positive, got "
+                             f"{self.input_min_side}")
         if self.cost_unet_levels < 0:
             raise ValueError(f"cost_unet_levels must be 0 (none) or positive, got "
                              f"{self.cost_unet_levels}")
@@ -115,6 +125,29 @@ def ncc_stride_for(cfg: DepthConfig, height: int, width: int) -> int:
     dB on synthetic validation rooms), so the trained stride 2 stays there. 4 is the features'
     stride, the coarsest the regressor reads."""
     return _stride_by_size(cfg.ncc_stride, cfg.ncc_min_side, 4, height, width)
+
+
+def depth_input_factor(cfg: DepthConfig, height: int, width: int) -> int:
+    """The factor by which the depth stage's input is the model's input downsampled: 1 where
+    ``cfg.input_min_side`` is 0, else the largest power of 2, f, with min(height, width) / f
+    >= ``cfg.input_min_side`` and both sides multiples of 4 f (the model's own rule for its
+    input, so that pooling and the intrinsics' scaling are exact)."""
+    f = 1
+    if cfg.input_min_side:
+        while (min(height, width) // (2 * f) >= cfg.input_min_side
+               and height % (8 * f) == 0 and width % (8 * f) == 0):
+            f *= 2
+    return f
+
+
+def upsample_depth(d: Dict[str, torch.Tensor], size) -> Dict[str, torch.Tensor]:
+    """The depth stage's outputs ``d`` with depth (in inverse depth) and confidence bilinearly
+    upsampled to ``size``; the coarse outputs, which the candidate loss reads at their own
+    resolution, as they are."""
+    b, v = d["depth"].shape[:2]
+    up = lambda x: F.interpolate(x.flatten(0, 1)[:, None], size=size, mode="bilinear",  # noqa: E731
+                                 align_corners=False)[:, 0].view(b, v, *size)
+    return {**d, "depth": 1.0 / up(1.0 / d["depth"]), "confidence": up(d["confidence"])}
 
 
 def vgg_in_bf16(cfg: DepthConfig, images: torch.Tensor) -> bool:

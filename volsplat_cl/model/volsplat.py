@@ -14,9 +14,9 @@ from ..config import restore
 from ..ops.checks import check_tensor
 from ..ops.rasterize import rasterization
 from .backbone import Backbone, BackboneConfig
-from .depth import DepthConfig, DepthPredictor
+from .depth import DepthConfig, DepthPredictor, depth_input_factor, upsample_depth
 from .gaussians import Gaussians
-from .geometry import camera_centers, pixel_footprints, unproject_depth
+from .geometry import camera_centers, intrinsics_for_size, pixel_footprints, unproject_depth
 from .heads import HEADS, HeadConfig, adjust_for_views, density_inputs
 from .layout import cat_channels_last
 from .lifting import LiftConfig, Lifter
@@ -128,15 +128,31 @@ class VolSplat(nn.Module):
         """Backbone and depth stages only: depth [B,V,H,W], confidence, coarse depth (the
         depth-first training stage and depth evaluation need no Gaussians)."""
         _check_inputs(images, Ks, viewmats, near, far)
-        half, mono, fused = self.backbone(images, viewmats)
-        return self.depth(images, half, mono, fused, Ks, viewmats, near, far)
+        h, w = images.shape[-2:]
+        full_size = depth_input_factor(self.config.depth, h, w) == 1
+        features = self.backbone(images, viewmats) if full_size else None
+        return self._depth(images, features, Ks, viewmats, near, far)
+
+    def _depth(self, images, features, Ks, viewmats, near, far) -> Dict[str, torch.Tensor]:
+        """The depth stage on ``images`` and their backbone ``features`` (half, mono, fused)
+        or, where ``depth.input_min_side`` downsamples them, on the pooled images and their
+        own features (``features`` unused: None will do), its depth upsampled to the input's
+        size."""
+        b, v, c, H, W = images.shape
+        f = depth_input_factor(self.config.depth, H, W)
+        if f == 1:
+            return self.depth(images, *features, Ks, viewmats, near, far)
+        small = F.avg_pool2d(images.flatten(0, 1), f).view(b, v, c, H // f, W // f)
+        Ks_small = intrinsics_for_size(Ks, (H // f, W // f), (H, W))
+        d = self.depth(small, *self.backbone(small, viewmats), Ks_small, viewmats, near, far)
+        return upsample_depth(d, (H, W))
 
     def _forward(self, images, Ks, viewmats, near, far, return_aux, stage):
         b, v, _, H, W = images.shape
         with stage("backbone"):
             half, mono, fused = self.backbone(images, viewmats)
         with stage("depth"):
-            d = self.depth(images, half, mono, fused, Ks, viewmats, near, far)
+            d = self._depth(images, (half, mono, fused), Ks, viewmats, near, far)
         aux: Dict[str, object] = dict(d)
         if not self.head.voxel_aligned:
             with stage("lifting"):
