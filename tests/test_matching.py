@@ -166,24 +166,27 @@ def test_vgg_stride_by_input_size():
             DepthConfig(vgg_prior=True, **bad)
 
 
-def test_depth_input_factor_by_input_size():
-    from volsplat_cl.model.depth import DepthConfig, depth_input_factor
+def test_depth_input_size_by_input_size():
+    from volsplat_cl.model.depth import DepthConfig, depth_input_size
 
     side128 = DepthConfig(input_min_side=128)
-    # the largest power of 2 leaving the short side >= 128 and both sides multiples of 4 f
-    expected = {(64, 64): 1, (128, 128): 1, (128, 192): 1, (255, 400): 1, (256, 256): 2,
-                (256, 384): 2, (384, 256): 2, (511, 600): 1, (512, 600): 2, (512, 640): 4, (520, 520): 2,
-                (260, 260): 1, (264, 264): 2, (1024, 2048): 8}
-    assert {size: depth_input_factor(side128, *size) for size in expected} == expected
-    assert depth_input_factor(DepthConfig(), 1024, 1024) == 1  # 0: the input as given
+    # a short side above 128 scaled to 128, the long side in proportion, both multiples of 4
+    expected = {(64, 64): (64, 64), (128, 128): (128, 128), (128, 192): (128, 192),
+                (132, 200): (128, 192), (160, 160): (128, 128), (256, 256): (128, 128),
+                (256, 384): (128, 192), (384, 256): (192, 128), (496, 740): (128, 192),
+                (1024, 2048): (128, 256)}
+    assert {size: depth_input_size(side128, *size) for size in expected} == expected
+    assert depth_input_size(DepthConfig(), 1024, 1024) == (1024, 1024)  # 0: the input as given
     with pytest.raises(ValueError, match="input_min_side must be"):
         DepthConfig(input_min_side=-1)
 
 
-def test_depth_at_its_own_input_size_is_the_pooled_inputs_depth_upsampled():
-    # the oracle spelled out: the same weights on the 2x average-pooled views, their own
-    # intrinsics, then inverse depth and confidence bilinearly back up; at a size the rule
-    # leaves alone (factor 1) the setting changes no bit
+@pytest.mark.parametrize("height, width", [(48, 64), (40, 56)])
+def test_depth_at_its_own_input_size_is_the_pooled_inputs_depth_upsampled(height, width):
+    # the oracle spelled out: the same weights on the views area-averaged to a short side of
+    # 24 (48x64: a 2x average pool; 40x56: adaptive pooling to 24x32), their own intrinsics
+    # (each axis by its ratio), then inverse depth and confidence bilinearly back up; at a size
+    # the rule leaves alone the setting changes no bit
     from volsplat_cl.model.volsplat import VolSplat, VolSplatConfig
 
     torch.manual_seed(0)
@@ -193,23 +196,25 @@ def test_depth_at_its_own_input_size_is_the_pooled_inputs_depth_upsampled():
         cfg.depth.input_min_side = side
         models[side] = VolSplat(cfg).eval()
         models[side].load_state_dict(models[0].state_dict())
-    Ks = torch.tensor([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]]).repeat(1, 2, 1, 1)
+    Ks = torch.tensor([[60.0, 0, width / 2], [0, 60.0, height / 2], [0, 0, 1]]).repeat(1, 2, 1, 1)
     viewmats = torch.eye(4).repeat(1, 2, 1, 1)
     viewmats[0, 1, 0, 3] = -0.2
     near, far = torch.tensor([0.5]), torch.tensor([10.0])
-    images = torch.rand(1, 2, 3, 48, 64)
-    small = F.avg_pool2d(images[0], 2)[None]
+    images = torch.rand(1, 2, 3, height, width)
+    small = (F.avg_pool2d(images[0], 2) if height == 48
+             else F.adaptive_avg_pool2d(images[0], (24, 32)))[None]
     Ks_small = Ks.clone()
-    Ks_small[..., :2, :] /= 2
+    Ks_small[..., 0, :] *= 32 / width
+    Ks_small[..., 1, :] *= 24 / height
     with torch.no_grad():
         got = models[24].predict_depth(images, Ks, viewmats, near, far)
         ref = models[0].predict_depth(small, Ks_small, viewmats, near, far)
         g, aux = models[24](images, Ks, viewmats, near, far, return_aux=True)
         same_size = [m.predict_depth(small, Ks_small, viewmats, near, far)["depth"]
                      for m in models.values()]
-    up = lambda x: F.interpolate(x[0][:, None], size=(48, 64), mode="bilinear",  # noqa: E731
-                                 align_corners=False)[:, 0][None]
-    assert got["depth"].shape == (1, 2, 48, 64)
+    up = lambda x: F.interpolate(x[0][:, None], size=(height, width),  # noqa: E731
+                                 mode="bilinear", align_corners=False)[:, 0][None]
+    assert got["depth"].shape == (1, 2, height, width)
     # float32 through the same ops: only the reciprocal's rounding differs (a few ulp)
     torch.testing.assert_close(got["depth"], 1 / up(1 / ref["depth"]), rtol=1e-6, atol=0)
     torch.testing.assert_close(got["confidence"], up(ref["confidence"]), rtol=1e-6, atol=0)

@@ -5,7 +5,7 @@ full resolution with a learned residual."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict
+from typing import Dict, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -64,9 +64,9 @@ class DepthConfig:
     # False: the cost regressor sees the cost volumes alone, not the image features, so it can
     # filter matching costs but not learn the training rooms' appearance as a depth cue.
     regressor_features: bool = True
-    # The depth stage's own input: 0, the input as given; s > 0, the input average-pooled by the
-    # largest power of 2 that keeps its short side at least s pixels (see depth_input_factor),
-    # its depth upsampled back (inverse depth, bilinear). The cost volume's parallax per
+    # The depth stage's own input: 0, the input as given; s > 0, an input whose short side is
+    # longer than s pixels area-averaged to a short side of s (see depth_input_size), its depth
+    # upsampled back (inverse depth, bilinear). The cost volume's parallax per
     # candidate and the learned features' receptive field are in pixels, so a stage trained at
     # 128² matches a 256² view best at 128²: its depth there is closer to the truth than at
     # 256² (README, "The depth stage at its trained size"), and cheaper.
@@ -127,17 +127,27 @@ def ncc_stride_for(cfg: DepthConfig, height: int, width: int) -> int:
     return _stride_by_size(cfg.ncc_stride, cfg.ncc_min_side, 4, height, width)
 
 
-def depth_input_factor(cfg: DepthConfig, height: int, width: int) -> int:
-    """The factor by which the depth stage's input is the model's input downsampled: 1 where
-    ``cfg.input_min_side`` is 0, else the largest power of 2, f, with min(height, width) / f
-    >= ``cfg.input_min_side`` and both sides multiples of 4 f (the model's own rule for its
-    input, so that pooling and the intrinsics' scaling are exact)."""
-    f = 1
-    if cfg.input_min_side:
-        while (min(height, width) // (2 * f) >= cfg.input_min_side
-               and height % (8 * f) == 0 and width % (8 * f) == 0):
-            f *= 2
-    return f
+def depth_input_size(cfg: DepthConfig, height: int, width: int) -> Tuple[int, int]:
+    """The size the depth stage sees of a height x width input: the input's own where
+    ``cfg.input_min_side`` is 0 or at least the short side, else the input scaled so that its
+    short side is ``cfg.input_min_side`` (both sides rounded to multiples of 4, the model's own
+    rule for its input)."""
+    side = cfg.input_min_side
+    if not side or min(height, width) <= side:
+        return height, width
+    scale = side / min(height, width)
+    return (max(16, 4 * round(height * scale / 4)), max(16, 4 * round(width * scale / 4)))
+
+
+def downsample_views(images: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
+    """images [B,V,C,H,W] area-averaged to ``size``: a plain average pool where the size
+    divides the input's, else adaptive pooling (the same means at an integer factor)."""
+    b, v, c, H, W = images.shape
+    x = images.flatten(0, 1)
+    h, w = size
+    x = (F.avg_pool2d(x, (H // h, W // w)) if H % h == 0 and W % w == 0 and H // h == W // w
+         else F.adaptive_avg_pool2d(x, size))
+    return x.view(b, v, c, h, w)
 
 
 def upsample_depth(d: Dict[str, torch.Tensor], size) -> Dict[str, torch.Tensor]:

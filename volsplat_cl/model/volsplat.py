@@ -14,7 +14,8 @@ from ..config import restore
 from ..ops.checks import check_tensor
 from ..ops.rasterize import rasterization
 from .backbone import Backbone, BackboneConfig
-from .depth import DepthConfig, DepthPredictor, depth_input_factor, upsample_depth
+from .depth import (DepthConfig, DepthPredictor, depth_input_size, downsample_views,
+                    upsample_depth)
 from .gaussians import Gaussians
 from .geometry import camera_centers, intrinsics_for_size, pixel_footprints, unproject_depth
 from .heads import HEADS, HeadConfig, adjust_for_views, density_inputs
@@ -129,7 +130,7 @@ class VolSplat(nn.Module):
         depth-first training stage and depth evaluation need no Gaussians)."""
         _check_inputs(images, Ks, viewmats, near, far)
         h, w = images.shape[-2:]
-        full_size = depth_input_factor(self.config.depth, h, w) == 1
+        full_size = depth_input_size(self.config.depth, h, w) == (h, w)
         features = self.backbone(images, viewmats) if full_size else None
         return self._depth(images, features, Ks, viewmats, near, far)
 
@@ -138,12 +139,12 @@ class VolSplat(nn.Module):
         or, where ``depth.input_min_side`` downsamples them, on the pooled images and their
         own features (``features`` unused: None will do), its depth upsampled to the input's
         size."""
-        b, v, c, H, W = images.shape
-        f = depth_input_factor(self.config.depth, H, W)
-        if f == 1:
+        H, W = images.shape[-2:]
+        size = depth_input_size(self.config.depth, H, W)
+        if size == (H, W):
             return self.depth(images, *features, Ks, viewmats, near, far)
-        small = F.avg_pool2d(images.flatten(0, 1), f).view(b, v, c, H // f, W // f)
-        Ks_small = intrinsics_for_size(Ks, (H // f, W // f), (H, W))
+        small = downsample_views(images, size)
+        Ks_small = intrinsics_for_size(Ks, size, (H, W))
         d = self.depth(small, *self.backbone(small, viewmats), Ks_small, viewmats, near, far)
         return upsample_depth(d, (H, W))
 
