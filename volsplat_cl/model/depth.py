@@ -66,10 +66,10 @@ class DepthConfig:
     regressor_features: bool = True
     # The depth stage's own input: 0, the input as given; s > 0, an input whose short side is
     # longer than s pixels area-averaged to a short side of s (see depth_input_size), its depth
-    # upsampled back (inverse depth, bilinear). The cost volume's parallax per
-    # candidate and the learned features' receptive field are in pixels, so a stage trained at
-    # 128² matches a 256² view best at 128²: its depth there is closer to the truth than at
-    # 256² (README, "The depth stage at its trained size"), and cheaper.
+    # upsampled back (inverse depth, bilinear). The cost volume's parallax per candidate and
+    # the learned features' receptive field are in pixels, so a stage trained at 128² matches
+    # a 256² view best at 128²: closer to the truth there than at 256², and cheaper (README,
+    # "The depth stage at its trained size"; at 192² with 6 views the input size did better).
     input_min_side: int = 0
 
     def __post_init__(self):
