@@ -139,15 +139,20 @@ def depth_input_size(cfg: DepthConfig, height: int, width: int) -> Tuple[int, in
     return (max(16, 4 * round(height * scale / 4)), max(16, 4 * round(width * scale / 4)))
 
 
+def area_average(x: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
+    """x [N,C,H,W] area-averaged to ``size``: a plain average pool where the size divides the
+    input's (the same means as adaptive_avg_pool2d, 3x faster on CPU at 6 x 64 x 128²), else
+    adaptive pooling."""
+    (H, W), (h, w) = x.shape[-2:], size
+    if H % h == 0 and W % w == 0:
+        return F.avg_pool2d(x, (H // h, W // w))
+    return F.adaptive_avg_pool2d(x, size)
+
+
 def downsample_views(images: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
-    """images [B,V,C,H,W] area-averaged to ``size``: a plain average pool where the size
-    divides the input's, else adaptive pooling (the same means at an integer factor)."""
-    b, v, c, H, W = images.shape
-    x = images.flatten(0, 1)
-    h, w = size
-    x = (F.avg_pool2d(x, (H // h, W // w)) if H % h == 0 and W % w == 0 and H // h == W // w
-         else F.adaptive_avg_pool2d(x, size))
-    return x.view(b, v, c, h, w)
+    """images [B,V,C,H,W] area-averaged to ``size`` (:func:`area_average`)."""
+    b, v, c = images.shape[:3]
+    return area_average(images.flatten(0, 1), size).view(b, v, c, *size)
 
 
 def upsample_depth(d: Dict[str, torch.Tensor], size) -> Dict[str, torch.Tensor]:
@@ -321,11 +326,7 @@ class DepthPredictor(nn.Module):
                 cost = up(cost) if cost is not None else None
                 feats = torch.cat([up(half.flatten(0, 1)), up(feats)], 1)
             elif prior.shape[-2:] != (h, w):
-                ph, pw = prior.shape[-2:]
-                # the NCC stride divides the features' (2 into 4): a plain average pool, the
-                # same means as adaptive_avg_pool2d, 3x faster on CPU at 6 x 64 x 128²
-                prior = (F.avg_pool2d(prior, (ph // h, pw // w)) if ph % h == 0 and pw % w == 0
-                         else F.adaptive_avg_pool2d(prior, (h, w)))
+                prior = area_average(prior, (h, w))  # the NCC stride divides the features' 4
         vgg = (vgg_cost_volume(images, neighbours, Ks, viewmats, depths, (h, w),
                                vgg_stride_for(cfg, H, W), vgg_in_bf16(cfg, images))
                if cfg.vgg_prior else None)

@@ -129,19 +129,17 @@ class VolSplat(nn.Module):
         """Backbone and depth stages only: depth [B,V,H,W], confidence, coarse depth (the
         depth-first training stage and depth evaluation need no Gaussians)."""
         _check_inputs(images, Ks, viewmats, near, far)
-        h, w = images.shape[-2:]
-        full_size = depth_input_size(self.config.depth, h, w) == (h, w)
-        features = self.backbone(images, viewmats) if full_size else None
-        return self._depth(images, features, Ks, viewmats, near, far)
+        return self._depth(images, None, Ks, viewmats, near, far)
 
     def _depth(self, images, features, Ks, viewmats, near, far) -> Dict[str, torch.Tensor]:
-        """The depth stage on ``images`` and their backbone ``features`` (half, mono, fused)
-        or, where ``depth.input_min_side`` downsamples them, on the pooled images and their
-        own features (``features`` unused: None will do), its depth upsampled to the input's
-        size."""
+        """The depth stage on ``images`` and their backbone ``features`` (half, mono, fused;
+        None: computed here where needed) or, where ``depth.input_min_side`` downsamples them,
+        on the pooled images and their own features, its depth upsampled to the input's size."""
         H, W = images.shape[-2:]
         size = depth_input_size(self.config.depth, H, W)
         if size == (H, W):
+            if features is None:
+                features = self.backbone(images, viewmats)
             return self.depth(images, *features, Ks, viewmats, near, far)
         small = downsample_views(images, size)
         Ks_small = intrinsics_for_size(Ks, size, (H, W))
