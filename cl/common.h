@@ -68,6 +68,28 @@ inline void kahan_add(kahan_t *acc, real_t x) {
 #define SELECT(a, b, c) ((c) ? (b) : (a))
 /* isfinite, inline: x - x is 0 for finite x, NaN for an infinity or a NaN (no fast-math builds) */
 #define IS_FINITE(x) ((x) - (x) == 0)
+/* Memory hints, for rows read in an order no hardware prefetcher can guess and for outputs a
+ * kernel writes once and never reads back. Both are clang builtins (PoCL, Intel's runtime,
+ * Oclgrind build OpenCL C with clang to machine code); other compilers, and clang's SPIR-V
+ * targets (rusticl: its SPIR-V writer rejects llvm.prefetch), get a plain store and no prefetch.
+ * A streaming store skips the cache: the line is not read first, and it does not push out what
+ * the kernel still gathers from. STORE_STREAMING(v, p) needs p aligned to sizeof(v). */
+#if defined(__has_builtin) && !defined(__SPIR__) && !defined(__SPIR32__) && !defined(__SPIR64__) \
+    && !defined(__SPIRV__)
+#if __has_builtin(__builtin_prefetch)
+#define PREFETCH_LINE(p) __builtin_prefetch(p)
+#endif
+#if __has_builtin(__builtin_nontemporal_store)
+#define STORE_STREAMING(v, p) __builtin_nontemporal_store((v), (p))
+#endif
+#endif
+#ifndef PREFETCH_LINE
+#define PREFETCH_LINE(p) ((void)0)
+#endif
+#ifndef STORE_STREAMING
+#define STORE_STREAMING(v, p) (*(p) = (v))
+#endif
+#define CACHE_LINE_BYTES 64
 #define MIN_OF(a, b) ((a) < (b) ? (a) : (b))
 #define MAX_OF(a, b) ((a) > (b) ? (a) : (b))
 

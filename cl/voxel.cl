@@ -111,6 +111,17 @@ __kernel void voxel_segment_starts(__global const uint *heads, __global const ui
     if (t == n - 1) starts[m] = n;
 }
 
+/* Rows gathered in sorted or voxel order are random rows of their table, which no hardware
+ * prefetcher follows; CPU drivers fetch ROWS_AHEAD rows ahead (the host's choice; 0 on GPUs,
+ * whose many work-items in flight hide the latency instead). At 393k random points x 64 channels
+ * on PoCL 3.1 (2-core EPYC): the reduction 0.9x, the backward's gather with it 0.7x. */
+#ifndef ROWS_AHEAD
+#define ROWS_AHEAD 0
+#endif
+inline void prefetch_row(__global const real_t *row, const uint len) {
+    for (uint q = 0; q < len; q += CACHE_LINE_BYTES / sizeof(real_t)) PREFETCH_LINE(row + q);
+}
+
 /* CHANNEL_VEC consecutive channels per work-item (16 on CPU drivers, which then stream whole
  * rows, 1 on GPUs, whose neighbouring work-items then read neighbouring floats). */
 #ifndef CHANNEL_VEC
@@ -138,9 +149,17 @@ __kernel void voxel_reduce_feats(__global const real_t *feats, __global const ui
 #if CHANNEL_VEC > 1
     REAL_VEC bad = (REAL_VEC)(REAL_C(0.0));
 #endif
+#if ROWS_AHEAD > 0
+    uint ahead = v0 < v1 ? starts[v0] : 0;  /* next sorted position to prefetch */
+    const uint ahead_end = v0 < v1 ? starts[v1] : 0;
+#endif
     for (uint v = v0; v < v1; ++v) {
         const uint begin = starts[v], end = starts[v + 1];
         const real_t count = (real_t)(end - begin);
+#if ROWS_AHEAD > 0
+        for (const uint until = MIN_OF(ahead_end, end + ROWS_AHEAD); ahead < until; ++ahead)
+            prefetch_row(feats + (size_t)perm[ahead] * c_total, c_total);
+#endif
         for (uint c0 = get_global_id(0) * CHANNEL_VEC; c0 < c_total; c0 += c_step) {
             __global real_t *dst = out + (size_t)v * c_total + c0;
 #if CHANNEL_VEC > 1
@@ -155,7 +174,10 @@ __kernel void voxel_reduce_feats(__global const real_t *feats, __global const ui
                     comp = (s - sum) - y;
                     sum = s;
                 }
-                VEC_STORE(REAL_VEC, CHANNEL_VEC, sum / count, 0, dst);
+                if (((size_t)dst % sizeof(REAL_VEC)) == 0)
+                    STORE_STREAMING(sum / count, (__global REAL_VEC *)dst);
+                else
+                    VEC_STORE(REAL_VEC, CHANNEL_VEC, sum / count, 0, dst);
                 continue;
             }
 #endif
@@ -235,16 +257,29 @@ __kernel void voxel_scatter_mean_backward(__global const real_t *grad_out,
     const uint c_step = get_global_size(0) * CHANNEL_VEC;
     for (uint p = p0; p < p1; ++p) {
         const int v = point_to_voxel[p];
+#if ROWS_AHEAD > 0
+        if (p + ROWS_AHEAD < p1)
+            prefetch_row(grad_out + (size_t)point_to_voxel[p + ROWS_AHEAD] * c_total, c_total);
+#endif
         const real_t inv = REAL_C(1.0) / (real_t)counts[v];
         __global const real_t *src = grad_out + (size_t)v * c_total;
         __global real_t *dst = grad_feats + (size_t)p * c_total;
         uint c0 = get_global_id(0) * CHANNEL_VEC;
+#if CHANNEL_VEC > 1
+        /* rows of whole blocks at an aligned start: streaming stores (393k x 64: 0.8x) */
+        if (c_total % CHANNEL_VEC == 0 && ((size_t)dst % sizeof(REAL_VEC)) == 0) {
+            for (; c0 < c_total; c0 += c_step)
+                STORE_STREAMING(VEC_LOAD(REAL_VEC, CHANNEL_VEC, 0, src + c0) * inv,
+                                (__global REAL_VEC *)(dst + c0));
+            continue;
+        }
+#endif
         for (; c0 + CHANNEL_VEC <= c_total; c0 += c_step) {
 #if CHANNEL_VEC > 1
             VEC_STORE(REAL_VEC, CHANNEL_VEC, VEC_LOAD(REAL_VEC, CHANNEL_VEC, 0, src + c0) * inv,
                       0, dst + c0);
 #else
-            dst[c0] = src[c0] * inv;
+            STORE_STREAMING(src[c0] * inv, dst + c0);
 #endif
         }
         /* the partial last block, by the work-item whose stride lands on it (none for others) */

@@ -221,6 +221,28 @@ def test_gradient_matches_reference_fp32(channels):
 
 
 @requires_opencl
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_streamed_rows_match_reference(dtype):
+    # Rows of whole 16-lane blocks take the streaming stores of cl/voxel.cl on CPU drivers (an
+    # aligned row start: both outputs come from the host pool here, 2.4 MB at fp32). Many points
+    # per voxel, in random order: the prefetch cursor runs across voxels and work-item ranges.
+    if dtype == torch.float64:
+        requires_fp64()
+    n, c = 9000, 64
+    pts = _clustered(n, centres=300, spread=0.2).to(dtype)
+    feats = torch.randn(n, c, dtype=dtype, requires_grad=True)
+    tol = FP32_TOL if dtype == torch.float32 else 1e-12
+    a = voxel_scatter_mean(pts, feats, 0.05, backend="opencl")
+    b = voxel_scatter_mean_reference(pts, feats, 0.05)
+    _assert_same_grid(a, b, tol, tol)
+    upstream = torch.randn_like(b.feats)
+    (ga,) = torch.autograd.grad((a.feats * upstream).sum(), feats)
+    (gb,) = torch.autograd.grad((b.feats * upstream).sum(), feats)
+    # each gradient is one product upstream / count on both sides: 1 ulp at most
+    torch.testing.assert_close(ga, gb, rtol=2 * torch.finfo(dtype).eps, atol=0)
+
+
+@requires_opencl
 def test_backward_with_temporary_upstream_gradients():
     # out.sum() hands the backward a stride-0 gradient, which it makes contiguous in a temporary:
     # the queue must keep that temporary alive until the kernel has read it (found by the stress

@@ -136,6 +136,11 @@ def _channel_vec(rt) -> int:
     return 16 if rt.limits.is_cpu else 1
 
 
+def _rows_ahead(rt) -> int:
+    """Rows the gathers prefetch ahead (cl/voxel.cl, ROWS_AHEAD): CPU drivers only."""
+    return 8 if rt.limits.is_cpu else 0
+
+
 def _rows_per_item(rt, rows: int) -> int:
     """Rows (voxels or points) per work-item: CPU drivers take ranges, about 64 per core (a
     work-item's own cost there, some 20 ns, is as much as a row's work: the reduction of 20k
@@ -178,7 +183,7 @@ def _voxelize_opencl(points: torch.Tensor, feats: torch.Tensor, voxel_size: floa
     rt = get_runtime()
     n, c = points.shape[0], feats.shape[1]
     point_real = torch.float64 if points.dtype == torch.float64 else torch.float32
-    defines = rt.defines(feats.dtype, CHANNEL_VEC=_channel_vec(rt))
+    defines = rt.defines(feats.dtype, CHANNEL_VEC=_channel_vec(rt), ROWS_AHEAD=_rows_ahead(rt))
     if point_real == torch.float64:
         rt.check_dtype(torch.float64)
         defines["POINT_IS_DOUBLE"] = "1"
@@ -245,7 +250,8 @@ def _voxel_backward_opencl(grad_out: torch.Tensor, point_to_voxel32: torch.Tenso
     grad = rt.empty((n, c), grad_out.dtype)
     if n and c:
         k = rt.kernel(_PROGRAM, "voxel_scatter_mean_backward",
-                      rt.defines(grad_out.dtype, CHANNEL_VEC=_channel_vec(rt)))
+                      rt.defines(grad_out.dtype, CHANNEL_VEC=_channel_vec(rt),
+                                 ROWS_AHEAD=_rows_ahead(rt)))
         shape, local, per_item = _row_launch(rt, k, c, n)
         rt.launch(k, shape, local, rt.upload(grad_out.contiguous()),
                   rt.upload(point_to_voxel32), rt.upload(counts), n, c, per_item, grad)
