@@ -47,7 +47,7 @@ class HeadConfig:
     # the V context views, and for voxel heads log of the voxel's point count. Without it a
     # head sizes its Gaussians for the mix of view counts it trained on: trained on 2 to 6
     # views, the 128² pair rendered 2 views best with its Gaussians 1.3x larger and 6 views
-    # as they were (README, "The Gaussians' size by the number of context views").
+    # as they were (docs/experiments.md, "The Gaussians' size by the number of context views").
     density_inputs: bool = False
     # Multipliers of the Gaussians' scales by the number of context views V: entry i for
     # V = i + 2, the last for more views; () for none. A head trained on a mix of view counts
