@@ -255,6 +255,13 @@ __kernel void voxel_scatter_mean_backward(__global const real_t *grad_out,
     const uint p0 = get_global_id(1) * per_item;
     const uint p1 = MIN_OF(n, p0 + per_item);
     const uint c_step = get_global_size(0) * CHANNEL_VEC;
+#if CHANNEL_VEC > 1
+    /* streaming stores: one work-item per row (CPU drivers), a base aligned to a block, and
+     * rows of whole blocks or of at least eight (393k points, against plain stores: 164
+     * channels 0.75x; 68 channels 0.98x and 36 1.04-1.28x, so shorter rows store plainly) */
+    const int stream = get_global_size(0) == 1 && ((size_t)grad_feats % sizeof(REAL_VEC)) == 0
+                       && (c_total % CHANNEL_VEC == 0 || c_total >= 8 * CHANNEL_VEC);
+#endif
     for (uint p = p0; p < p1; ++p) {
         const int v = point_to_voxel[p];
 #if ROWS_AHEAD > 0
@@ -266,11 +273,24 @@ __kernel void voxel_scatter_mean_backward(__global const real_t *grad_out,
         __global real_t *dst = grad_feats + (size_t)p * c_total;
         uint c0 = get_global_id(0) * CHANNEL_VEC;
 #if CHANNEL_VEC > 1
-        /* rows of whole blocks at an aligned start: streaming stores (393k x 64: 0.8x) */
-        if (c_total % CHANNEL_VEC == 0 && ((size_t)dst % sizeof(REAL_VEC)) == 0) {
-            for (; c0 < c_total; c0 += c_step)
+        if (stream && c_total % CHANNEL_VEC == 0) {  /* every row starts aligned (64: 0.5x) */
+            for (; c0 < c_total; c0 += CHANNEL_VEC)
                 STORE_STREAMING(VEC_LOAD(REAL_VEC, CHANNEL_VEC, 0, src + c0) * inv,
                                 (__global REAL_VEC *)(dst + c0));
+            continue;
+        }
+        if (stream) {
+            /* the row's whole aligned blocks streamed, the partial ones it shares with the
+             * rows beside it stored plainly: a line that took both kinds of store cost more
+             * than either (streaming every row in 4- or 1-lane stores: 164 channels 1.7x) */
+            const size_t row0 = (size_t)p * c_total;
+            const uint a0 = (uint)(CEIL_DIV(row0, CHANNEL_VEC) * CHANNEL_VEC - row0);
+            const uint a1 = (uint)((row0 + c_total) / CHANNEL_VEC * CHANNEL_VEC - row0);
+            for (uint q = 0; q < a0; ++q) dst[q] = src[q] * inv;
+            for (uint q = a0; q < a1; q += CHANNEL_VEC)
+                STORE_STREAMING(VEC_LOAD(REAL_VEC, CHANNEL_VEC, 0, src + q) * inv,
+                                (__global REAL_VEC *)(dst + q));
+            for (uint q = a1; q < c_total; ++q) dst[q] = src[q] * inv;
             continue;
         }
 #endif

@@ -221,14 +221,17 @@ def test_gradient_matches_reference_fp32(channels):
 
 
 @requires_opencl
+@pytest.mark.parametrize("channels", [36, 64, 68, 164])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_streamed_rows_match_reference(dtype):
-    # Rows of whole 16-lane blocks take the streaming stores of cl/voxel.cl on CPU drivers (an
-    # aligned row start: both outputs come from the host pool here, 2.4 MB at fp32). Many points
-    # per voxel, in random order: the prefetch cursor runs across voxels and work-item ranges.
+def test_streamed_rows_match_reference(dtype, channels):
+    # The streaming stores of cl/voxel.cl on CPU drivers: rows of whole 16-lane blocks (64), rows
+    # whose partial blocks at either end are stored plainly (164: those blocks are shared with
+    # the rows beside them), and rows too short for that (36, 68). Both outputs come from the
+    # host pool here (2.4 MB and more). Many points per voxel, in random order: the prefetch
+    # cursor runs across voxels and work-item ranges.
     if dtype == torch.float64:
         requires_fp64()
-    n, c = 9000, 64
+    n, c = 9000, channels
     pts = _clustered(n, centres=300, spread=0.2).to(dtype)
     feats = torch.randn(n, c, dtype=dtype, requires_grad=True)
     tol = FP32_TOL if dtype == torch.float32 else 1e-12
