@@ -299,7 +299,7 @@ __kernel void voxel_scatter_mean_backward(__global const real_t *grad_out,
             VEC_STORE(REAL_VEC, CHANNEL_VEC, VEC_LOAD(REAL_VEC, CHANNEL_VEC, 0, src + c0) * inv,
                       0, dst + c0);
 #else
-            STORE_STREAMING(src[c0] * inv, dst + c0);
+            dst[c0] = src[c0] * inv;
 #endif
         }
         /* the partial last block, by the work-item whose stride lands on it (none for others) */
