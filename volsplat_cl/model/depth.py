@@ -69,7 +69,8 @@ class DepthConfig:
     # upsampled back (inverse depth, bilinear). The cost volume's parallax per candidate and
     # the learned features' receptive field are in pixels, so a stage trained at 128² matches
     # a 256² view best at 128²: closer to the truth there than at 256², and cheaper
-    # (docs/experiments.md, "The depth stage at its trained size"; at 192² with 6 views the input size did better).
+    # (docs/experiments.md, "The depth stage at its trained size"; at 192² with 6 views the
+    # input size did better).
     input_min_side: int = 0
 
     def __post_init__(self):

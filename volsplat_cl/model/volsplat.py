@@ -43,9 +43,9 @@ class VolSplatConfig:
             raise ValueError(f"head must be one of {tuple(HEADS)}, got {head!r}")
         if name == "cpu-small":
             # 64 candidates and the NCC prior: depth that holds on photographs; Gaussians
-            # anchored at their voxel's centroid (docs/experiments.md, "What moved the numbers"); 0.05
-            # voxels, ~2 pixels of a 128² view at 2.5 m, for the first full stage (the shipped
-            # checkpoint finishes at 0.02: `train --voxel-size`).
+            # anchored at their voxel's centroid (docs/experiments.md, "What moved the
+            # numbers"); 0.05 voxels, ~2 pixels of a 128² view at 2.5 m, for the first full
+            # stage (the shipped checkpoint finishes at 0.02: `train --voxel-size`).
             return cls(depth=DepthConfig(num_depths=64, ncc_prior=True),
                        lift=LiftConfig(voxel_size=0.05),
                        head=HeadConfig(kind=head, mean_anchor="centroid"))

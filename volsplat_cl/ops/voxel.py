@@ -141,6 +141,11 @@ def _rows_ahead(rt) -> int:
     return 8 if rt.limits.is_cpu else 0
 
 
+def _defines(rt, dtype: torch.dtype):
+    """The program's -D flags for features of ``dtype`` (the forward's and backward's alike)."""
+    return rt.defines(dtype, CHANNEL_VEC=_channel_vec(rt), ROWS_AHEAD=_rows_ahead(rt))
+
+
 def _rows_per_item(rt, rows: int) -> int:
     """Rows (voxels or points) per work-item: CPU drivers take ranges, about 64 per core (a
     work-item's own cost there, some 20 ns, is as much as a row's work: the reduction of 20k
@@ -183,7 +188,7 @@ def _voxelize_opencl(points: torch.Tensor, feats: torch.Tensor, voxel_size: floa
     rt = get_runtime()
     n, c = points.shape[0], feats.shape[1]
     point_real = torch.float64 if points.dtype == torch.float64 else torch.float32
-    defines = rt.defines(feats.dtype, CHANNEL_VEC=_channel_vec(rt), ROWS_AHEAD=_rows_ahead(rt))
+    defines = _defines(rt, feats.dtype)
     if point_real == torch.float64:
         rt.check_dtype(torch.float64)
         defines["POINT_IS_DOUBLE"] = "1"
@@ -249,9 +254,7 @@ def _voxel_backward_opencl(grad_out: torch.Tensor, point_to_voxel32: torch.Tenso
     n, c = point_to_voxel32.shape[0], grad_out.shape[1]
     grad = rt.empty((n, c), grad_out.dtype)
     if n and c:
-        k = rt.kernel(_PROGRAM, "voxel_scatter_mean_backward",
-                      rt.defines(grad_out.dtype, CHANNEL_VEC=_channel_vec(rt),
-                                 ROWS_AHEAD=_rows_ahead(rt)))
+        k = rt.kernel(_PROGRAM, "voxel_scatter_mean_backward", _defines(rt, grad_out.dtype))
         shape, local, per_item = _row_launch(rt, k, c, n)
         rt.launch(k, shape, local, rt.upload(grad_out.contiguous()),
                   rt.upload(point_to_voxel32), rt.upload(counts), n, c, per_item, grad)
