@@ -148,6 +148,8 @@ __kernel void voxel_reduce_feats(__global const real_t *feats, __global const ui
     int finite = 1;
 #if CHANNEL_VEC > 1
     REAL_VEC bad = (REAL_VEC)(REAL_C(0.0));
+    /* streaming stores where every output row starts at an aligned block (as the backward) */
+    const int stream = ((size_t)out % sizeof(REAL_VEC)) == 0 && c_total % CHANNEL_VEC == 0;
 #endif
 #if ROWS_AHEAD > 0
     uint ahead = v0 < v1 ? starts[v0] : 0;  /* next sorted position to prefetch */
@@ -174,7 +176,7 @@ __kernel void voxel_reduce_feats(__global const real_t *feats, __global const ui
                     comp = (s - sum) - y;
                     sum = s;
                 }
-                if (((size_t)dst % sizeof(REAL_VEC)) == 0)
+                if (stream)
                     STORE_STREAMING(sum / count, (__global REAL_VEC *)dst);
                 else
                     VEC_STORE(REAL_VEC, CHANNEL_VEC, sum / count, 0, dst);
